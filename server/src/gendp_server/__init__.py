@@ -1,0 +1,1 @@
+"""gendp_server."""
