@@ -1,0 +1,1 @@
+"""gendp_view: live view in rerun."""
