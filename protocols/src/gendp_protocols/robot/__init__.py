@@ -1,0 +1,1 @@
+"""Robot descriptions shared by the bridges and the server (numpy only)."""
