@@ -1,0 +1,119 @@
+"""Server settings: defaults < YAML file < ``GENDP_SERVER_*`` environment variables < flags.
+
+Nested settings use ``__`` in environment variables, e.g.
+``GENDP_SERVER_ZENOH__MODE=client GENDP_SERVER_ZENOH__CONNECT='["tcp/router:7447"]'``.
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    YamlConfigSettingsSource,
+)
+
+from gendp_client.session import DEFAULT_PORT, SessionConfig
+from gendp_protocols.codec import DEFAULT_MAX_BYTES
+from gendp_protocols.keys import DEFAULT_PREFIX
+
+
+def default_zenoh() -> SessionConfig:
+    """A peer listening on every interface at port 7447; bridges connect to it."""
+    return SessionConfig(mode="peer", listen=[f"tcp/0.0.0.0:{DEFAULT_PORT}"], connect=[])
+
+
+def _default_server_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())
+    return f"{host or 'gendp'}-server"
+
+
+class ServerSettings(BaseSettings):
+    """Everything ``gendp-server serve`` can be told."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="GENDP_SERVER_", env_nested_delimiter="__", extra="forbid"
+    )
+
+    checkpoint: Path
+    """Checkpoint directory (``model.safetensors`` + ``config.json``)."""
+    server_id: str = Field(default_factory=_default_server_id)
+    key_prefix: str = DEFAULT_PREFIX
+    device: str = "auto"
+    """``auto`` picks ``cuda`` when available, else ``cpu``."""
+    num_inference_steps: int | None = Field(default=None, ge=1)
+    """Denoising steps; None keeps the checkpoint's."""
+    zenoh: SessionConfig = Field(default_factory=default_zenoh)
+    """zenoh session (see :class:`gendp_client.session.SessionConfig`); ``mode: client`` with
+    ``connect`` joins a router instead."""
+
+    streaming: bool = True
+    """Publish a chunk whenever a new observation arrives on ``.../obs`` and the model is free."""
+    request: bool = True
+    """Serve the ``.../infer`` queryable."""
+    max_batch: int = Field(default=8, ge=1)
+    """Most robots served by one batched forward."""
+    max_obs_age_s: float = Field(default=0.5, gt=0)
+    """Observations whose capture time is older than this on arrival are dropped."""
+    max_message_bytes: int = Field(default=DEFAULT_MAX_BYTES, gt=0)
+    robots: list[str] | None = None
+    """Robot ids allowed to connect; None allows any."""
+    allow_nan_depth: bool = False
+    """Accept NaN in float depth (as 'no measurement'); infinite depth is always rejected."""
+    action_offset_s: float | None = None
+    """Start time of a chunk = capture time + this; None uses the checkpoint's (or 0)."""
+    chunk_expiry_s: float | None = Field(default=None, gt=0)
+    """A chunk expires this long after its start; None = action_horizon * dt."""
+    session_idle_s: float = Field(default=60.0, gt=0)
+    """A robot silent for this long loses its session (history and counters stay in metrics)."""
+    debug_fields: bool = False
+    """Publish FieldsDebug on ``.../fields`` for every chunk."""
+    warmup_iterations: int = Field(default=2, ge=0)
+
+    metrics_port: int | None = Field(default=9464, ge=0, le=65535)
+    """Prometheus endpoint port; None disables it, 0 picks a free port."""
+    metrics_addr: str = "0.0.0.0"
+    log_level: str = "INFO"
+    log_format: Literal["json", "text"] = "json"
+
+    config_file: Path | None = None
+    """Read by :func:`load_settings`; recorded here for the logs."""
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings, env_settings, YamlConfigSettingsSource(settings_cls))
+
+    def resolved_device(self) -> str:
+        if self.device != "auto":
+            return self.device
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def load_settings(config_file: Path | str | None = None, **overrides: Any) -> ServerSettings:
+    """Settings from defaults, then ``config_file`` (YAML), then the environment, then
+    ``overrides`` (flags; None values are ignored)."""
+    flags = {k: v for k, v in overrides.items() if v is not None}
+    if config_file is None:
+        return ServerSettings(**flags)
+    path = Path(config_file)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+
+    class ServerSettingsFromYaml(ServerSettings):
+        model_config = SettingsConfigDict(**{**ServerSettings.model_config, "yaml_file": path})
+
+    return ServerSettingsFromYaml(**flags, config_file=path)

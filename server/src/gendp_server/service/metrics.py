@@ -1,0 +1,91 @@
+"""Prometheus metrics of the service, and the plain counters the info reply carries."""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter as _Tally
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+_STAGE_BUCKETS = (
+    0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1,
+    0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0,
+)  # fmt: skip
+
+
+class ServiceMetrics:
+    """One registry per server (tests run several in one process)."""
+
+    def __init__(self, server_id: str) -> None:
+        self.registry = CollectorRegistry()
+        labels = {"server_id": server_id}
+        self.stage_seconds = Histogram(
+            "gendp_stage_seconds",
+            "Time per stage of serving an observation (decode, queue, fields, policy, "
+            "publish, total = receipt to chunk published)",
+            ["stage"],
+            buckets=_STAGE_BUCKETS,
+            registry=self.registry,
+        )
+        self.batch_size = Histogram(
+            "gendp_batch_size",
+            "Robots served by one batched forward",
+            buckets=(1, 2, 3, 4, 6, 8, 12, 16, 32),
+            registry=self.registry,
+        )
+        self.frames_received = Counter(
+            "gendp_frames_received", "Observation messages received", registry=self.registry
+        )
+        self.frames_dropped = Counter(
+            "gendp_frames_dropped",
+            "Accepted-format observations not served (stale, superseded by a newer frame)",
+            ["reason"],
+            registry=self.registry,
+        )
+        self.frames_rejected = Counter(
+            "gendp_frames_rejected",
+            "Messages rejected with an Error, by error code",
+            ["reason"],
+            registry=self.registry,
+        )
+        self.chunks_published = Counter(
+            "gendp_chunks_published", "Action chunks sent", ["mode"], registry=self.registry
+        )
+        self.inference_failures = Counter(
+            "gendp_inference_failures", "Steps that failed inside the model", registry=self.registry
+        )
+        self.sessions = Gauge("gendp_sessions", "Robots with a session", registry=self.registry)
+        self.episodes = Counter("gendp_episodes", "Episodes started", registry=self.registry)
+        self.ready = Gauge(
+            "gendp_ready", "1 when the server is ready", list(labels), registry=self.registry
+        )
+        self.ready.labels(**labels).set(0)
+        self._labels = labels
+        self._tally: _Tally[str] = _Tally()
+        self._lock = threading.Lock()
+        self.http_port: int | None = None
+        self._http = None
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._tally[name] += n
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._tally)
+
+    def set_ready(self, ready: bool) -> None:
+        self.ready.labels(**self._labels).set(1 if ready else 0)
+
+    def serve_http(self, port: int, addr: str) -> int:
+        """Start the ``/metrics`` HTTP endpoint; returns the bound port."""
+        server, _thread = start_http_server(port, addr=addr, registry=self.registry)
+        self._http = server
+        self.http_port = server.server_address[1]
+        return self.http_port
+
+    def close(self) -> None:
+        if self._http is not None:
+            self._http.shutdown()
+            self._http.server_close()
+            self._http = None

@@ -1,0 +1,67 @@
+"""What the service needs from a model: per-frame features, then a batched policy step.
+
+The service only talks to :class:`Pipeline`; :class:`CheckpointPipeline` is the real one
+(semantic fields + diffusion policy loaded from a checkpoint directory).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from gendp_protocols.messages import Observation
+
+
+@dataclass(frozen=True)
+class PipelineSpec:
+    """What a pipeline expects and produces (fills :class:`ServerInfo`)."""
+
+    policy_name: str
+    checkpoint_hash: str
+    cameras: tuple[str, ...]
+    image_size: tuple[int, int]
+    """(height, width) every camera must have."""
+    action_space: str
+    action_dim: int
+    obs_horizon: int
+    obs_interval_s: float
+    horizon: int
+    """Actions the policy predicts; the chunk holds those from ``obs_horizon - 1`` on."""
+    n_action_steps: int
+    dt: float
+    channels: tuple[str, ...] = ()
+    """Names of the semantic channels (reference descriptors)."""
+    action_offset_s: float = 0.0
+    """Time of the chunk's first action after the newest observation's capture time."""
+
+    @property
+    def chunk_horizon(self) -> int:
+        return self.horizon - (self.obs_horizon - 1)
+
+
+@dataclass
+class FrameFeatures:
+    """What one observation frame turns into; computed once, reused across steps.
+
+    points: (K, 3) float32; semantic: (K, M) float32; policy_input: (K, 3 + M) float32.
+    """
+
+    points: np.ndarray
+    semantic: np.ndarray
+    policy_input: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Pipeline(Protocol):
+    spec: PipelineSpec
+
+    def compute_frames(self, observations: list[Observation]) -> list[FrameFeatures]:
+        """Fields for several frames in one batch (same order)."""
+        ...
+
+    def predict(self, histories: list[list[FrameFeatures]]) -> np.ndarray:
+        """One batched policy step: ``B`` histories of ``obs_horizon`` frames (oldest first)
+        -> (B, horizon, action_dim) float32 unnormalized actions."""
+        ...

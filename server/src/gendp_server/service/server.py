@@ -1,0 +1,444 @@
+"""The long-running policy server: zenoh in, action chunks out.
+
+Start-up: open the zenoh session and the info queryable (state ``starting``), load the
+pipeline, warm it up (``warming``: first-inference costs are paid here, not on a robot's
+first frame), then declare the observation subscriber, the ``infer`` queryable and the
+liveliness token ``{prefix}/alive/servers/{id}`` (``ready``). :meth:`PolicyServer.stop`
+(``stopping``) stops intake, lets the worker finish the batch in progress, withdraws the
+token and closes the session.
+
+zenoh's callback threads only decode and check messages (a bad one is answered with an
+:class:`Error` naming its field, on the robot's ``errors`` key or as the query's error
+reply) and hand good ones to the sessions; the model runs in the
+:class:`~gendp_server.service.worker.InferenceWorker` thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from gendp_client.session import open_session
+from gendp_protocols.codec import decode, encode
+from gendp_protocols.errors import MALFORMED, NOT_READY, STALE, ProtocolError
+from gendp_protocols.keys import Keys
+from gendp_protocols.messages import (
+    ActionChunk,
+    CameraFrame,
+    Error,
+    FieldsDebug,
+    Observation,
+    Proprio,
+    ServerInfo,
+    ServerState,
+)
+
+from gendp_server.service.config import ServerSettings
+from gendp_server.service.logs import log_event
+from gendp_server.service.metrics import ServiceMetrics
+from gendp_server.service.pipeline import Pipeline, PipelineSpec
+from gendp_server.service.sessions import SessionRegistry
+from gendp_server.service.validation import check_observation
+from gendp_server.service.worker import InferenceWorker, Job
+
+log = logging.getLogger("gendp_server.service")
+
+
+class PolicyServer:
+    """One server process. ``pipeline`` may be given (tests, benchmarks); otherwise it is
+    loaded from ``settings.checkpoint`` during :meth:`start`."""
+
+    def __init__(self, settings: ServerSettings, pipeline: Pipeline | None = None) -> None:
+        self.settings = settings
+        self.keys = Keys(settings.key_prefix)
+        self.server_id = settings.server_id
+        self.metrics = ServiceMetrics(settings.server_id)
+        self.pipeline = pipeline
+        self.started_time_ns = time.time_ns()
+        self._state: ServerState = "starting"
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._token: Any = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._pub_lock = threading.Lock()
+        self._stop_lock = threading.Lock()
+        self._stopped = False
+        self.registry: SessionRegistry | None = None
+        self.worker: InferenceWorker | None = None
+        self._allowed = set(settings.robots) if settings.robots is not None else None
+
+    # ------------------------------------------------------------------ state
+    @property
+    def state(self) -> ServerState:
+        return self._state
+
+    def _set_state(self, state: ServerState) -> None:
+        self._state = state
+        self.metrics.set_ready(state == "ready")
+        log_event(log, "state", state=state, server_id=self.server_id)
+
+    @property
+    def spec(self) -> PipelineSpec:
+        if self.pipeline is None:
+            raise RuntimeError("the pipeline is not loaded yet")
+        return self.pipeline.spec
+
+    def info(self) -> ServerInfo:
+        counters = self.metrics.counters()
+        counters["sessions"] = len(self.registry) if self.registry is not None else 0
+        base: dict[str, Any] = {
+            "server_id": self.server_id,
+            "state": self._state,
+            "counters": counters,
+            "started_time_ns": self.started_time_ns,
+        }
+        if self.pipeline is not None:
+            s = self.pipeline.spec
+            base.update(
+                policy_name=s.policy_name,
+                checkpoint_hash=s.checkpoint_hash,
+                cameras=list(s.cameras),
+                image_size=s.image_size,
+                action_space=s.action_space,
+                action_dim=s.action_dim,
+                obs_horizon=s.obs_horizon,
+                obs_interval_s=s.obs_interval_s,
+                action_horizon=s.n_action_steps,
+                chunk_horizon=s.chunk_horizon,
+                dt=s.dt,
+            )
+        return ServerInfo(**base)
+
+    # ------------------------------------------------------------------ start / stop
+    def start(self) -> None:
+        st = self.settings
+        self._set_state("starting")
+        self._session = open_session(st.zenoh)
+        self._declared.append(
+            self._session.declare_queryable(self.keys.server_info(self.server_id), self._on_info)
+        )
+        if st.metrics_port is not None:
+            port = self.metrics.serve_http(st.metrics_port, st.metrics_addr)
+            log_event(log, "metrics_endpoint", port=port, addr=st.metrics_addr)
+        if self.pipeline is None:
+            from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
+
+            t = time.perf_counter()
+            self.pipeline = CheckpointPipeline.load(
+                st.checkpoint, st.resolved_device(), st.num_inference_steps
+            )
+            log_event(
+                log,
+                "checkpoint_loaded",
+                checkpoint=str(st.checkpoint),
+                seconds=round(time.perf_counter() - t, 3),
+                **{k: v for k, v in vars(self.pipeline.spec).items() if k != "channels"},
+            )
+        self._set_state("warming")
+        self._warm_up()
+        spec = self.pipeline.spec
+        self.registry = SessionRegistry(spec.obs_horizon, spec.obs_interval_s, st.session_idle_s)
+        offset = st.action_offset_s if st.action_offset_s is not None else spec.action_offset_s
+        expiry = st.chunk_expiry_s or spec.n_action_steps * spec.dt
+        self.worker = InferenceWorker(
+            self.pipeline,
+            self.registry,
+            _ZenohDelivery(self),
+            self.metrics,
+            self.server_id,
+            st.max_batch,
+            offset,
+            expiry,
+            st.debug_fields,
+        )
+        self.worker.start()
+        if st.streaming:
+            self._declared.append(
+                self._session.declare_subscriber(self.keys.all_obs(), self._on_obs)
+            )
+        if st.request:
+            self._declared.append(
+                self._session.declare_queryable(self.keys.all_infer(), self._on_infer)
+            )
+        self._token = self._session.liveliness().declare_token(
+            self.keys.alive_server(self.server_id)
+        )
+        self._set_state("ready")
+        log_event(
+            log,
+            "ready",
+            server_id=self.server_id,
+            streaming=st.streaming,
+            request=st.request,
+            zenoh_listen=st.zenoh.listen,
+            zenoh_connect=st.zenoh.connect,
+            metrics_port=self.metrics.http_port,
+        )
+
+    def _warm_up(self) -> None:
+        assert self.pipeline is not None
+        n = self.settings.warmup_iterations
+        if n == 0:
+            return
+        spec = self.pipeline.spec
+        t = time.perf_counter()
+        batches = sorted({1, min(self.settings.max_batch, 2)})
+        for i in range(n):
+            for b in batches:
+                obs = [warmup_observation(spec, seq=i * 10 + j) for j in range(b)]
+                feats = self.pipeline.compute_frames(obs)
+                self.pipeline.predict([[f] * spec.obs_horizon for f in feats])
+        log_event(
+            log, "warmed_up", seconds=round(time.perf_counter() - t, 3), batch_sizes=batches
+        )
+
+    def stop(self) -> None:
+        """Stop serving: intake off, finish the current batch, withdraw the token, close."""
+        with self._stop_lock:
+            if self._stopped:
+                return
+            self._stopped = True
+        self._set_state("stopping")
+        info_q = self._declared[:1]
+        for d in self._declared[1:]:
+            _undeclare(d)
+        if self.worker is not None:
+            self.worker.stop()
+        if self._token is not None:
+            _undeclare(self._token)
+            self._token = None
+        for d in info_q:
+            _undeclare(d)
+        with self._pub_lock:
+            for p in self._publishers.values():
+                _undeclare(p)
+            self._publishers.clear()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        self.metrics.close()
+        log_event(log, "stopped", server_id=self.server_id, counters=self.metrics.counters())
+
+    def __enter__(self) -> PolicyServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ zenoh side
+    def put(self, key: str, payload: bytes) -> None:
+        session = self._session
+        if session is None:
+            return
+        with self._pub_lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
+                )
+                self._publishers[key] = pub
+        pub.put(payload)
+
+    def _error(self, code: str, field: str, message: str, robot_id: str, seq: int | None) -> Error:
+        return Error(
+            code=code,
+            field=field,
+            message=message,
+            robot_id=robot_id,
+            seq=seq,
+            server_id=self.server_id,
+        )
+
+    def _rejected(self, robot_id: str, e: ProtocolError, obs: Observation | None) -> Error:
+        if e.code == STALE:
+            self.metrics.frames_dropped.labels("stale").inc()
+            self.metrics.count("frames_dropped_stale")
+        else:
+            self.metrics.frames_rejected.labels(e.code).inc()
+            self.metrics.count(f"frames_rejected_{e.code}")
+        log_event(
+            log,
+            "rejected",
+            logging.WARNING,
+            robot_id=robot_id,
+            code=e.code,
+            field=e.field,
+            detail=e.detail,
+        )
+        return self._error(e.code, e.field, e.detail, robot_id, obs.seq if obs else None)
+
+    def _decode_checked(self, robot_id: str, payload: bytes) -> tuple[Observation, float]:
+        t = time.perf_counter()
+        obs = decode(payload, expect=Observation, max_bytes=self.settings.max_message_bytes)
+        check_observation(
+            obs,
+            self.spec,
+            robot_id,
+            self._allowed,
+            self.settings.max_obs_age_s,
+            self.settings.allow_nan_depth,
+        )
+        return obs, (time.perf_counter() - t) * 1e3
+
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        received = time.time_ns()
+        try:
+            robot_id = self.keys.robot_id_of(str(sample.key_expr))
+        except ValueError:
+            return
+        self.metrics.frames_received.inc()
+        self.metrics.count("frames_received")
+        if self._state != "ready":
+            return
+        try:
+            obs, decode_ms = self._decode_checked(robot_id, sample.payload.to_bytes())
+        except ProtocolError as e:
+            err = self._rejected(robot_id, e, None)
+            self.put(self.keys.errors(robot_id), encode(err))
+            return
+        except Exception as e:  # never raise into zenoh
+            log.exception("obs_callback_failed")
+            err = self._error(MALFORMED, "payload", f"{type(e).__name__}: {e}", robot_id, None)
+            self.put(self.keys.errors(robot_id), encode(err))
+            return
+        self.metrics.stage_seconds.labels("decode").observe(decode_ms * 1e-3)
+        assert self.registry is not None
+        superseded, new_episode = self.registry.receive(obs, received, decode_ms)
+        if superseded:
+            self.metrics.frames_dropped.labels("superseded").inc()
+            self.metrics.count("frames_dropped_superseded")
+        if new_episode:
+            self._episode_started(obs)
+
+    def _episode_started(self, obs: Observation) -> None:
+        self.metrics.episodes.inc()
+        self.metrics.count("episodes")
+        assert self.registry is not None
+        self.metrics.sessions.set(len(self.registry))
+        log_event(log, "episode", robot_id=obs.robot_id, episode_id=obs.episode_id, seq=obs.seq)
+
+    def _on_infer(self, query: zenoh.Query) -> None:
+        received = time.time_ns()
+        try:
+            robot_id = self.keys.robot_id_of(str(query.key_expr))
+        except ValueError:
+            return
+        self.metrics.frames_received.inc()
+        self.metrics.count("frames_received")
+        obs: Observation | None = None
+        try:
+            if self._state != "ready" or self.worker is None:
+                raise ProtocolError("", f"server is {self._state}", NOT_READY)
+            if query.payload is None:
+                raise ProtocolError("payload", "infer query carries no Observation", MALFORMED)
+            obs, decode_ms = self._decode_checked(robot_id, query.payload.to_bytes())
+        except ProtocolError as e:
+            query.reply_err(encode(self._rejected(robot_id, e, obs)))
+            return
+        except Exception as e:
+            log.exception("infer_callback_failed")
+            query.reply_err(
+                encode(self._error(MALFORMED, "payload", f"{type(e).__name__}: {e}", robot_id, None))
+            )
+            return
+        assert self.registry is not None
+        before = self.registry.session(robot_id)
+        frame = self.registry.add_request_frame(obs, received, decode_ms)
+        session = self.registry.session(robot_id)
+        assert session is not None
+        if before is None or before.episodes != session.episodes:
+            self._episode_started(obs)
+        self.worker.submit_request(Job(session, frame, "request", reply=query))
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self.keys.server_info(self.server_id), encode(self.info()))
+        except Exception:
+            log.exception("info_reply_failed")
+
+
+class _ZenohDelivery:
+    def __init__(self, server: PolicyServer) -> None:
+        self.server = server
+
+    def chunk(self, job: Job, chunk: ActionChunk) -> None:
+        payload = encode(chunk)
+        if job.mode == "request":
+            job.reply.reply(self.server.keys.infer(chunk.robot_id), payload)
+            job.reply = None  # drop the query: that finalizes it
+        else:
+            self.server.put(self.server.keys.actions(chunk.robot_id), payload)
+
+    def error(self, job: Job, error: Error) -> None:
+        payload = encode(error)
+        if job.mode == "request" and job.reply is not None:
+            job.reply.reply_err(payload)
+            job.reply = None
+        else:
+            self.server.put(self.server.keys.errors(error.robot_id), payload)
+
+    def fields(self, job: Job, debug: FieldsDebug) -> None:
+        self.server.put(self.server.keys.fields(debug.robot_id), encode(debug))
+
+
+def _undeclare(entity: Any) -> None:
+    try:
+        entity.undeclare()
+    except Exception:
+        log.debug("undeclare failed", exc_info=True)
+
+
+def warmup_observation(spec: PipelineSpec, seq: int = 0) -> Observation:
+    """A synthetic observation of the expected cameras and size: cameras on a circle looking
+    at the origin, a textured floor at z = 0 seen in colour and depth."""
+    h, w = spec.image_size
+    rng = np.random.default_rng(seq)
+    now = time.time_ns()
+    f = 0.5 * h / np.tan(np.deg2rad(29.0))
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays_cam = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1)
+    cams = []
+    n = len(spec.cameras)
+    for i, name in enumerate(spec.cameras):
+        angle = 2 * np.pi * i / n + np.pi / 4
+        eye = np.array([0.6 * np.cos(angle), 0.6 * np.sin(angle), 0.5])
+        z = -eye / np.linalg.norm(eye)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+        rays_world_z = rays_cam @ T[:3, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -eye[2] / rays_world_z[..., 2]  # depth along z_cam, since ray z_cam = 1
+        depth_mm = np.where((t > 0) & (t < 5), t * 1000, 0).astype(np.uint16)
+        cams.append(
+            CameraFrame(
+                name=name,
+                capture_time_ns=now,
+                color=rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+                depth=depth_mm,
+                K=K,
+                T_world_camera=T,
+            )
+        )
+    return Observation(
+        robot_id="warmup",
+        episode_id="warmup",
+        seq=seq,
+        capture_time_ns=now,
+        cameras=cams,
+        proprio=Proprio(
+            joint_pos=np.zeros(14),
+            ee_pose=np.stack([np.eye(4)] * 2),
+            gripper=np.ones(2),
+            T_world_base=np.stack([np.eye(4)] * 2),
+        ),
+    )

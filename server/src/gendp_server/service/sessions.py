@@ -1,0 +1,173 @@
+"""Per-robot state: the latest pending observation and the observation history.
+
+Every accepted observation enters its robot's ring of recent frames (enough to cover the
+policy's observation window); only the newest waits to be served (latest wins: a newer
+frame replaces an unserved one, which is counted as superseded). When a step is served,
+its history is sampled from the ring at the policy's observation interval; each frame's
+features are computed at most once and reused by later steps.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from gendp_protocols.messages import Observation
+
+from gendp_server.service.pipeline import FrameFeatures
+
+
+@dataclass(eq=False)
+class Frame:
+    """One accepted observation; ``obs`` is released once ``features`` exist."""
+
+    seq: int
+    capture_time_ns: int
+    received_ns: int
+    obs: Observation | None
+    features: FrameFeatures | None = None
+    decode_ms: float = 0.0
+
+
+@dataclass(eq=False)
+class RobotSession:
+    robot_id: str
+    episode_id: str
+    created_ns: int = field(default_factory=time.time_ns)
+    last_seen_ns: int = field(default_factory=time.time_ns)
+    ring: deque[Frame] = field(default_factory=deque)
+    pending: Frame | None = None
+    busy: bool = False
+    """A step of this robot is being computed."""
+    episodes: int = 1
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def history_for(self, current: Frame, obs_horizon: int, interval_s: float) -> list[Frame]:
+        """``obs_horizon`` frames, oldest first, ending with ``current``.
+
+        Frame ``k`` steps back is the one nearest ``current - k * interval`` among the
+        older frames (already computed frames win ties within a third of the interval);
+        at the start of an episode the oldest available frame is repeated.
+        """
+        with self.lock:
+            older = [f for f in self.ring if f.capture_time_ns < current.capture_time_ns]
+        chosen = [current]
+        interval_ns = interval_s * 1e9
+        for k in range(1, obs_horizon):
+            if not older:
+                chosen.append(chosen[-1])
+                continue
+            target = current.capture_time_ns - k * interval_ns
+
+            def cost(f: Frame, target: float = target) -> float:
+                bonus = interval_ns / 3 if f.features is not None else 0.0
+                return abs(f.capture_time_ns - target) - bonus
+
+            best = min(older, key=cost)
+            # never go forward in time relative to the frame already picked
+            if best.capture_time_ns > chosen[-1].capture_time_ns:
+                best = chosen[-1]
+            chosen.append(best)
+        chosen.reverse()
+        return chosen
+
+
+class SessionRegistry:
+    """All robot sessions, and the condition the inference worker waits on."""
+
+    def __init__(self, obs_horizon: int, obs_interval_s: float, idle_s: float) -> None:
+        self.obs_horizon = obs_horizon
+        self.obs_interval_s = obs_interval_s
+        self.idle_ns = int(idle_s * 1e9)
+        # keep a frame slightly older than the oldest history step
+        self.window_ns = int(((obs_horizon - 1) * obs_interval_s + obs_interval_s) * 1e9)
+        self.sessions: dict[str, RobotSession] = {}
+        self.cond = threading.Condition()
+
+    def receive(self, obs: Observation, received_ns: int, decode_ms: float) -> tuple[bool, bool]:
+        """Add an accepted observation. Returns (superseded an unserved frame, new episode)."""
+        frame = Frame(obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms)
+        with self.cond:
+            session, new_episode = self._session_for(obs, received_ns)
+            with session.lock:
+                session.ring.append(frame)
+                newest = max(f.capture_time_ns for f in session.ring)
+                while session.ring and session.ring[0].capture_time_ns < newest - self.window_ns:
+                    session.ring.popleft()
+            superseded = session.pending is not None
+            session.pending = frame
+            self.cond.notify_all()
+        return superseded, new_episode
+
+    def add_request_frame(self, obs: Observation, received_ns: int, decode_ms: float) -> Frame:
+        """Add the observation of an ``infer`` query to its robot's history (not pending)."""
+        frame = Frame(obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms)
+        with self.cond:
+            session, _ = self._session_for(obs, received_ns)
+            with session.lock:
+                session.ring.append(frame)
+                newest = max(f.capture_time_ns for f in session.ring)
+                while session.ring and session.ring[0].capture_time_ns < newest - self.window_ns:
+                    session.ring.popleft()
+        return frame
+
+    def _session_for(self, obs: Observation, now_ns: int) -> tuple[RobotSession, bool]:
+        session = self.sessions.get(obs.robot_id)
+        new_episode = False
+        if session is None:
+            session = RobotSession(obs.robot_id, obs.episode_id)
+            self.sessions[obs.robot_id] = session
+            new_episode = True
+        elif session.episode_id != obs.episode_id:
+            with session.lock:
+                session.ring.clear()
+            session.pending = None
+            session.episode_id = obs.episode_id
+            session.episodes += 1
+            new_episode = True
+        session.last_seen_ns = now_ns
+        return session, new_episode
+
+    def take_pending(self, max_n: int, exclude: set[str]) -> list[tuple[RobotSession, Frame]]:
+        """Up to ``max_n`` pending frames of robots not busy, oldest wait first; call with
+        ``cond`` held. Marks those robots busy."""
+        ready = [
+            s
+            for s in self.sessions.values()
+            if s.pending is not None and not s.busy and s.robot_id not in exclude
+        ]
+        ready.sort(key=lambda s: s.pending.received_ns)  # type: ignore[union-attr]
+        out = []
+        for s in ready[:max_n]:
+            frame, s.pending = s.pending, None
+            s.busy = True
+            out.append((s, frame))  # type: ignore[arg-type]
+        return out
+
+    def session(self, robot_id: str) -> RobotSession | None:
+        return self.sessions.get(robot_id)
+
+    def release(self, robot_ids: list[str]) -> None:
+        with self.cond:
+            for r in robot_ids:
+                s = self.sessions.get(r)
+                if s is not None:
+                    s.busy = False
+            self.cond.notify_all()
+
+    def expire_idle(self, now_ns: int) -> list[str]:
+        """Forget robots silent for longer than ``idle_s``; returns their ids."""
+        with self.cond:
+            gone = [
+                r
+                for r, s in self.sessions.items()
+                if not s.busy and now_ns - s.last_seen_ns > self.idle_ns
+            ]
+            for r in gone:
+                del self.sessions[r]
+        return gone
+
+    def __len__(self) -> int:
+        return len(self.sessions)

@@ -1,0 +1,312 @@
+"""The inference worker: one thread that serves waiting robots in batches.
+
+zenoh's callback threads only decode, check and enqueue; everything that touches the
+model runs here. Each loop takes every robot that has something waiting (``infer``
+queries first, then the newest streamed frame of each robot, at most ``max_batch``),
+computes the fields of the frames that do not have them yet in one batch, runs one
+batched policy step and hands each robot its chunk. When a batch fails, its robots are
+retried one by one, so one robot's bad frame or failure never costs the others theirs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from gendp_protocols.errors import INFERENCE_FAILED, NOT_READY
+from gendp_protocols.messages import ActionChunk, Error, FieldsDebug
+
+from gendp_server.service.logs import log_event
+from gendp_server.service.metrics import ServiceMetrics
+from gendp_server.service.pipeline import Pipeline, PipelineSpec
+from gendp_server.service.sessions import Frame, RobotSession, SessionRegistry
+
+log = logging.getLogger("gendp_server.service.worker")
+
+
+@dataclass(eq=False)
+class Job:
+    session: RobotSession
+    frame: Frame
+    mode: Literal["stream", "request"]
+    reply: Any = None
+    """For requests: the zenoh query to answer."""
+    history: list[Frame] = field(default_factory=list)
+    error: str | None = None
+
+
+class Delivery(Protocol):
+    """Where the worker's results go (the server's zenoh side)."""
+
+    def chunk(self, job: Job, chunk: ActionChunk) -> None: ...
+    def error(self, job: Job, error: Error) -> None: ...
+    def fields(self, job: Job, debug: FieldsDebug) -> None: ...
+
+
+class InferenceWorker:
+    def __init__(
+        self,
+        pipeline: Pipeline,
+        registry: SessionRegistry,
+        delivery: Delivery,
+        metrics: ServiceMetrics,
+        server_id: str,
+        max_batch: int,
+        action_offset_s: float,
+        chunk_expiry_s: float,
+        debug_fields: bool,
+    ) -> None:
+        self.pipeline = pipeline
+        self.spec: PipelineSpec = pipeline.spec
+        self.registry = registry
+        self.delivery = delivery
+        self.metrics = metrics
+        self.server_id = server_id
+        self.max_batch = max_batch
+        self.offset_ns = int(round(action_offset_s * 1e9))
+        self.expiry_ns = int(round(chunk_expiry_s * 1e9))
+        self.debug_fields = debug_fields
+        self.requests: deque[Job] = deque()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="gendp-inference", daemon=True)
+
+    # ------------------------------------------------------------------ control
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit_request(self, job: Job) -> None:
+        with self.registry.cond:
+            self.requests.append(job)
+            self.registry.cond.notify_all()
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """Finish the batch in progress, answer waiting queries with ``not_ready``, stop."""
+        with self.registry.cond:
+            self._stop = True
+            self.registry.cond.notify_all()
+        self._thread.join(timeout_s)
+        with self.registry.cond:
+            left = list(self.requests)
+            self.requests.clear()
+        for job in left:
+            self._fail(job, NOT_READY, "", "server is stopping")
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    # ------------------------------------------------------------------ loop
+    def _take_jobs(self) -> list[Job]:
+        jobs: list[Job] = []
+        robots: set[str] = set()
+        kept: deque[Job] = deque()
+        while self.requests and len(jobs) < self.max_batch:
+            job = self.requests.popleft()
+            if job.session.robot_id in robots or job.session.busy:
+                kept.append(job)
+                continue
+            job.session.busy = True
+            robots.add(job.session.robot_id)
+            jobs.append(job)
+        self.requests.extendleft(reversed(kept))
+        for session, frame in self.registry.take_pending(self.max_batch - len(jobs), robots):
+            jobs.append(Job(session, frame, "stream"))
+        return jobs
+
+    def _run(self) -> None:
+        last_expire = time.monotonic()
+        while True:
+            with self.registry.cond:
+                jobs: list[Job] = []
+                while not self._stop:
+                    jobs = self._take_jobs()
+                    if jobs:
+                        break
+                    self.registry.cond.wait(timeout=1.0)
+                    if time.monotonic() - last_expire > 1.0:
+                        break
+                if self._stop and not jobs:
+                    return
+            if time.monotonic() - last_expire > 1.0:
+                last_expire = time.monotonic()
+                gone = self.registry.expire_idle(time.time_ns())
+                for r in gone:
+                    log_event(log, "session_expired", robot_id=r)
+                self.metrics.sessions.set(len(self.registry))
+            if not jobs:
+                continue
+            try:
+                self._serve(jobs)
+            except Exception:  # never let the worker die
+                log.exception("batch_failed_unexpectedly")
+                for job in jobs:
+                    self._fail(job, INFERENCE_FAILED, "", "internal error while serving")
+            finally:
+                self.registry.release([j.session.robot_id for j in jobs])
+
+    # ------------------------------------------------------------------ one batch
+    def _serve(self, jobs: list[Job]) -> None:
+        start_ns = time.time_ns()
+        spec = self.spec
+        for job in jobs:
+            job.history = job.session.history_for(job.frame, spec.obs_horizon, spec.obs_interval_s)
+        t0 = time.perf_counter()
+        self._compute_fields(jobs)
+        t1 = time.perf_counter()
+        live = [j for j in jobs if j.error is None]
+        actions = self._predict(live)
+        t2 = time.perf_counter()
+        fields_ms, policy_ms = (t1 - t0) * 1e3, (t2 - t1) * 1e3
+        self.metrics.batch_size.observe(len(live))
+        self.metrics.stage_seconds.labels("fields").observe(t1 - t0)
+        self.metrics.stage_seconds.labels("policy").observe(t2 - t1)
+        s = spec.obs_horizon - 1
+        for job, pred in zip(live, actions):
+            if job.error is not None:
+                continue
+            frame = job.frame
+            queue_ms = (start_ns - frame.received_ns) * 1e-6
+            self.metrics.stage_seconds.labels("queue").observe(max(queue_ms, 0.0) * 1e-3)
+            start_time = frame.capture_time_ns + self.offset_ns
+            total_ms = (time.time_ns() - frame.received_ns) * 1e-6
+            chunk = ActionChunk(
+                robot_id=job.session.robot_id,
+                episode_id=job.session.episode_id,
+                obs_seq=frame.seq,
+                obs_capture_time_ns=frame.capture_time_ns,
+                start_time_ns=start_time,
+                dt=spec.dt,
+                actions=np.ascontiguousarray(pred[s:], dtype=np.float32),
+                action_space=spec.action_space,
+                expires_time_ns=start_time + self.expiry_ns,
+                server_id=self.server_id,
+                timings={
+                    "decode": frame.decode_ms,
+                    "queue": queue_ms,
+                    "fields": fields_ms,
+                    "policy": policy_ms,
+                    "batch_size": float(len(live)),
+                    "server_total": total_ms,
+                },
+            )
+            tp = time.perf_counter()
+            self.delivery.chunk(job, chunk)
+            if self.debug_fields and frame.features is not None:
+                f = frame.features
+                self.delivery.fields(
+                    job,
+                    FieldsDebug(
+                        robot_id=job.session.robot_id,
+                        obs_seq=frame.seq,
+                        capture_time_ns=frame.capture_time_ns,
+                        points=np.ascontiguousarray(f.points, dtype=np.float32),
+                        semantic=np.ascontiguousarray(f.semantic, dtype=np.float32),
+                        channels=list(spec.channels),
+                    ),
+                )
+            self.metrics.stage_seconds.labels("publish").observe(time.perf_counter() - tp)
+            self.metrics.stage_seconds.labels("total").observe(
+                (time.time_ns() - frame.received_ns) * 1e-9
+            )
+            self.metrics.chunks_published.labels(job.mode).inc()
+            self.metrics.count("chunks_published")
+
+    def _compute_fields(self, jobs: list[Job]) -> None:
+        needed: list[Frame] = []
+        seen: set[int] = set()
+        for job in jobs:
+            for f in job.history:
+                if f.features is None and id(f) not in seen:
+                    seen.add(id(f))
+                    needed.append(f)
+        if not needed:
+            return
+        try:
+            self._fields_for(needed)
+            return
+        except Exception as e:
+            if len(jobs) == 1:
+                self._job_failed(jobs[0], "fields", e)
+                return
+        for job in jobs:  # isolate the robot whose frame breaks the batch
+            try:
+                self._fields_for([f for f in job.history if f.features is None])
+            except Exception as e:
+                self._job_failed(job, "fields", e)
+
+    def _fields_for(self, frames: list[Frame]) -> None:
+        frames = list({id(f): f for f in frames}.values())
+        if not frames:
+            return
+        observations = [f.obs for f in frames]
+        if any(o is None for o in observations):
+            raise RuntimeError("a history frame lost its observation before its fields")
+        features = self.pipeline.compute_frames(observations)  # type: ignore[arg-type]
+        if len(features) != len(frames):
+            raise RuntimeError(f"fields returned {len(features)} results for {len(frames)} frames")
+        for f, feat in zip(frames, features):
+            f.features = feat
+            f.obs = None  # the images are not needed any more
+
+    def _predict(self, jobs: list[Job]) -> list[np.ndarray]:
+        if not jobs:
+            return []
+        try:
+            out = self.pipeline.predict([[f.features for f in j.history] for j in jobs])  # type: ignore[misc]
+            return list(self._check_actions(out, len(jobs)))
+        except Exception as e:
+            if len(jobs) == 1:
+                self._job_failed(jobs[0], "policy", e)
+                return [np.empty(0)]
+        results = []
+        for job in jobs:
+            try:
+                out = self.pipeline.predict([[f.features for f in job.history]])  # type: ignore[misc]
+                results.append(self._check_actions(out, 1)[0])
+            except Exception as e:
+                self._job_failed(job, "policy", e)
+                results.append(np.empty(0))
+        return results
+
+    def _check_actions(self, out: np.ndarray, n: int) -> np.ndarray:
+        want = (n, self.spec.horizon, self.spec.action_dim)
+        if out.shape != want:
+            raise RuntimeError(f"policy returned actions of shape {out.shape}, expected {want}")
+        if not np.isfinite(out).all():
+            raise RuntimeError("policy returned NaN or infinite actions")
+        return out
+
+    def _job_failed(self, job: Job, stage: str, e: Exception) -> None:
+        job.error = stage
+        self.metrics.inference_failures.inc()
+        self.metrics.count("inference_failures")
+        log_event(
+            log,
+            "inference_failed",
+            logging.ERROR,
+            robot_id=job.session.robot_id,
+            seq=job.frame.seq,
+            stage=stage,
+            error=f"{type(e).__name__}: {e}",
+        )
+        self._fail(job, INFERENCE_FAILED, stage, f"{stage} failed: {type(e).__name__}: {e}")
+
+    def _fail(self, job: Job, code: str, field_name: str, message: str) -> None:
+        err = Error(
+            code=code,
+            field=field_name,
+            message=message,
+            robot_id=job.session.robot_id,
+            seq=job.frame.seq,
+            server_id=self.server_id,
+        )
+        try:
+            self.delivery.error(job, err)
+        except Exception:
+            log.exception("error_delivery_failed")
