@@ -1,0 +1,237 @@
+"""ActionScheduler: turns timestamped ActionChunks into one action per control tick.
+
+A chunk's action ``i`` is meant for ``start_time_ns + i * dt``. At a control time ``t``
+each chunk that covers ``t`` gives the linear interpolation of its two neighbouring
+steps (so a 10 Hz chunk drives a 50 Hz loop smoothly); chunks whose last action is
+in the past are dropped. Overlapping chunks are blended:
+
+- ``"ensemble"``: ACT's temporal ensembling, weights ``exp(-k * i)`` with ``i = 0`` the
+  oldest chunk (by the capture time of the observation it answers). With a small
+  ``k`` (ACT uses 0.01) all chunks count almost equally; a larger ``k`` favours the old.
+- ``"latest"``: the chunk answering the newest observation wins.
+
+``action_at`` returns None ("hold": keep the robot where it is) when no chunk covers
+``t``, when the newest chunk answers an observation older than ``expiry_s``, or when a
+chunk would be started after its ``expires_time_ns``. ``counters`` say why it held.
+
+Pure numpy and thread-safe (``add`` is usually called from a zenoh callback,
+``action_at`` from the control loop).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import Counter
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from gendp_protocols import ACTION_SPACES, ActionChunk, ServerInfo
+
+SchedulerMode = Literal["ensemble", "latest"]
+HoldReason = Literal["no_chunk", "not_started", "exhausted", "expired", "stale"]
+
+
+class IncompatibleChunk(ValueError):
+    """A chunk of another action space or dimension than the scheduler executes."""
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field = field
+        super().__init__(f"{field}: {message}")
+
+
+@dataclass
+class _Scheduled:
+    chunk: ActionChunk
+    actions: np.ndarray  # (H, D) float64, possibly cut to the scheduler's horizon
+    start_ns: int
+    step_ns: float
+    end_ns: int  # time of the last action
+    order: int  # arrival order, breaks ties between equal capture times
+    started: bool = False
+
+    @property
+    def age_key(self) -> tuple[int, int]:
+        return self.chunk.obs_capture_time_ns, self.order
+
+    def interpolate(self, t_ns: int) -> np.ndarray:
+        """(D,) action at ``t_ns``, which must lie in [start_ns, end_ns]."""
+        u = (t_ns - self.start_ns) / self.step_ns
+        i0 = min(int(math.floor(u)), len(self.actions) - 1)
+        frac = u - i0
+        if i0 + 1 >= len(self.actions) or frac <= 0.0:
+            return self.actions[i0].copy()
+        return (1.0 - frac) * self.actions[i0] + frac * self.actions[i0 + 1]
+
+
+class ActionScheduler:
+    """Chooses the action for each control tick from the chunks received so far.
+
+    Args:
+        mode: "ensemble" (ACT temporal ensembling) or "latest" (newest chunk wins).
+        expiry_s: hold when the newest chunk answers an observation captured more than
+            this long before the control time. None disables the check.
+        ensemble_k: ``k`` of the ensemble weights ``exp(-k * i)``, i = 0 the oldest chunk.
+        action_space, action_dim: what this robot executes; None takes them from the
+            first chunk. Chunks that differ are refused with :class:`IncompatibleChunk`.
+        horizon: execute only the first ``horizon`` actions of each chunk (None: all).
+        max_chunks: most chunks kept at once (the oldest is dropped first).
+    """
+
+    def __init__(
+        self,
+        mode: SchedulerMode = "ensemble",
+        expiry_s: float | None = 1.0,
+        ensemble_k: float = 0.01,
+        action_space: str | None = None,
+        action_dim: int | None = None,
+        horizon: int | None = None,
+        max_chunks: int = 16,
+    ) -> None:
+        if mode not in ("ensemble", "latest"):
+            raise ValueError(f"mode: {mode!r} is not 'ensemble' or 'latest'")
+        if expiry_s is not None and expiry_s <= 0:
+            raise ValueError(f"expiry_s: {expiry_s} must be positive (or None)")
+        if action_space is not None and action_space not in ACTION_SPACES:
+            raise ValueError(
+                f"action_space: unknown {action_space!r} (known: {', '.join(ACTION_SPACES)})"
+            )
+        if horizon is not None and horizon < 1:
+            raise ValueError(f"horizon: {horizon} must be at least 1")
+        if max_chunks < 1:
+            raise ValueError(f"max_chunks: {max_chunks} must be at least 1")
+        self.mode: SchedulerMode = mode
+        self.expiry_s = expiry_s
+        self.ensemble_k = float(ensemble_k)
+        self.action_space = action_space
+        self.action_dim = action_dim
+        self.horizon = horizon
+        self.max_chunks = max_chunks
+        self.counters: Counter[str] = Counter()
+        self.last_hold_reason: HoldReason | None = None
+        self._lock = threading.Lock()
+        self._chunks: list[_Scheduled] = []
+        self._newest_capture_ns: int | None = None
+        self._last_drop: HoldReason = "exhausted"
+        self._order = 0
+
+    @classmethod
+    def for_server(cls, info: ServerInfo, **kwargs: object) -> ActionScheduler:
+        """A scheduler for the action space, dimension and execution horizon of a server."""
+        kwargs.setdefault("horizon", info.action_horizon)
+        return cls(action_space=info.action_space, action_dim=info.action_dim, **kwargs)  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------------ input
+    def add(self, chunk: ActionChunk) -> None:
+        """Schedule a chunk. Raises :class:`IncompatibleChunk` on a space/dim mismatch."""
+        d = chunk.actions.shape[1]
+        with self._lock:
+            if self.action_space is None:
+                self.action_space = chunk.action_space
+            if chunk.action_space != self.action_space:
+                self.counters["refused"] += 1
+                raise IncompatibleChunk(
+                    "action_space",
+                    f"chunk is {chunk.action_space!r}, this scheduler executes {self.action_space!r}",
+                )
+            if self.action_dim is None:
+                self.action_dim = d
+            if d != self.action_dim:
+                self.counters["refused"] += 1
+                raise IncompatibleChunk(
+                    "actions", f"chunk has dimension {d}, this scheduler executes {self.action_dim}"
+                )
+            actions = chunk.actions if self.horizon is None else chunk.actions[: self.horizon]
+            if len(actions) == 0:
+                self.counters["refused"] += 1
+                raise IncompatibleChunk("actions", "chunk has no actions")
+            step_ns = chunk.dt * 1e9
+            self._order += 1
+            self._chunks.append(
+                _Scheduled(
+                    chunk=chunk,
+                    actions=np.asarray(actions, dtype=np.float64),
+                    start_ns=chunk.start_time_ns,
+                    step_ns=step_ns,
+                    end_ns=chunk.start_time_ns + round((len(actions) - 1) * step_ns),
+                    order=self._order,
+                )
+            )
+            if len(self._chunks) > self.max_chunks:
+                self._chunks.sort(key=lambda s: s.age_key)
+                del self._chunks[0]
+                self.counters["dropped_overflow"] += 1
+            cap = chunk.obs_capture_time_ns
+            if self._newest_capture_ns is None or cap > self._newest_capture_ns:
+                self._newest_capture_ns = cap
+            self.counters["added"] += 1
+
+    def reset(self) -> None:
+        """Forget every chunk (e.g. at the start of an episode). Counters stay."""
+        with self._lock:
+            self._chunks.clear()
+            self._newest_capture_ns = None
+            self._last_drop = "exhausted"
+
+    @property
+    def num_chunks(self) -> int:
+        with self._lock:
+            return len(self._chunks)
+
+    # ------------------------------------------------------------------ output
+    def action_at(self, t_ns: int) -> np.ndarray | None:
+        """The (D,) float32 action for control time ``t_ns``, or None to hold."""
+        with self._lock:
+            if self._newest_capture_ns is None:
+                return self._hold("no_chunk")
+            self._drop_past(t_ns)
+            if not self._chunks:
+                return self._hold(self._last_drop)
+            if self.expiry_s is not None and t_ns - self._newest_capture_ns > self.expiry_s * 1e9:
+                return self._hold("stale")
+            active = sorted((s for s in self._chunks if s.start_ns <= t_ns), key=lambda s: s.age_key)
+            if not active:
+                return self._hold("not_started")
+            if self.mode == "latest":
+                newest = active[-1]
+                newest.started = True
+                action = newest.interpolate(t_ns)
+            else:
+                w = np.exp(-self.ensemble_k * np.arange(len(active)))
+                stacked = np.stack([s.interpolate(t_ns) for s in active])
+                for s in active:
+                    s.started = True
+                action = (w[:, None] * stacked).sum(0) / w.sum()
+            self.counters["actions"] += 1
+            self.last_hold_reason = None
+            return action.astype(np.float32)
+
+    def _drop_past(self, t_ns: int) -> None:
+        kept: list[_Scheduled] = []
+        for s in self._chunks:
+            if t_ns > s.end_ns:
+                self.counters["dropped_exhausted"] += 1
+                self._last_drop = "exhausted"
+            elif (
+                not s.started
+                and s.chunk.expires_time_ns is not None
+                and t_ns > s.chunk.expires_time_ns
+            ):
+                self.counters["dropped_expired"] += 1
+                self._last_drop = "expired"
+            else:
+                kept.append(s)
+        self._chunks = kept
+
+    def _hold(self, reason: HoldReason) -> None:
+        self.counters[f"held_{reason}"] += 1
+        self.last_hold_reason = reason
+        return None
+
+    def hold_counts(self) -> dict[str, int]:
+        """How many ticks held, per reason (no_chunk, not_started, exhausted, expired, stale)."""
+        with self._lock:
+            return {
+                k.removeprefix("held_"): v for k, v in self.counters.items() if k.startswith("held_")
+            }
