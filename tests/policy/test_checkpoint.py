@@ -155,3 +155,26 @@ def test_ee_pose_checkpoint(tmp_path: Path) -> None:
     assert pol.predict(torch.rand(1, 2, 32, 4)).shape == (1, 16, 20)
     with pytest.raises(ValueError, match="action_dim=14 is not a multiple of 10"):
         create_random_checkpoint(tmp_path / "bad", action_space="ee_pose", action_dim=14)
+
+
+def test_default_random_checkpoint_carries_fields_and_references(tmp_path: Path) -> None:
+    from gendp_server.fields.config import FieldsConfig
+    from gendp_server.fields.references import ReferenceDescriptors
+
+    d = create_random_checkpoint(tmp_path / "dflt", num_points=40)
+    pol = load_checkpoint(d)
+    fc = pol.fields_config()
+    assert isinstance(fc, FieldsConfig) and fc.num_points == 40 and fc.backbone.kind == "rgb"
+    refs = pol.reference_descriptors()
+    assert isinstance(refs, ReferenceDescriptors)
+    assert refs.descriptor_space == "rgb" and refs.descriptors.shape == (2, 3)
+    # a ReferenceDescriptors given in comes back with its metadata
+    given = ReferenceDescriptors(
+        names=["a"], descriptors=np.ones((1, 3)), descriptor_space="rgb", backbone_model="x"
+    )
+    d2 = create_random_checkpoint(tmp_path / "given", num_points=40, references=given)
+    back = load_checkpoint(d2).reference_descriptors()
+    assert back.names == ["a"] and back.backbone_model == "x"
+    assert back.content_sha256() == given.content_sha256()
+    with pytest.raises(ValueError, match="fields.num_points=1000 != policy.num_points=40"):
+        create_random_checkpoint(tmp_path / "bad", num_points=40, fields=FieldsConfig())

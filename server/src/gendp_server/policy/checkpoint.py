@@ -56,6 +56,10 @@ class ReferenceInfo(BaseModel):
     dim: int = Field(gt=0)
     file: str = REFERENCES_FILE
     sha256: str
+    descriptor_space: str = "unknown"
+    """The backbone's descriptor space the references were made in (e.g. ``rgb``)."""
+    metadata: dict[str, Any] | None = None
+    """`ReferenceDescriptors.metadata()` (names, space, model, sources) when known."""
 
 
 class CheckpointConfig(BaseModel):
@@ -87,6 +91,12 @@ class CheckpointConfig(BaseModel):
                 f"references.names has {len(self.references.names)} entries but "
                 f"policy.num_fields={m}"
             )
+        if self.fields is not None and "num_points" in self.fields:
+            if self.fields["num_points"] != self.policy.num_points:
+                raise ValueError(
+                    f"fields.num_points={self.fields['num_points']} != "
+                    f"policy.num_points={self.policy.num_points}"
+                )
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras: duplicate names {self.cameras}")
         if min(self.image_size) <= 0:
@@ -129,7 +139,7 @@ def validate_fields_config(fields: dict[str, Any] | None) -> Any:
     if fields is None:
         return None
     try:
-        from gendp_server.fields import FieldsConfig  # type: ignore[attr-defined]
+        from gendp_server.fields.config import FieldsConfig
     except ImportError:
         return fields
     try:
@@ -142,10 +152,12 @@ def as_references(references: Any) -> tuple[list[str], np.ndarray] | None:
     """Normalize reference descriptors to ``(names, (M, C) float32)``.
 
     Accepts ``None``, ``{name: (C,)}``, ``(names, (M, C))`` or an object with ``names``
-    and one of ``descriptors`` / ``vectors`` / ``features``.
+    and one of ``descriptors`` / ``vectors`` / ``features`` (`ReferenceDescriptors`).
     """
     if references is None:
         return None
+    if isinstance(references, Mapping) and "descriptors" in references and "names" in references:
+        references = (references["names"], references["descriptors"])
     if isinstance(references, Mapping):
         names = [str(n) for n in references]
         arr = np.stack([np.asarray(v, dtype=np.float32).reshape(-1) for v in references.values()])
@@ -165,6 +177,13 @@ def as_references(references: Any) -> tuple[list[str], np.ndarray] | None:
     if arr.ndim != 2 or arr.shape[0] != len(names):
         raise ValueError(f"references: {len(names)} names but descriptors of shape {arr.shape}")
     return names, np.ascontiguousarray(arr)
+
+
+def _reference_metadata(references: Any) -> dict[str, Any] | None:
+    meta = getattr(references, "metadata", None)
+    if callable(meta):
+        return json.loads(json.dumps(meta()))
+    return None
 
 
 def _format_validation(e: ValidationError) -> str:
@@ -208,15 +227,20 @@ def save_checkpoint(
     refs = as_references(references)
     if refs is not None:
         names, arr = refs
+        ref_meta = _reference_metadata(references)
         tmp = out / (REFERENCES_FILE + ".tmp")
         save_file(
             {"descriptors": torch.from_numpy(arr)},
             str(tmp),
-            metadata={"names": json.dumps(names)},
+            metadata={"names": json.dumps(names), "references": json.dumps(ref_meta)},
         )
         _publish(tmp, out / REFERENCES_FILE)
         ref_info = ReferenceInfo(
-            names=names, dim=int(arr.shape[1]), sha256=sha256_file(out / REFERENCES_FILE)
+            names=names,
+            dim=int(arr.shape[1]),
+            sha256=sha256_file(out / REFERENCES_FILE),
+            descriptor_space=str((ref_meta or {}).get("descriptor_space", "unknown")),
+            metadata=ref_meta,
         )
     elif (out / REFERENCES_FILE).exists():
         (out / REFERENCES_FILE).unlink()
@@ -284,6 +308,19 @@ class LoadedPolicy:
 
     def set_num_inference_steps(self, n: int) -> None:
         self.model.set_num_inference_steps(n)
+
+    def reference_descriptors(self) -> Any:
+        """`gendp_server.fields.references.ReferenceDescriptors` of this checkpoint, or None."""
+        if self.references is None or self.config.references is None:
+            return None
+        from gendp_server.fields.references import FORMAT_VERSION, ReferenceDescriptors
+
+        info = self.config.references
+        meta = dict(info.metadata or {})
+        meta.setdefault("format_version", FORMAT_VERSION)
+        meta["names"] = list(self.reference_names)
+        meta.setdefault("descriptor_space", info.descriptor_space)
+        return ReferenceDescriptors.from_metadata(meta, self.references)
 
     def fields_config(self) -> Any:
         """`FieldsConfig` (when `gendp_server.fields` is importable) or the stored dict."""
@@ -435,24 +472,21 @@ def create_random_checkpoint(
     references: Any = None,
     seed: int = 0,
     num_fields: int | None = None,
-    reference_dim: int = 384,
+    reference_dim: int | None = None,
     action_limits: tuple[np.ndarray, np.ndarray] | None = None,
     **policy_overrides: Any,
 ) -> Path:
     """A random-weight checkpoint of ``preset`` for tests, the server and the bridges.
 
-    ``num_fields`` (M) defaults to the number of references, else 2; without
-    ``references``, M random unit descriptors of ``reference_dim`` are stored. The
+    ``num_fields`` (M) defaults to the number of references, else 2. ``fields`` defaults
+    to ``FieldsConfig(num_points=K)`` (the weight-free ``rgb`` backbone); without
+    ``references``, M random unit descriptors in that backbone's space (``reference_dim``
+    defaults to its feature dim: 3 for rgb, else 384) are stored. The
     normalizer spans ``action_limits`` (min (D,), max (D,)), by default a small range
     per arm (`DEFAULT_ACTION_LIMITS`), so random actions stay modest.
     """
     refs = as_references(references)
     m = num_fields if num_fields is not None else (len(refs[0]) if refs else 2)
-    gen = torch.Generator().manual_seed(seed)
-    if refs is None and m > 0:
-        vecs = torch.randn(m, reference_dim, generator=gen)
-        vecs = vecs / vecs.norm(dim=-1, keepdim=True)
-        refs = ([f"reference_{i}" for i in range(m)], vecs.numpy())
     overrides: dict[str, Any] = dict(policy_overrides)
     overrides.update(action_space=action_space, action_dim=action_dim, num_fields=m)
     if num_points is not None:
@@ -470,17 +504,31 @@ def create_random_checkpoint(
     model = DiffusionPolicy(config, normalizer)
     if fields is None:
         try:
-            from gendp_server.fields import FieldsConfig  # type: ignore[attr-defined]
+            from gendp_server.fields.config import FieldsConfig
 
-            fields = FieldsConfig()
-        except Exception:  # fields package absent or needs arguments
+            fields = FieldsConfig(num_points=config.num_points)
+        except ImportError:
             fields = None
+    fields_dict = _fields_dict(fields)
+    if references is None and m > 0:
+        space = ((fields_dict or {}).get("backbone") or {}).get("kind", "random")
+        dim = reference_dim or (3 if space == "rgb" else 384)
+        gen = torch.Generator().manual_seed(seed)
+        vecs = torch.randn(m, dim, generator=gen)
+        vecs = (vecs / vecs.norm(dim=-1, keepdim=True)).numpy()
+        names = [f"reference_{i}" for i in range(m)]
+        try:
+            from gendp_server.fields.references import ReferenceDescriptors
+
+            references = ReferenceDescriptors(names=names, descriptors=vecs, descriptor_space=space)
+        except ImportError:
+            references = (names, vecs)
     return save_checkpoint(
         out_dir,
         model,
         cameras=cameras,
         image_size=image_size,
-        fields=fields,
-        references=refs,
+        fields=fields_dict,
+        references=references,
         training={"random_weights": True, "preset": preset, "seed": seed},
     )
