@@ -2,13 +2,21 @@
 
 Wire layout: a msgpack map ``{"v": "1.0", "type": "Observation", ...fields}``.
 An array is a map ``{"__nd__": codec, "dtype": str, "shape": [...], "data": bytes}``
-with codec ``raw`` (C-order bytes), ``jpeg`` (uint8 HxWx3 colour, lossy), ``zstd`` or
-``lz4`` (lossless, any dtype). Raw arrays decode with ``np.frombuffer`` on the bytes
-msgpack produced, so they are read-only views and no further copy is made.
+with codec ``raw`` (C-order little-endian bytes), ``jpeg`` (uint8 (H, W, 3) colour,
+lossy), ``zstd`` or ``lz4`` (lossless, any dtype). Raw arrays decode with
+``np.frombuffer`` on the bytes msgpack produced, so they are read-only views and no
+further copy is made; compressed arrays decompress straight into one buffer whose size
+is fixed by dtype and shape before any work is done (no decompression bombs).
+
+Decoding is schema-guided: fields the receiver does not know are dropped unread (the
+minor-version rule), so a newer sender's extra arrays never cost a decode.
 """
 
 from __future__ import annotations
 
+import math
+import types
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
@@ -16,7 +24,14 @@ import msgpack
 import numpy as np
 import pydantic
 
-from gendp_protocols.errors import MALFORMED, TOO_LARGE, UNKNOWN_TYPE, VERSION, ProtocolError
+from gendp_protocols.errors import (
+    INVALID_FIELD,
+    MALFORMED,
+    TOO_LARGE,
+    UNKNOWN_TYPE,
+    VERSION,
+    ProtocolError,
+)
 from gendp_protocols.messages import (
     MESSAGE_TYPES,
     PROTOCOL_MAJOR,
@@ -29,6 +44,7 @@ DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 """Default payload limit: four 1280x720 RGBD frames fit with room to spare."""
 
 _ALLOWED_DTYPES = {"uint8", "uint16", "int32", "int64", "float16", "float32", "float64", "bool"}
+ARRAY_CODECS = ("raw", "jpeg", "zstd", "lz4")
 
 M = TypeVar("M", bound=_Message)
 
@@ -36,12 +52,23 @@ M = TypeVar("M", bound=_Message)
 @dataclass(frozen=True)
 class Compression:
     """How camera images travel. ``raw`` is fastest on one host; across a network
-    use JPEG colour and lossless (zstd/lz4) depth."""
+    use JPEG colour and lossless (zstd/lz4) depth. Only ``CameraFrame.color`` and
+    ``CameraFrame.depth`` are ever compressed; every other array travels raw."""
 
     color: Literal["raw", "jpeg"] = "raw"
     depth: Literal["raw", "zstd", "lz4"] = "raw"
     jpeg_quality: int = 90
     zstd_level: int = 1
+
+    def __post_init__(self) -> None:
+        if self.color not in ("raw", "jpeg"):
+            raise ValueError(f"Compression.color {self.color!r} must be 'raw' or 'jpeg'")
+        if self.depth not in ("raw", "zstd", "lz4"):
+            raise ValueError(f"Compression.depth {self.depth!r} must be 'raw', 'zstd' or 'lz4'")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"Compression.jpeg_quality {self.jpeg_quality} must be in 1..100")
+        if not 1 <= self.zstd_level <= 22:
+            raise ValueError(f"Compression.zstd_level {self.zstd_level} must be in 1..22")
 
 
 RAW = Compression()
@@ -49,12 +76,17 @@ COMPRESSED = Compression(color="jpeg", depth="zstd")
 
 
 def _encode_array(a: np.ndarray, codec: str = "raw", opts: Compression = RAW) -> dict[str, Any]:
+    """One array as its wire map (``data`` may be a memoryview of ``a`` for ``raw``)."""
     a = np.ascontiguousarray(a)
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
     if codec == "raw":
-        data: bytes | memoryview = memoryview(a).cast("B")
+        data: bytes | memoryview = memoryview(a).cast("B") if a.size else b""
     elif codec == "jpeg":
         import simplejpeg
 
+        if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+            raise ValueError(f"jpeg needs a uint8 (H, W, 3) array, got {a.dtype} {a.shape}")
         data = simplejpeg.encode_jpeg(a, quality=opts.jpeg_quality, colorspace="RGB")
     elif codec == "zstd":
         from numcodecs import Zstd
@@ -65,64 +97,113 @@ def _encode_array(a: np.ndarray, codec: str = "raw", opts: Compression = RAW) ->
 
         data = LZ4().encode(a)
     else:
-        raise ValueError(f"unknown array codec {codec!r}")
+        raise ValueError(f"unknown array codec {codec!r} (known: {', '.join(ARRAY_CODECS)})")
     return {"__nd__": codec, "dtype": a.dtype.name, "shape": list(a.shape), "data": data}
 
 
+def _zstd_content_size(data: bytes) -> int | None:
+    """The decompressed size a zstd frame header declares, or None if it declares none."""
+    if len(data) < 5 or data[:4] != b"\x28\xb5\x2f\xfd":
+        raise ValueError("not a zstd frame")
+    fhd = data[4]
+    fcs_flag, single_segment, dict_flag = fhd >> 6, (fhd >> 5) & 1, fhd & 3
+    pos = 5 + (0 if single_segment else 1) + (0, 1, 2, 4)[dict_flag]
+    n = (1 if single_segment else 0, 2, 4, 8)[fcs_flag]
+    if n == 0:
+        return None
+    if len(data) < pos + n:
+        raise ValueError("truncated zstd frame header")
+    size = int.from_bytes(data[pos : pos + n], "little")
+    return size + 256 if n == 2 else size
+
+
+def _declared_size(codec: str, data: bytes) -> int | None:
+    if codec == "zstd":
+        return _zstd_content_size(data)
+    if len(data) < 4:  # numcodecs LZ4: 4-byte little-endian size, then one LZ4 block
+        raise ValueError("truncated lz4 header")
+    return int.from_bytes(data[:4], "little")
+
+
 def _decode_array(d: dict[str, Any], path: str, max_bytes: int) -> np.ndarray:
+    """A wire map back to an array; every failure is a ProtocolError naming ``path``."""
     try:
         codec, dtype, shape, data = d["__nd__"], d["dtype"], d["shape"], d["data"]
     except KeyError as e:
         raise ProtocolError(path, f"array is missing {e.args[0]!r}", MALFORMED) from None
-    if dtype not in _ALLOWED_DTYPES:
-        raise ProtocolError(path, f"dtype {dtype!r} is not allowed", "invalid_field")
-    if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+    if codec not in ARRAY_CODECS:
+        raise ProtocolError(path, f"unknown array codec {codec!r}", MALFORMED)
+    if not isinstance(dtype, str) or dtype not in _ALLOWED_DTYPES:
+        raise ProtocolError(path, f"dtype {dtype!r} is not allowed", INVALID_FIELD)
+    if not isinstance(shape, (list, tuple)) or not all(type(s) is int and s >= 0 for s in shape):
         raise ProtocolError(path, f"shape {shape!r} is not a list of non-negative ints", MALFORMED)
-    if not isinstance(data, bytes):
+    if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(path, "array data is not bytes", MALFORMED)
+    shape = list(shape)
     dt = np.dtype(dtype)
-    nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    nbytes = math.prod(shape) * dt.itemsize
     if nbytes > max_bytes:
         raise ProtocolError(
             path, f"array of {nbytes} bytes exceeds the limit {max_bytes}", TOO_LARGE
         )
+    if codec == "raw":
+        if len(data) != nbytes:
+            raise ProtocolError(
+                path,
+                f"data has {len(data)} bytes, dtype {dtype} and shape {shape} need {nbytes}",
+                MALFORMED,
+            )
+        return np.frombuffer(data, dtype=dt).reshape(shape)
+    if codec == "jpeg":
+        import simplejpeg
+
+        if dtype != "uint8" or len(shape) != 3 or shape[2] != 3:
+            raise ProtocolError(
+                path, f"jpeg carries uint8 (H, W, 3), header says {dtype} {shape}", INVALID_FIELD
+            )
+        try:
+            h, w, _, _ = simplejpeg.decode_jpeg_header(bytes(data))
+            if [h, w] != shape[:2]:
+                raise ProtocolError(path, f"JPEG is {h}x{w}, header says {shape}", MALFORMED)
+            return simplejpeg.decode_jpeg(bytes(data), colorspace="RGB")
+        except ProtocolError:
+            raise
+        except Exception as e:
+            raise ProtocolError(path, f"cannot decode jpeg data: {e}", MALFORMED) from None
+    from numcodecs import LZ4, Zstd
+
     try:
-        if codec == "raw":
-            raw: bytes = data
-        elif codec == "jpeg":
-            import simplejpeg
-
-            img = simplejpeg.decode_jpeg(data, colorspace="RGB")
-            if list(img.shape) != shape or dtype != "uint8":
-                raise ProtocolError(path, f"JPEG decodes to {img.shape}, header says {shape}")
-            return img
-        elif codec in ("zstd", "lz4"):
-            from numcodecs import LZ4, Zstd
-
-            raw = bytes((Zstd() if codec == "zstd" else LZ4()).decode(data))
-        else:
-            raise ProtocolError(path, f"unknown array codec {codec!r}", MALFORMED)
+        declared = _declared_size(codec, bytes(data[:32]))
+        if declared is not None and declared != nbytes:
+            raise ProtocolError(
+                path,
+                f"{codec} data decompresses to {declared} bytes, dtype {dtype} and shape "
+                f"{shape} need {nbytes}",
+                MALFORMED,
+            )
+        out = np.empty(nbytes, dtype=np.uint8)
+        if nbytes:
+            (Zstd() if codec == "zstd" else LZ4()).decode(data, out=out)
     except ProtocolError:
         raise
     except Exception as e:  # corrupt compressed data
         raise ProtocolError(path, f"cannot decode {codec} data: {e}", MALFORMED) from None
-    if len(raw) != nbytes:
-        raise ProtocolError(
-            path,
-            f"data has {len(raw)} bytes, dtype {dtype} and shape {shape} need {nbytes}",
-            MALFORMED,
-        )
-    return np.frombuffer(raw, dtype=dt).reshape(shape)
+    return out.view(dt).reshape(shape)
 
 
 def _to_wire(value: Any, opts: Compression) -> Any:
     if isinstance(value, np.ndarray):
         return _encode_array(value)
     if isinstance(value, CameraFrame):
-        out = {k: _to_wire(getattr(value, k), opts) for k in type(value).model_fields}
-        out["color"] = _encode_array(value.color, opts.color, opts)
-        depth_codec = opts.depth
-        out["depth"] = _encode_array(value.depth, depth_codec, opts)
+        out: dict[str, Any] = {}
+        for k in type(value).model_fields:
+            v = getattr(value, k)
+            if k == "color":
+                out[k] = _encode_array(v, opts.color, opts)
+            elif k == "depth":
+                out[k] = _encode_array(v, opts.depth, opts)
+            else:
+                out[k] = _to_wire(v, opts)
         return out
     if isinstance(value, pydantic.BaseModel):
         return {k: _to_wire(getattr(value, k), opts) for k in type(value).model_fields}
@@ -135,10 +216,45 @@ def _to_wire(value: Any, opts: Compression) -> Any:
     return value
 
 
-def _from_wire(value: Any, path: str, max_bytes: int) -> Any:
+def _nested_model(annotation: Any) -> tuple[type[pydantic.BaseModel] | None, bool]:
+    """(model class, is_list) when a field holds a model or a list of models."""
+    if isinstance(annotation, type) and issubclass(annotation, pydantic.BaseModel):
+        return annotation, False
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        for a in args:
+            m, is_list = _nested_model(a)
+            if m is not None:
+                return m, is_list
+    if origin in (list, tuple) and args:
+        m, _ = _nested_model(args[0])
+        if m is not None:
+            return m, True
+    return None, False
+
+
+def _from_wire(
+    value: Any, path: str, max_bytes: int, model: type[pydantic.BaseModel] | None = None
+) -> Any:
+    """Wire values to python; arrays decoded; with ``model``, unknown keys dropped."""
     if isinstance(value, dict):
         if "__nd__" in value:
             return _decode_array(value, path, max_bytes)
+        if model is not None:
+            out = {}
+            for name, info in model.model_fields.items():
+                if name in value:
+                    sub, is_list = _nested_model(info.annotation)
+                    p = f"{path}.{name}" if path else name
+                    v = value[name]
+                    if is_list and isinstance(v, list):
+                        out[name] = [
+                            _from_wire(x, f"{p}[{i}]", max_bytes, sub) for i, x in enumerate(v)
+                        ]
+                    else:
+                        out[name] = _from_wire(v, p, max_bytes, sub)
+            return out
         return {
             k: _from_wire(v, f"{path}.{k}" if path else str(k), max_bytes) for k, v in value.items()
         }
@@ -166,11 +282,11 @@ def validation_error(e: pydantic.ValidationError) -> ProtocolError:
     if ": " in msg and " " not in msg.split(": ", 1)[0]:
         sub, msg = msg.split(": ", 1)
         path = f"{path}.{sub}" if path else sub
-    return ProtocolError(path, msg, "invalid_field")
+    return ProtocolError(path, msg, INVALID_FIELD)
 
 
 def encode(msg: _Message, compression: Compression = RAW) -> bytes:
-    """Encode a message to bytes."""
+    """Encode a top-level message to bytes (colour/depth compressed per ``compression``)."""
     if not msg.TYPE:
         raise TypeError(f"{type(msg).__name__} is not a top-level message")
     body = _to_wire(msg, compression)
@@ -187,12 +303,11 @@ def decode(
     """Decode and validate a message. Raises :class:`ProtocolError` naming the field.
 
     ``expect`` restricts the accepted type(s); ``max_bytes`` bounds the payload and
-    every decoded array.
+    every decoded (decompressed) array.
     """
-    if len(buf) > max_bytes:
-        raise ProtocolError(
-            "payload", f"{len(buf)} bytes exceed the limit of {max_bytes}", TOO_LARGE
-        )
+    size = memoryview(buf).nbytes
+    if size > max_bytes:
+        raise ProtocolError("payload", f"{size} bytes exceed the limit of {max_bytes}", TOO_LARGE)
     try:
         raw = msgpack.unpackb(buf, raw=False, strict_map_key=True, max_bin_len=max_bytes)
     except Exception as e:
@@ -223,7 +338,10 @@ def decode(
         if cls not in allowed:
             names = ", ".join(c.TYPE for c in allowed)
             raise ProtocolError("type", f"expected {names}, got {type_name}", UNKNOWN_TYPE)
-    body = _from_wire(raw, "", max_bytes)
+    try:
+        body = _from_wire(raw, "", max_bytes, cls)
+    except RecursionError:
+        raise ProtocolError("payload", "nested too deeply", MALFORMED) from None
     try:
         return cls.model_validate(body)
     except pydantic.ValidationError as e:

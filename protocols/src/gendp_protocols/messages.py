@@ -194,7 +194,7 @@ class ActionChunk(_Message):
     obs_seq: int = Field(ge=0)
     obs_capture_time_ns: int = Field(ge=0)
     start_time_ns: int = Field(ge=0)
-    dt: float = Field(gt=0)
+    dt: float = Field(gt=0, allow_inf_nan=False)
     actions: np.ndarray
     action_space: str
     expires_time_ns: int | None = None
@@ -241,10 +241,10 @@ class ServerInfo(_Message):
     action_space: str = "joint_pos"
     action_dim: int = 14
     obs_horizon: int = 2
-    obs_interval_s: float = 0.1
+    obs_interval_s: float = Field(default=0.1, gt=0, allow_inf_nan=False)
     action_horizon: int = 8  # actions a bridge should execute per chunk
     chunk_horizon: int = 16  # actions in a chunk
-    dt: float = 0.1
+    dt: float = Field(default=0.1, gt=0, allow_inf_nan=False)
     counters: dict[str, int] = Field(default_factory=dict)
     started_time_ns: int = 0
 
