@@ -1,0 +1,166 @@
+"""Point-cloud geometry: back-projection, workspace crop, voxel downsampling, FPS.
+
+Cameras follow the OpenCV convention (x right, y down, z forward); ``T_frame_camera``
+maps camera coordinates to the frame the cloud is built in.
+"""
+
+from __future__ import annotations
+
+import fpsample
+import numpy as np
+import torch
+
+
+def pixel_rays(K: np.ndarray, height: int, width: int, stride: int = 1) -> np.ndarray:
+    """Camera-frame ray directions with z = 1 for every ``stride``-th pixel.
+
+    Returns (h, w, 3) float32 with ``h = ceil(height / stride)``.
+    """
+    v, u = np.mgrid[0:height:stride, 0:width:stride].astype(np.float32)
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+
+
+def backproject(
+    depth_m: np.ndarray, K: np.ndarray, T_frame_camera: np.ndarray, stride: int = 1
+) -> np.ndarray:
+    """Points of the pixels with a positive, finite depth, in the frame of ``T_frame_camera``.
+
+    depth_m: (H, W) float32 metres (0 or NaN = no measurement). Returns (N, 3) float32.
+    The simple reference version of :class:`RayCache` + :func:`backproject_and_crop`.
+    """
+    d = depth_m[::stride, ::stride]
+    ok = np.isfinite(d) & (d > 0)
+    rays = pixel_rays(K, depth_m.shape[0], depth_m.shape[1], stride)[ok]
+    cam = rays * d[ok][:, None]
+    R = T_frame_camera[:3, :3].astype(np.float32)
+    t = T_frame_camera[:3, 3].astype(np.float32)
+    return cam @ R.T + t
+
+
+class RayCache:
+    """Per-camera ray directions in the output frame, cached (cameras rarely move).
+
+    ``rays(K, T_frame_camera, H, W, stride)`` returns (3, h, w) float32 planes (x, y, z of
+    the direction whose camera z is 1) and the camera origin (3,), on ``device``.
+    """
+
+    def __init__(self, device: torch.device, max_entries: int = 32) -> None:
+        self.device = device
+        self.max_entries = max_entries
+        self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def rays(
+        self, K: np.ndarray, T_frame_camera: np.ndarray, height: int, width: int, stride: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        T32 = np.asarray(T_frame_camera, dtype=np.float32)
+        key = (
+            np.asarray(K, dtype=np.float64).tobytes()
+            + T32.tobytes()
+            + np.array([height, width, stride]).tobytes()
+        )
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        rays_cam = pixel_rays(K, height, width, stride)  # (h, w, 3)
+        planes = np.ascontiguousarray(np.moveaxis(rays_cam @ T32[:3, :3].T, -1, 0))
+        value = (
+            torch.from_numpy(planes).to(self.device),
+            torch.from_numpy(T32[:3, 3].copy()).to(self.device),
+        )
+        if len(self._cache) >= self.max_entries:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = value
+        return value
+
+
+def backproject_and_crop(
+    depth_m: torch.Tensor,
+    rays: torch.Tensor,
+    origin: torch.Tensor,
+    low: np.ndarray,
+    high: np.ndarray,
+    stride: int = 1,
+) -> torch.Tensor:
+    """Back-project one depth map and keep the points inside [low, high].
+
+    depth_m: (H, W) metres, 0 = none (NaN must already be 0); rays: (3, h, w) from
+    :class:`RayCache`; origin: (3,). Returns (N, 3) float32 on the depth's device.
+    """
+    d = depth_m[::stride, ::stride]
+    x = torch.addcmul(origin[0], d, rays[0])
+    y = torch.addcmul(origin[1], d, rays[1])
+    z = torch.addcmul(origin[2], d, rays[2])
+    m = d > 0
+    for c, lo, hi in ((x, low[0], high[0]), (y, low[1], high[1]), (z, low[2], high[2])):
+        m &= c >= float(lo)
+        m &= c <= float(hi)
+    return torch.stack([x[m], y[m], z[m]], dim=-1)
+
+
+def crop_to_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Boolean mask (N,) of the points inside [low, high] (inclusive). points: (N, 3)."""
+    return np.all((points >= low) & (points <= high), axis=1)
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float, origin: np.ndarray) -> np.ndarray:
+    """Indices of one point per occupied voxel (the first in input order), sorted.
+
+    points: (N, 3) inside a box starting at ``origin``. Returns (M,) int64.
+    """
+    if voxel_size <= 0 or len(points) == 0:
+        return np.arange(len(points))
+    q = np.floor((points - origin) / np.float32(voxel_size)).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, first = np.unique(key, return_index=True)
+    first.sort()
+    return first
+
+
+def farthest_point_sample(
+    points: np.ndarray, n: int, bucket_height: int = 7, start_idx: int = 0
+) -> np.ndarray:
+    """Indices (n,) of a farthest-point sample of ``points`` (N, 3) with fpsample (CPU).
+
+    Deterministic (starts at ``start_idx``). With fewer than ``n`` points every point is
+    kept and the rest repeat earlier picks.
+    """
+    N = len(points)
+    if N == 0:
+        raise ValueError("farthest_point_sample: no points to sample from")
+    if N <= n:
+        return np.resize(np.arange(N), n)
+    idx = fpsample.bucket_fps_kdline_sampling(
+        np.ascontiguousarray(points, dtype=np.float32), n, h=bucket_height, start_idx=start_idx
+    )
+    return np.asarray(idx, dtype=np.int64)
+
+
+def farthest_point_sample_torch(points: torch.Tensor, counts: torch.Tensor, n: int) -> torch.Tensor:
+    """Batched exact FPS in torch (the CUDA path).
+
+    points: (B, N, 3) padded; counts: (B,) number of real points per row (>= 1).
+    Returns (B, n) int64 indices, starting at index 0; rows with fewer than ``n`` real
+    points repeat earlier picks.
+    """
+    B, N, _ = points.shape
+    device = points.device
+    real = torch.arange(N, device=device)[None, :] < counts[:, None]
+    dist = torch.where(real, torch.full((B, N), float("inf"), device=device), -1.0)
+    out = torch.zeros(B, n, dtype=torch.long, device=device)
+    last = torch.zeros(B, dtype=torch.long, device=device)
+    rows = torch.arange(B, device=device)
+    for i in range(1, n):
+        p = points[rows, last]  # (B, 3)
+        d = ((points - p[:, None, :]) ** 2).sum(-1)
+        dist = torch.where(real, torch.minimum(dist, d), dist)
+        last = dist.argmax(dim=1)
+        out[:, i] = last
+    # rows that ran out of points: the argmax hits 0-distance points again; replace with cycling
+    few = counts < n
+    if bool(few.any()):
+        cyc = torch.arange(n, device=device)[None, :] % counts[:, None]
+        out = torch.where(few[:, None], cyc, out)
+    return out

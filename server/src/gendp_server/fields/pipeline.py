@@ -1,0 +1,332 @@
+"""FieldsPipeline: observations -> point cloud + semantic fields (the policy's input).
+
+Per batch of observations: geometry per observation on the CPU (back-projection, crop,
+voxel, robot removal, surface filter, FPS, gripper points), then **one** backbone call
+over every image of the batch, **one** fusion call and one semantic-field call.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from gendp_protocols.messages import Observation
+
+from gendp_server.fields import geometry, robot_points
+from gendp_server.fields.backbones import Backbone, load_backbone
+from gendp_server.fields.config import FieldsConfig
+from gendp_server.fields.fusion import (
+    fuse_descriptors,
+    fused_depth_difference,
+    project_and_weigh,
+    sample_features,
+)
+from gendp_server.fields.references import ReferenceDescriptors
+from gendp_server.fields.semantic import semantic_fields
+
+
+class EmptyPointCloud(ValueError):
+    """No depth point of an observation survived the workspace crop and filters."""
+
+
+@dataclass
+class FieldsOutput:
+    """Fields of one observation.
+
+    points: (K, 3) float32 in the configured frame; semantic: (K, M) float32 in [0, 1];
+    channels: the M reference names; n_scene_points: how many of the K points are scene
+    points (the rest, at the end, are gripper points); timings: milliseconds per stage
+    (batched stages report the time of the whole batch); colors: (K, 3) uint8 fused pixel
+    colour, when asked for; descriptors: (K, C) fused descriptors, when asked for.
+    """
+
+    points: np.ndarray
+    semantic: np.ndarray
+    channels: list[str]
+    n_scene_points: int
+    timings: dict[str, float] = field(default_factory=dict)
+    colors: np.ndarray | None = None
+    descriptors: np.ndarray | None = None
+
+
+@dataclass
+class _Views:
+    """Camera data of one observation in the output frame, as tensors on the device.
+
+    depth: (V, H, W) metres; intrinsics: (V, 3, 3); T_camera_frame: (V, 4, 4).
+    """
+
+    depth: torch.Tensor
+    intrinsics: torch.Tensor
+    T_camera_frame: torch.Tensor
+    images: np.ndarray  # (V, H, W, 3) uint8
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+class FieldsPipeline:
+    """Computes semantic fields for batches of observations.
+
+    ``backbone`` lets a caller pass an already built backbone (benchmarks, tests with
+    random weights); by default it is loaded from ``config.backbone``. ``self.config`` is
+    the resolved config (weights hash filled in): save it, not the one passed in.
+    """
+
+    def __init__(
+        self,
+        config: FieldsConfig,
+        references: ReferenceDescriptors | None = None,
+        device: str | torch.device = "cpu",
+        backbone: Backbone | None = None,
+    ) -> None:
+        self.device = torch.device(device)
+        self.backbone = backbone if backbone is not None else load_backbone(config.backbone, device)
+        if backbone is not None and backbone.kind != config.backbone.kind:
+            raise ValueError(
+                f"backbone.kind: config says {config.backbone.kind!r}, the given backbone is "
+                f"{backbone.kind!r}"
+            )
+        bb_cfg = config.backbone
+        if bb_cfg.weights_sha256 and bb_cfg.weights_sha256 != self.backbone.weights_sha256:
+            raise ValueError(
+                f"backbone.weights_sha256: config expects {bb_cfg.weights_sha256[:16]}..., the "
+                f"backbone has {str(self.backbone.weights_sha256)[:16]}..."
+            )
+        self.config = config.model_copy(
+            update={
+                "backbone": bb_cfg.model_copy(
+                    update={"weights_sha256": self.backbone.weights_sha256}
+                )
+            }
+        )
+        if references is not None:
+            references.check_compatible(self.backbone.descriptor_space, self.backbone.feature_dim)
+        self.references = references
+        self._refs = (
+            None
+            if references is None
+            else torch.from_numpy(references.descriptors.copy()).to(self.device)
+        )
+        cfg = self.config
+        lo, hi = cfg.workspace.bounds()
+        self._lo = np.asarray(lo, dtype=np.float32)
+        self._hi = np.asarray(hi, dtype=np.float32)
+        use_torch_fps = cfg.fps == "torch" or (cfg.fps == "auto" and self.device.type == "cuda")
+        self._fps_torch = use_torch_fps
+        self._rays = geometry.RayCache(self.device)
+
+    @property
+    def channels(self) -> list[str]:
+        return [] if self.references is None else list(self.references.names)
+
+    def cache_key(self) -> str:
+        """sha256 of the resolved config, references and code version."""
+        return self.config.cache_key(self.references)
+
+    @staticmethod
+    def policy_input(out: FieldsOutput) -> np.ndarray:
+        """(K, 3 + M) float32: ``[xyz, sim_1..sim_M]`` (no further normalization)."""
+        return np.concatenate([out.points, out.semantic], axis=1).astype(np.float32)
+
+    # ---- geometry -------------------------------------------------------------------
+    def frame_from_world(self, obs: Observation) -> np.ndarray:
+        """(4, 4) T_frame_world of the configured output frame."""
+        if self.config.frame == "world":
+            return np.eye(4)
+        bases = obs.proprio.T_world_base
+        if bases is None or bases.shape[0] <= self.config.base_arm:
+            raise ValueError(
+                f"proprio.T_world_base: frame='base' needs arm {self.config.base_arm}'s base pose"
+            )
+        return np.linalg.inv(bases[self.config.base_arm].astype(np.float64))
+
+    def _views(self, obs: Observation, T_frame_world: np.ndarray) -> _Views:
+        depth = np.stack([c.depth_m() for c in obs.cameras])
+        Ks = np.stack([c.K for c in obs.cameras]).astype(np.float32)
+        T_cf = np.stack(
+            [
+                np.linalg.inv(T_frame_world @ c.T_world_camera.astype(np.float64))
+                for c in obs.cameras
+            ]
+        ).astype(np.float32)
+        return _Views(
+            depth=torch.from_numpy(depth).to(self.device),
+            intrinsics=torch.from_numpy(Ks).to(self.device),
+            T_camera_frame=torch.from_numpy(T_cf).to(self.device),
+            images=np.stack([c.color for c in obs.cameras]),
+        )
+
+    def scene_points(
+        self, obs: Observation, views: _Views, T_frame_world: np.ndarray
+    ) -> np.ndarray:
+        """Back-project, crop, voxel-downsample, drop robot points, keep surface points.
+
+        Returns (N, 3) float32 in the output frame (before FPS).
+        """
+        cfg = self.config
+        clouds = []
+        for v, cam in enumerate(obs.cameras):
+            T_fc = T_frame_world @ cam.T_world_camera.astype(np.float64)
+            H, W = cam.image_size
+            rays, origin = self._rays.rays(cam.K, T_fc, H, W, cfg.pixel_stride)
+            pts_v = geometry.backproject_and_crop(
+                views.depth[v], rays, origin, self._lo, self._hi, cfg.pixel_stride
+            )
+            clouds.append(pts_v.cpu().numpy())
+        pts = np.concatenate(clouds)
+        pts = pts[geometry.voxel_downsample(pts, cfg.voxel_size_m, self._lo)]
+        if cfg.remove_robot_radius_m is not None and len(pts):
+            rob = robot_points.robot_surface_points_world(obs.proprio)
+            rob = rob @ T_frame_world[:3, :3].T.astype(np.float32) + T_frame_world[:3, 3].astype(
+                np.float32
+            )
+            pts = pts[~robot_points.robot_points_mask(pts, rob, cfg.remove_robot_radius_m)]
+        if cfg.surface_threshold_m is not None and len(pts):
+            p = torch.from_numpy(pts).to(self.device)[None]
+            proj = project_and_weigh(
+                p,
+                views.intrinsics[None],
+                views.T_camera_frame[None],
+                views.depth[None],
+                cfg.mu_m,
+            )
+            dist = fused_depth_difference(proj, cfg.mu_m)[0]
+            keep = (dist.abs() <= cfg.surface_threshold_m) & (proj.n_valid[0] > 0)
+            pts = pts[keep.cpu().numpy()]
+        if len(pts) == 0:
+            raise EmptyPointCloud(
+                f"workspace: no depth point of observation {obs.robot_id}/{obs.seq} is inside "
+                f"the workspace box {cfg.workspace.model_dump()} after the filters; check "
+                "the camera poses (T_world_camera), depth units and FieldsConfig.workspace"
+            )
+        return pts
+
+    # ---- main entry -----------------------------------------------------------------
+    @torch.inference_mode()
+    def compute(
+        self,
+        observations: list[Observation],
+        with_colors: bool = False,
+        with_descriptors: bool = False,
+    ) -> list[FieldsOutput]:
+        """Fields for every observation (batched over observations with the same cameras)."""
+        groups: dict[tuple, list[int]] = defaultdict(list)
+        for i, obs in enumerate(observations):
+            key = tuple(c.image_size for c in obs.cameras)
+            groups[key].append(i)
+        results: list[FieldsOutput | None] = [None] * len(observations)
+        for idx in groups.values():
+            outs = self._compute_batch(
+                [observations[i] for i in idx], with_colors, with_descriptors
+            )
+            for i, o in zip(idx, outs):
+                results[i] = o
+        return [r for r in results if r is not None]
+
+    def _compute_batch(
+        self, observations: list[Observation], with_colors: bool, with_descriptors: bool
+    ) -> list[FieldsOutput]:
+        cfg = self.config
+        t_all = time.perf_counter()
+        timings: dict[str, float] = {}
+
+        t0 = time.perf_counter()
+        frames = [self.frame_from_world(o) for o in observations]
+        views = [self._views(o, T) for o, T in zip(observations, frames)]
+        clouds = [self.scene_points(o, v, T) for o, v, T in zip(observations, views, frames)]
+        timings["geometry"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        n_grip = 0
+        grips: list[np.ndarray] = []
+        if cfg.gripper_points_per_arm > 0:
+            for o, T in zip(observations, frames):
+                g = robot_points.gripper_points_world(o.proprio, cfg.gripper_points_per_arm)
+                g = g @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+                grips.append(g.astype(np.float32))
+            n_grip = len(grips[0])
+            if n_grip >= cfg.num_points:
+                raise ValueError(
+                    f"gripper_points_per_arm: {n_grip} gripper points leave no room in "
+                    f"num_points={cfg.num_points}"
+                )
+        n_scene = cfg.num_points - n_grip
+        sampled = self._farthest_points(clouds, n_scene)
+        points_np = [np.concatenate([s, grips[i]]) if grips else s for i, s in enumerate(sampled)]
+        points = torch.from_numpy(np.stack(points_np)).to(self.device)  # (B, K, 3)
+        timings["fps"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        images = torch.from_numpy(np.concatenate([v.images for v in views]))  # (B*V, H, W, 3)
+        feats = self.backbone.extract(images)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        timings["backbone"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        B, V = len(observations), views[0].depth.shape[0]
+        depth = torch.stack([v.depth for v in views])
+        intr = torch.stack([v.intrinsics for v in views])
+        T_cf = torch.stack([v.T_camera_frame for v in views])
+        proj = project_and_weigh(points, intr, T_cf, depth, cfg.mu_m)
+        image_hw = tuple(depth.shape[-2:])
+        feats = feats.reshape(B, V, *feats.shape[1:])
+        per_view = sample_features(
+            feats, proj.uv, image_hw, self.backbone.sampling_prescale, cfg.feature_sampling
+        )
+        descriptors = fuse_descriptors(proj, per_view, cfg.normalization)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        timings["fusion"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        if self._refs is not None:
+            sem = semantic_fields(descriptors, self._refs).cpu().numpy()
+        else:
+            sem = np.zeros((B, cfg.num_points, 0), dtype=np.float32)
+        timings["semantic"] = _ms(t0)
+
+        colors = None
+        if with_colors:
+            rgb = torch.from_numpy(np.stack([v.images for v in views])).to(self.device)
+            rgb = rgb.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, V, 3, H, W)
+            c = fuse_descriptors(
+                proj, sample_features(rgb, proj.uv, image_hw, 1.0, "gendp"), cfg.normalization
+            )
+            colors = (c.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
+        timings["total"] = _ms(t_all)
+        timings["batch_size"] = float(B)
+        desc_np = descriptors.cpu().numpy() if with_descriptors else None
+        return [
+            FieldsOutput(
+                points=points_np[i].astype(np.float32),
+                semantic=np.ascontiguousarray(sem[i], dtype=np.float32),
+                channels=self.channels,
+                n_scene_points=n_scene,
+                timings=dict(timings),
+                colors=None if colors is None else colors[i],
+                descriptors=None if desc_np is None else desc_np[i],
+            )
+            for i in range(B)
+        ]
+
+    def _farthest_points(self, clouds: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """FPS of every cloud to n points: fpsample per cloud, or one batched torch call."""
+        if not self._fps_torch:
+            return [
+                c[geometry.farthest_point_sample(c, n, self.config.fps_bucket_height)]
+                for c in clouds
+            ]
+        size = max(len(c) for c in clouds)
+        padded = torch.zeros(len(clouds), size, 3, device=self.device)
+        for i, c in enumerate(clouds):
+            padded[i, : len(c)] = torch.from_numpy(c).to(self.device)
+        counts = torch.tensor([len(c) for c in clouds], device=self.device)
+        idx = geometry.farthest_point_sample_torch(padded, counts, n)
+        rows = torch.arange(len(clouds), device=self.device)[:, None]
+        return list(padded[rows, idx].cpu().numpy())
