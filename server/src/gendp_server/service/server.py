@@ -396,7 +396,7 @@ def _undeclare(entity: Any) -> None:
 
 def warmup_observation(spec: PipelineSpec, seq: int = 0) -> Observation:
     """A synthetic observation of the expected cameras and size: cameras on a circle looking
-    at the origin, a textured floor at z = 0 seen in colour and depth."""
+    at the origin, a table top at z = 5 cm (inside the usual workspace box) in depth."""
     h, w = spec.image_size
     rng = np.random.default_rng(seq)
     now = time.time_ns()
@@ -417,7 +417,7 @@ def warmup_observation(spec: PipelineSpec, seq: int = 0) -> Observation:
         T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
         rays_world_z = rays_cam @ T[:3, :3].T
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = -eye[2] / rays_world_z[..., 2]  # depth along z_cam, since ray z_cam = 1
+            t = (0.05 - eye[2]) / rays_world_z[..., 2]  # depth along z_cam (ray z_cam = 1)
         depth_mm = np.where((t > 0) & (t < 5), t * 1000, 0).astype(np.uint16)
         cams.append(
             CameraFrame(

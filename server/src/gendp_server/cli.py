@@ -1,0 +1,201 @@
+"""``gendp-server``: run the policy server, or check one's health.
+
+    gendp-server serve --checkpoint DIR [--config server.yaml] [--listen tcp/0.0.0.0:7447]
+    gendp-server health [--config server.yaml] [--server-id ID] [--connect tcp/127.0.0.1:7447]
+
+Settings come from defaults, then the YAML file, then ``GENDP_SERVER_*`` environment
+variables, then flags (see :mod:`gendp_server.service.config`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+log = logging.getLogger("gendp_server.cli")
+
+
+def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="YAML settings file")
+    p.add_argument("--server-id", help="server id (default: HOSTNAME-server)")
+    p.add_argument("--key-prefix", help="key expression prefix (default gendp)")
+    p.add_argument("--mode", choices=["peer", "client"], help="zenoh mode")
+    p.add_argument("--listen", action="append", help="zenoh listen endpoint (repeatable)")
+    p.add_argument("--connect", action="append", help="zenoh connect endpoint (repeatable)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gendp-server", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("serve", help="run the policy server until SIGTERM/SIGINT")
+    s.add_argument("--checkpoint", type=Path, help="checkpoint directory")
+    _add_zenoh_flags(s)
+    s.add_argument("--device", help="cuda, cuda:1, cpu or auto")
+    s.add_argument("--num-inference-steps", type=int)
+    s.add_argument("--max-batch", type=int)
+    s.add_argument("--max-obs-age-s", type=float)
+    s.add_argument("--max-message-bytes", type=int)
+    s.add_argument("--robots", help="comma-separated robot ids allowed (default: any)")
+    s.add_argument("--debug-fields", action="store_true", default=None)
+    s.add_argument("--no-streaming", dest="streaming", action="store_false", default=None)
+    s.add_argument("--no-request", dest="request", action="store_false", default=None)
+    s.add_argument("--metrics-port", type=int, help="Prometheus port (0 = any free port)")
+    s.add_argument("--no-metrics", action="store_true", help="no Prometheus endpoint")
+    s.add_argument("--metrics-addr")
+    s.add_argument("--log-level")
+    s.add_argument("--log-format", choices=["json", "text"])
+
+    h = sub.add_parser("health", help="exit 0 when the server answers 'ready'")
+    _add_zenoh_flags(h)
+    h.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
+    h.add_argument(
+        "--metrics-url", help="check http://HOST:PORT/metrics (gendp_ready 1) instead of zenoh"
+    )
+    return parser
+
+
+def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
+    from gendp_server.service.config import load_settings
+
+    flags: dict[str, Any] = {
+        k: getattr(args, k, None)
+        for k in (
+            "checkpoint",
+            "server_id",
+            "key_prefix",
+            "device",
+            "num_inference_steps",
+            "max_batch",
+            "max_obs_age_s",
+            "max_message_bytes",
+            "debug_fields",
+            "streaming",
+            "request",
+            "metrics_port",
+            "metrics_addr",
+            "log_level",
+            "log_format",
+        )
+    }
+    if getattr(args, "robots", None):
+        flags["robots"] = [r.strip() for r in args.robots.split(",") if r.strip()]
+    if not need_checkpoint and flags.get("checkpoint") is None:
+        import os
+
+        if "GENDP_SERVER_CHECKPOINT" not in os.environ:
+            flags["checkpoint"] = Path(".")  # health needs no checkpoint
+    settings = load_settings(args.config, **flags)
+    updates: dict[str, Any] = {}
+    if getattr(args, "no_metrics", False):
+        updates["metrics_port"] = None
+    z = {
+        k: v
+        for k, v in (("mode", args.mode), ("listen", args.listen), ("connect", args.connect))
+        if v is not None
+    }
+    if z:
+        from gendp_client.session import SessionConfig
+
+        updates["zenoh"] = SessionConfig.model_validate({**settings.zenoh.model_dump(), **z})
+    return settings.model_copy(update=updates) if updates else settings
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from gendp_server.service.logs import log_event, setup_logging
+    from gendp_server.service.server import PolicyServer
+
+    settings = _settings(args, need_checkpoint=True)
+    setup_logging(settings.log_level, settings.log_format)
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        log_event(log, "signal", signal=signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    server = PolicyServer(settings)
+    try:
+        server.start()
+    except Exception as e:
+        log_event(log, "start_failed", logging.ERROR, error=f"{type(e).__name__}: {e}")
+        server.stop()
+        return 2
+    code = 0
+    while not stop.wait(0.5):
+        if server.worker is not None and not server.worker.alive:
+            log_event(log, "worker_died", logging.ERROR)
+            code = 1
+            break
+    server.stop()
+    return code
+
+
+def _health(args: argparse.Namespace) -> int:
+    if args.metrics_url:
+        import urllib.request
+
+        try:
+            with urllib.request.urlopen(args.metrics_url, timeout=args.timeout) as r:
+                text = r.read().decode()
+        except OSError as e:
+            print(f"unhealthy: {args.metrics_url}: {e}", file=sys.stderr)
+            return 1
+        ready = any(
+            line.startswith("gendp_ready{") and line.rstrip().endswith(" 1.0")
+            for line in text.splitlines()
+        )
+        print("ready" if ready else "not ready")
+        return 0 if ready else 1
+
+    from gendp_client.session import SessionConfig, open_session
+    from gendp_protocols.codec import decode
+    from gendp_protocols.keys import Keys
+    from gendp_protocols.messages import ServerInfo
+
+    settings = _settings(args, need_checkpoint=False)
+    z = settings.zenoh
+    if args.connect:
+        connect = args.connect
+    elif z.mode == "client" or not z.listen:
+        connect = z.connect
+    else:  # reach our own server's listen endpoints on this host
+        connect = [e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for e in z.listen]
+    cfg = SessionConfig.model_validate(
+        {**z.model_dump(), "mode": "peer" if z.mode == "peer" else "client",
+         "listen": [], "connect": connect}
+    )  # fmt: skip
+    key = Keys(settings.key_prefix).server_info(settings.server_id)
+    with open_session(cfg) as session:
+        for reply in session.get(key, timeout=args.timeout):
+            if reply.ok is None:
+                continue
+            info = decode(reply.ok.payload.to_bytes(), expect=ServerInfo)
+            print(json.dumps(info.model_dump(mode="json")))
+            return 0 if info.state == "ready" else 1
+    print(f"unhealthy: no reply on {key} via {connect}", file=sys.stderr)
+    return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "serve":
+            return _serve(args)
+        return _health(args)
+    except (ValidationError, ValueError, FileNotFoundError) as e:
+        print(f"gendp-server {args.command}: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

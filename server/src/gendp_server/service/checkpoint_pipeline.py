@@ -1,0 +1,74 @@
+"""The real pipeline: a checkpoint's semantic fields + diffusion policy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gendp_protocols.messages import Observation
+
+from gendp_server.fields import FieldsConfig, FieldsPipeline
+from gendp_server.policy import LoadedPolicy, load_checkpoint
+from gendp_server.service.pipeline import FrameFeatures, PipelineSpec
+
+
+class CheckpointPipeline:
+    """:class:`FieldsPipeline` with the checkpoint's fields config and reference
+    descriptors, feeding the checkpoint's :class:`LoadedPolicy`."""
+
+    def __init__(self, policy: LoadedPolicy, fields: FieldsPipeline) -> None:
+        self.policy = policy
+        self.fields = fields
+        cfg = policy.config
+        p = cfg.policy
+        if fields.config.num_points != p.num_points:
+            raise ValueError(
+                f"fields.num_points={fields.config.num_points} != policy.num_points={p.num_points}"
+            )
+        if len(fields.channels) != p.num_fields:
+            raise ValueError(
+                f"references: {len(fields.channels)} channels, the policy expects "
+                f"num_fields={p.num_fields}"
+            )
+        self.spec = PipelineSpec(
+            policy_name=f"{Path(policy.path).name} ({p.encoder.kind} + unet{p.denoiser.down_dims})",
+            checkpoint_hash=cfg.model_sha256[:16],
+            cameras=tuple(cfg.cameras),
+            image_size=(int(cfg.image_size[0]), int(cfg.image_size[1])),
+            action_space=p.action_space,
+            action_dim=p.action_dim,
+            obs_horizon=p.obs_horizon,
+            obs_interval_s=p.obs_interval_s,
+            horizon=p.horizon,
+            n_action_steps=p.n_action_steps,
+            dt=p.dt,
+            channels=tuple(fields.channels),
+        )
+
+    @classmethod
+    def load(
+        cls, checkpoint: str | Path, device: str = "cpu", num_inference_steps: int | None = None
+    ) -> CheckpointPipeline:
+        policy = load_checkpoint(checkpoint, device, num_inference_steps)
+        fields_cfg = policy.fields_config()
+        if fields_cfg is None:
+            raise ValueError(
+                f"{checkpoint}: config.json has no fields settings; the server needs them"
+            )
+        if not isinstance(fields_cfg, FieldsConfig):
+            fields_cfg = FieldsConfig.model_validate(fields_cfg)
+        fields = FieldsPipeline(fields_cfg, policy.reference_descriptors(), device=device)
+        return cls(policy, fields)
+
+    def compute_frames(self, observations: list[Observation]) -> list[FrameFeatures]:
+        outs = self.fields.compute(observations)
+        return [
+            FrameFeatures(o.points, o.semantic, self.fields.policy_input(o), o.timings)
+            for o in outs
+        ]
+
+    def predict(self, histories: list[list[FrameFeatures]]) -> np.ndarray:
+        x = np.stack([np.stack([f.policy_input for f in h]) for h in histories])
+        return self.policy.predict(torch.from_numpy(x))
