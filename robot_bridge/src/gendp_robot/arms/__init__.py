@@ -1,0 +1,1 @@
+"""ViperX / WidowX arms over Dynamixel Protocol 2.0."""

@@ -1,0 +1,1 @@
+"""RealSense RGBD capture behind a small driver interface."""

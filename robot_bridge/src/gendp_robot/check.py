@@ -1,0 +1,102 @@
+"""``gendp-robot check``: devices, their settings, measured camera rates and control-loop jitter."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from gendp_robot.control_loop import LoopTiming, RateLoop
+from gendp_robot.hardware import Hardware
+
+
+def measure_control_loop(rig, rate_hz: float, seconds: float) -> LoopTiming:
+    """Hold the puppets at their present pose at ``rate_hz``: one sync read + one sync write
+    per arm per tick, the same bus traffic as execution."""
+    hold = rig.read_puppets()
+
+    def tick(_t_ns: int, _k: int) -> None:
+        rig.read_puppets()
+        rig.write_puppets(hold)
+
+    loop = RateLoop(rate_hz, tick)
+    loop.run(seconds)
+    return loop.timing()
+
+
+def run_check(hw: Hardware, seconds: float = 3.0, out_json: Path | None = None) -> dict:
+    cfg = hw.config
+    report: dict = {"robot_id": cfg.robot_id, "cameras": [], "arms": []}
+    devices = {d.serial: d for d in hw.camera_driver.devices()}
+    report["camera_devices"] = [asdict(d) for d in devices.values()]
+    cams = hw.cameras()
+    cams.start()
+    rig = hw.arms()
+    rig.connect()
+    try:
+        timing = measure_control_loop(rig, cfg.control.rate_hz, seconds)
+        for cap in cams.captures:
+            st = cap.stats()
+            report["cameras"].append(
+                {
+                    "name": cap.name,
+                    "serial": cap.config.serial,
+                    "device": devices[cap.config.serial].name,
+                    "requested": f"{cap.config.width}x{cap.config.height}@{cap.config.fps}",
+                    "rate_hz": round(st.rate_hz, 2),
+                    "frames": st.frames,
+                    "dropped": st.dropped,
+                    "latency_ms_p50": round(st.latency_ms_p50, 2),
+                    "settings": st.settings,
+                    "K": np.round(cap.intrinsics.K, 2).tolist(),
+                }
+            )
+        for arm in rig.puppets + rig.leaders:
+            role = "puppet" if arm in rig.puppets else "leader"
+            report["arms"].append(
+                {"name": arm.name, "role": role, "port": arm.bus.port_name, **arm.settings()}
+            )
+    finally:
+        cams.stop()
+        rig.close()
+    report["control_loop"] = asdict(timing)
+    report["control_loop"]["rate_requested_hz"] = cfg.control.rate_hz
+    report["measured_s"] = seconds
+    report["time"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    if out_json is not None:
+        out_json.parent.mkdir(parents=True, exist_ok=True)
+        out_json.write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+def format_report(report: dict) -> str:
+    lines = [f"robot {report['robot_id']}", "cameras:"]
+    for c in report["cameras"]:
+        s = c["settings"]
+        lines.append(
+            f"  {c['name']:<10} {c['serial']:<14} {c['device']:<30} {c['requested']:<12} "
+            f"measured {c['rate_hz']:6.2f} Hz, {c['dropped']} dropped, latency p50 "
+            f"{c['latency_ms_p50']} ms"
+        )
+        lines.append("      " + ", ".join(f"{k}={v}" for k, v in s.items()))
+    lines.append("arms:")
+    for a in report["arms"]:
+        models = ", ".join(f"{i}:{m}" for i, m in a["models"].items())
+        modes = ", ".join(f"{i}:{m}" for i, m in a["operating_modes"].items())
+        lines.append(f"  {a['name']:<6} {a['role']:<7} {a['port']:<28} torque {a['torque']}")
+        lines.append(f"      models {models}")
+        lines.append(f"      operating modes {modes}  (3 position, 5 current-based position)")
+    t = report["control_loop"]
+    lines.append(
+        f"control loop at {t['rate_requested_hz']:.0f} Hz for {report['measured_s']} s: "
+        f"{t['rate_hz']:.2f} Hz, {t['ticks']} ticks, {t['overruns']} overruns"
+    )
+    lines.append(f"  start jitter  p50 {t['late_p50_ms']:.3f} ms  p99 {t['late_p99_ms']:.3f} ms")
+    lines.append(
+        f"  period error  p50 {t['period_err_p50_ms']:.3f} ms  p99 {t['period_err_p99_ms']:.3f} ms"
+    )
+    lines.append(f"  tick time     p50 {t['tick_p50_ms']:.3f} ms  p99 {t['tick_p99_ms']:.3f} ms")
+    return "\n".join(lines)

@@ -1,0 +1,226 @@
+"""``gendp-robot``: calibrate, record, run, check (``--fake`` for the fake hardware)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from gendp_robot.config import RobotConfig, fake_config
+
+log = logging.getLogger("gendp_robot")
+
+
+def _config(args: argparse.Namespace) -> RobotConfig:
+    if args.config is not None:
+        return RobotConfig.load(args.config)
+    if args.fake:
+        return fake_config()
+    raise SystemExit("--config is required (or --fake for the fake hardware)")
+
+
+def _hardware(args: argparse.Namespace, cfg: RobotConfig):
+    from gendp_robot.hardware import fake_hardware, real_hardware
+
+    if args.fake:
+        return fake_hardware(cfg, replay=getattr(args, "replay", None))
+    return real_hardware(cfg)
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from gendp_robot.check import format_report, run_check
+
+    cfg = _config(args)
+    report = run_check(_hardware(args, cfg), seconds=args.seconds, out_json=args.json)
+    print(format_report(report))
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from gendp_protocols.episodes import EpisodeStore
+
+    from gendp_robot.estop import EStop
+    from gendp_robot.keys import KeyReader
+    from gendp_robot.teleop import TeleopRecorder
+
+    cfg = _config(args)
+    hw = _hardware(args, cfg)
+    estop = EStop()
+    estop.install_signal_handlers()
+    keys = KeyReader()
+    if not keys.start():
+        log.warning("stdin is not a terminal: no keyboard control (use --duration)")
+    cams, rig = hw.cameras(), hw.arms()
+    cams.start()
+    rig.connect()
+    store = EpisodeStore(args.store or cfg.episode_store)
+    print("keys: s start/stop (success), f stop as failed, d discard, x e-stop, q quit")
+    rec = TeleopRecorder(cfg, rig, cams, store, keys, estop, hw.T_world_base(), task=args.task)
+    try:
+        summary = rec.run(args.duration)
+    finally:
+        keys.stop()
+        cams.stop()
+        rig.close()
+    print(f"finished {summary.finished}, discarded {summary.discarded}, {summary.steps} steps")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from gendp_client.policy_client import PolicyClient
+    from gendp_client.session import SessionConfig, open_session
+
+    from gendp_robot.estop import EStop
+    from gendp_robot.keys import KeyReader
+    from gendp_robot.runner import PolicyRunner
+
+    cfg = _config(args)
+    hw = _hardware(args, cfg)
+    estop = EStop()
+    estop.install_signal_handlers()
+    keys = KeyReader()
+    keys.start()
+    session_cfg = cfg.zenoh or SessionConfig.from_env()
+    if args.connect:
+        session_cfg = session_cfg.model_copy(update={"connect": args.connect})
+    cams, rig = hw.cameras(), hw.arms()
+    cams.start()
+    rig.connect(leaders=False)
+    import threading
+
+    def watch_keys() -> None:
+        while not estop.triggered:
+            if keys.get() in ("x", " "):
+                estop.trigger("key")
+            estop.wait(0.02)
+
+    threading.Thread(target=watch_keys, daemon=True).start()
+    session = open_session(session_cfg)
+    client = PolicyClient(session, cfg.robot_id, accept_action_spaces=["joint_pos", "ee_pose"])
+    try:
+        runner = PolicyRunner(cfg, rig, cams, client, hw.T_world_base(), estop)
+        summary = runner.run(args.duration, connect_timeout_s=args.connect_timeout)
+    finally:
+        client.close()
+        session.close()
+        keys.stop()
+        cams.stop()
+        rig.close()
+    print(
+        f"server {summary.server.server_id}: {summary.observations} observations, "
+        f"{summary.chunks_received} chunks ({summary.chunks_admitted} admitted), "
+        f"{summary.executed_ticks} executed ticks"
+    )
+    print(f"refusals/holds: {summary.refusals}")
+    print(f"control loop: {summary.timing.line()}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import imageio.v3 as iio
+
+    from gendp_robot.calibration import (
+        BoardConfig,
+        Calibration,
+        CameraExtrinsics,
+        default_arm_bases,
+        detect_board,
+        draw_detection,
+        estimate_camera_pose,
+        timestamp,
+    )
+
+    cfg = _config(args)
+    hw = _hardware(args, cfg)
+    board_cfg = (
+        BoardConfig.model_validate_json(Path(args.board).read_text())
+        if args.board
+        else BoardConfig()
+    )
+    board = board_cfg.board()
+    out = Path(args.out or cfg.calibration_file or "calibration.yaml")
+    png_dir = out.parent / (out.stem + "_detections")
+    png_dir.mkdir(parents=True, exist_ok=True)
+    T_world_board = np.eye(4)
+    cal = Calibration(created=timestamp(), board=board_cfg, T_world_board=T_world_board.tolist())
+    cams = hw.cameras()
+    cams.start()
+    failed = []
+    try:
+        for cap in cams.captures:
+            frame = cap.latest()
+            det = detect_board(frame.color, board)
+            if det is None:
+                failed.append(cap.name)
+                iio.imwrite(png_dir / f"{cap.name}.png", frame.color)
+                print(f"{cap.name}: board not found (image in {png_dir / (cap.name + '.png')})")
+                continue
+            K, dist = cap.intrinsics.K, cap.intrinsics.dist
+            T_board_cam, rms = estimate_camera_pose(det, K, dist)
+            iio.imwrite(
+                png_dir / f"{cap.name}.png",
+                draw_detection(frame.color, det, K, dist, T_board_cam, 2 * board_cfg.square_m),
+            )
+            cal.cameras[cap.name] = CameraExtrinsics(
+                serial=cap.config.serial,
+                K=K.tolist(),
+                dist=np.asarray(dist).tolist(),
+                T_world_camera=(T_world_board @ T_board_cam).tolist(),
+                reprojection_rms_px=rms,
+                corners=len(det.ids),
+            )
+            print(f"{cap.name}: {len(det.ids)} corners, reprojection RMS {rms:.3f} px")
+    finally:
+        cams.stop()
+    previous = Calibration.load(out) if out.exists() else None
+    names = [a.name for a in cfg.arms]
+    bases = previous.arm_bases if previous and previous.arm_bases else None
+    cal.arm_bases = bases or {k: v.tolist() for k, v in default_arm_bases(names).items()}
+    cal.save(out)
+    print(f"wrote {out} and detection images in {png_dir}")
+    return 1 if failed else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="gendp-robot", description=__doc__)
+    p.add_argument("--config", type=Path, help="robot YAML (cameras, arms, safety)")
+    p.add_argument("--fake", action="store_true", help="fake RealSense and Dynamixel")
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("check", help="devices, settings, camera rate, control-loop jitter")
+    c.add_argument("--seconds", type=float, default=3.0)
+    c.add_argument("--json", type=Path, help="also write the report as JSON")
+    c.set_defaults(fn=cmd_check)
+
+    r = sub.add_parser("record", help="teleoperated recording into the episode store")
+    r.add_argument("--store", type=Path)
+    r.add_argument("--task", default="")
+    r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.set_defaults(fn=cmd_record)
+
+    x = sub.add_parser("run", help="execute a policy server's chunks")
+    x.add_argument("--connect", nargs="*", help="zenoh endpoints, e.g. tcp/10.0.0.2:7447")
+    x.add_argument("--duration", type=float)
+    x.add_argument("--connect-timeout", type=float, default=30.0)
+    x.add_argument("--replay", type=Path, help="with --fake: cameras replay this episode store")
+    x.set_defaults(fn=cmd_run)
+
+    k = sub.add_parser("calibrate", help="ChArUco camera extrinsics")
+    k.add_argument("--out", type=Path)
+    k.add_argument("--board", type=Path, help="board JSON (squares_x, squares_y, square_m, ...)")
+    k.set_defaults(fn=cmd_calibrate)
+
+    args = p.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    return int(args.fn(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

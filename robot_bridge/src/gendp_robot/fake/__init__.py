@@ -1,0 +1,1 @@
+"""Fake hardware at the driver boundary: a Dynamixel serial line and a RealSense driver."""

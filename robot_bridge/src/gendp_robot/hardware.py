@@ -1,0 +1,121 @@
+"""Build the cameras and arms of a :class:`RobotConfig`, on real drivers or on the fakes.
+
+The fakes replace exactly two things: the RealSense driver and the Dynamixel serial line.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import dynamixel_sdk as dxl
+import numpy as np
+
+from gendp_robot.arms import control_table as ct
+from gendp_robot.arms.arm import LeaderArm, PuppetArm
+from gendp_robot.arms.bus import DynamixelBus, PortFactory
+from gendp_robot.arms.rig import ArmRig
+from gendp_robot.calibration import Calibration, default_arm_bases
+from gendp_robot.cameras.capture import CameraRig
+from gendp_robot.cameras.driver import CameraDriver
+from gendp_robot.config import RobotConfig
+from gendp_robot.fake.dynamixel import FakeDynamixelNetwork, vx300s_chain
+from gendp_robot.fake.realsense import FakeRealSense
+
+log = logging.getLogger(__name__)
+
+# A ready pose for the fake arms: above the table, gripper half open.
+FAKE_START_RAD = np.array([0.0, -0.6, 0.6, 0.0, 0.5, 0.0])
+
+
+@dataclass
+class Hardware:
+    config: RobotConfig
+    camera_driver: CameraDriver
+    port_factory: PortFactory
+    calibration: Calibration | None
+    fake_network: FakeDynamixelNetwork | None = None
+    fake_cameras: FakeRealSense | None = None
+    _rig: ArmRig | None = field(default=None, repr=False)
+
+    def cameras(self) -> CameraRig:
+        poses = self.calibration.camera_poses() if self.calibration else None
+        return CameraRig(self.camera_driver, self.config.cameras, poses)
+
+    def arms(self) -> ArmRig:
+        """Puppets and leaders (not yet connected)."""
+        puppets, leaders = [], []
+        for a in self.config.arms:
+            bus = DynamixelBus(a.puppet.port, a.puppet.baudrate, self.port_factory)
+            puppets.append(
+                PuppetArm(a.name, bus, a.puppet, a.puppet_gripper, a.gripper_current_limit_ma)
+            )
+            if a.leader is not None:
+                lbus = DynamixelBus(a.leader.port, a.leader.baudrate, self.port_factory)
+                leaders.append(LeaderArm(a.name, lbus, a.leader, a.leader_gripper))
+        return ArmRig(puppets, leaders)
+
+    def T_world_base(self) -> np.ndarray:
+        """(A, 4, 4) arm bases from the calibration, else the default ALOHA placement."""
+        names = [a.name for a in self.config.arms]
+        if self.calibration is not None and self.calibration.arm_bases:
+            return self.calibration.T_world_base(names)
+        log.warning("no calibrated arm bases: using the default ALOHA placement")
+        bases = default_arm_bases(names)
+        return np.stack([bases[n] for n in names])
+
+
+def load_calibration(config: RobotConfig) -> Calibration | None:
+    path = config.calibration_file
+    if path is None:
+        return None
+    if not Path(path).exists():
+        log.warning("calibration file %s does not exist (run gendp-robot calibrate)", path)
+        return None
+    return Calibration.load(path)
+
+
+def real_hardware(config: RobotConfig) -> Hardware:
+    from gendp_robot.cameras.realsense import RealSenseDriver
+
+    return Hardware(config, RealSenseDriver(), dxl.PortHandler, load_calibration(config))
+
+
+def fake_network_for(config: RobotConfig) -> FakeDynamixelNetwork:
+    """One fake chain per configured port; puppets and leaders start at ``FAKE_START_RAD``."""
+    net = FakeDynamixelNetwork()
+    for a in config.arms:
+        for chain, gripper, leader in (
+            (a.puppet, a.puppet_gripper, False),
+            (a.leader, a.leader_gripper, True),
+        ):
+            if chain is None:
+                continue
+            rad = np.append(
+                FAKE_START_RAD, gripper.closed_rad + 0.5 * (gripper.open_rad - gripper.closed_rad)
+            )
+            servo_rad = (rad - np.asarray(chain.offsets_rad)) / np.asarray(chain.signs)
+            ticks = ct.rad_to_ticks(servo_rad).astype(float).tolist()
+            net.add_chain(chain.port, vx300s_chain(chain.ids, ticks, leader=leader))
+    return net
+
+
+def fake_hardware(
+    config: RobotConfig,
+    replay: Path | None = None,
+    replay_episode: int = 0,
+    calibration: Calibration | None = None,
+) -> Hardware:
+    net = fake_network_for(config)
+    cams = FakeRealSense(
+        [c.serial for c in config.cameras], replay=replay, replay_episode=replay_episode
+    )
+    return Hardware(
+        config,
+        cams,
+        net.port_factory,
+        calibration if calibration is not None else load_calibration(config),
+        fake_network=net,
+        fake_cameras=cams,
+    )

@@ -1,0 +1,183 @@
+"""``gendp-robot run``: observations to a policy server, its chunks executed safely.
+
+Threads: capture (one per camera), control (50 Hz, :class:`SafeExecutor`), admission,
+and the observation publisher here (every ``obs_interval_s``, newest frames + the arm
+state nearest their capture time).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from dataclasses import dataclass
+
+import numpy as np
+from gendp_client.policy_client import PolicyClient
+from gendp_client.scheduling import ActionScheduler
+from gendp_protocols.messages import ServerInfo
+
+from gendp_robot.arms.rig import ArmRig
+from gendp_robot.cameras.capture import CameraRig
+from gendp_robot.config import RobotConfig
+from gendp_robot.control_loop import LoopTiming
+from gendp_robot.estop import EStop
+from gendp_robot.executor import SafeExecutor
+from gendp_robot.observation import make_observation
+from gendp_robot.safety import ChunkGate, CommandLimiter, RefusalLog
+
+log = logging.getLogger(__name__)
+
+
+def build_executor(
+    config: RobotConfig,
+    rig: ArmRig,
+    T_world_base: np.ndarray,
+    estop: EStop,
+    server_alive=None,
+    horizon: int | None = None,
+    refusals: RefusalLog | None = None,
+    expiry_s: float | None | str = "config",
+) -> SafeExecutor:
+    """A SafeExecutor with the configured safety limits and scheduler (joint chunks).
+
+    ``expiry_s``: "config" takes ``safety.chunk_expiry_s``; None disables the staleness
+    check (for trusted local trajectories such as a replay).
+    """
+    refusals = refusals or RefusalLog()
+    scheduler = ActionScheduler(
+        mode=config.control.scheduler_mode,
+        expiry_s=config.safety.chunk_expiry_s if expiry_s == "config" else expiry_s,
+        action_space="joint_pos",
+        action_dim=rig.dim,
+    )
+    return SafeExecutor(
+        rig,
+        scheduler,
+        ChunkGate(config.safety, T_world_base, refusals),
+        CommandLimiter(config.safety, len(config.arms)),
+        refusals,
+        estop,
+        rate_hz=config.control.rate_hz,
+        server_alive=server_alive,
+        horizon=horizon,
+    )
+
+
+@dataclass
+class RunSummary:
+    server: ServerInfo
+    observations: int
+    chunks_received: int
+    chunks_admitted: int
+    executed_ticks: int
+    refusals: dict[str, int]
+    holds: dict[str, int]
+    timing: LoopTiming
+    torque_disabled: bool
+
+
+class PolicyRunner:
+    def __init__(
+        self,
+        config: RobotConfig,
+        rig: ArmRig,
+        cameras: CameraRig,
+        client: PolicyClient,
+        T_world_base: np.ndarray,
+        estop: EStop,
+    ) -> None:
+        self.config = config
+        self.rig = rig
+        self.cameras = cameras
+        self.client = client
+        self.T_world_base = T_world_base
+        self.estop = estop
+        self.episode_id = f"{config.robot_id}-run-{uuid.uuid4().hex[:8]}"
+        self.executor: SafeExecutor | None = None
+        self.observations = 0
+        self.chunks_received = 0
+
+    def _on_chunk(self, chunk) -> None:
+        self.chunks_received += 1
+        self.executor.submit(chunk)
+
+    def _check_server(self, info: ServerInfo) -> None:
+        ours = [c.name for c in self.config.cameras]
+        if info.cameras and sorted(info.cameras) != sorted(ours):
+            raise ValueError(f"server expects cameras {info.cameras}, this robot has {ours}")
+        per_arm = {"joint_pos": 7, "ee_pose": 10}[info.action_space]
+        if info.action_dim != per_arm * len(self.config.arms):
+            raise ValueError(
+                f"server action_dim {info.action_dim} ({info.action_space}) does not fit "
+                f"{len(self.config.arms)} arms"
+            )
+
+    def run(self, duration_s: float | None = None, connect_timeout_s: float = 10.0) -> RunSummary:
+        info = self.client.connect(connect_timeout_s)
+        self._check_server(info)
+        log.info(
+            "server %s: %s, %s x%d",
+            info.server_id,
+            info.policy_name,
+            info.action_space,
+            info.action_dim,
+        )
+        self.executor = build_executor(
+            self.config,
+            self.rig,
+            self.T_world_base,
+            self.estop,
+            server_alive=lambda: self.client.server_alive,
+            horizon=info.action_horizon,
+        )
+        self.client.on_chunk = self._on_chunk
+        self.executor.start()
+        interval = max(self.config.control.obs_interval_s, info.obs_interval_s)
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        next_t = time.monotonic()
+        try:
+            while self.executor.running and not self.estop.triggered:
+                if t_end is not None and time.monotonic() >= t_end:
+                    break
+                frames = self.cameras.frames()
+                t_cap = max(f.capture_time_ns for f in frames)
+                q = self.executor.state_at(t_cap)
+                obs = make_observation(
+                    self.config.robot_id,
+                    self.episode_id,
+                    self.observations,
+                    frames,
+                    q,
+                    self.T_world_base,
+                )
+                if self.client.server_alive:
+                    self.client.publish(obs)
+                    self.observations += 1
+                next_t += interval
+                time.sleep(max(next_t - time.monotonic(), 0.0))
+            if self.estop.triggered:
+                self.executor.join(self.estop.hold_s + 2.0)
+        finally:
+            self.client.on_chunk = None
+            self.executor.stop()
+        return RunSummary(
+            server=info,
+            observations=self.observations,
+            chunks_received=self.chunks_received,
+            chunks_admitted=self.executor.admitted,
+            executed_ticks=self.executor.executed_ticks,
+            refusals=self.executor.refusals.snapshot(),
+            holds=self.executor.scheduler.hold_counts(),
+            timing=self.executor.loop.timing(),
+            torque_disabled=self.executor.torque_disabled,
+        )
+
+
+def wait_for(predicate, timeout_s: float, poll_s: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return predicate()

@@ -1,0 +1,182 @@
+"""What stands between a predicted action and the servos.
+
+- :class:`ChunkGate` admits or refuses whole chunks: the GenDP safety gate (a step whose
+  end effector jumps more than ``max_ee_jump_m`` from the present pose or from the previous
+  step is refused), and IK failure for "ee_pose" chunks. Admitted chunks come out in the
+  ALOHA joint layout, so the control loop only ever interpolates joints.
+- :class:`CommandLimiter` clamps every 50 Hz command: joint limits (vx300s, less a margin),
+  gripper to [0, 1], and the largest change per control step.
+- :class:`RefusalLog` counts every refusal and clamp by reason and logs it.
+
+Layouts: joints (J,) = per arm 6 joint radians + normalized gripper, J = 7 * arms.
+"ee_pose" actions (10 * arms,) = per arm xyz (world) + 6D rotation + gripper.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from gendp_protocols.messages import ActionChunk
+from gendp_protocols.robot import vx300s
+from gendp_protocols.rotations import pose_from_ee_action
+
+from gendp_robot.config import SafetyConfig
+
+log = logging.getLogger(__name__)
+
+ARM_DIM = 7
+
+
+class RefusalLog:
+    """Counts refusals by reason; logs each chunk refusal, and each change of hold reason."""
+
+    def __init__(self) -> None:
+        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._last_hold: str | None = None
+
+    def refuse(self, reason: str, detail: str) -> None:
+        with self._lock:
+            self.counts[reason] += 1
+        log.warning("refused (%s): %s", reason, detail)
+
+    def clamp(self, reason: str, detail: str) -> None:
+        with self._lock:
+            self.counts[reason] += 1
+        log.info("clamped (%s): %s", reason, detail)
+
+    def hold(self, reason: str) -> None:
+        """One control tick held for ``reason`` (logged when the reason changes)."""
+        with self._lock:
+            self.counts[f"hold_{reason}"] += 1
+            changed = reason != self._last_hold
+            self._last_hold = reason
+        if changed:
+            log.warning("holding the arm: %s", reason)
+
+    def moving(self) -> None:
+        with self._lock:
+            if self._last_hold is not None:
+                log.info("executing again after holding (%s)", self._last_hold)
+            self._last_hold = None
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)
+
+
+def ee_positions_from_joints(q: np.ndarray, T_world_base: np.ndarray) -> np.ndarray:
+    """Joints (..., 7A) -> end-effector positions (..., A, 3) in the world frame."""
+    q = np.asarray(q, dtype=np.float64)
+    arms = q.shape[-1] // ARM_DIM
+    per_arm = q.reshape(*q.shape[:-1], arms, ARM_DIM)[..., :6]
+    T_base_ee = vx300s.forward_kinematics(per_arm)  # (..., A, 4, 4)
+    T = np.einsum("aij,...ajk->...aik", T_world_base, T_base_ee)
+    return T[..., :3, 3]
+
+
+class ChunkGate:
+    """Admits a chunk if no step jumps too far; converts "ee_pose" to joints by IK.
+
+    ``T_world_base``: (A, 4, 4) arm bases in the world frame (from the calibration).
+    """
+
+    def __init__(self, safety: SafetyConfig, T_world_base: np.ndarray, refusals: RefusalLog):
+        self.max_jump = safety.max_ee_jump_m
+        self.T_world_base = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
+        self.T_base_world = np.linalg.inv(self.T_world_base)
+        self.arms = len(self.T_world_base)
+        self.refusals = refusals
+
+    def _joints_from_ee(self, chunk: ActionChunk, q_now: np.ndarray) -> np.ndarray | None:
+        """(H, 10A) ee actions -> (H, 7A) joints by warm-started IK; None if IK fails."""
+        out = np.zeros((len(chunk.actions), ARM_DIM * self.arms))
+        q_prev = q_now.reshape(self.arms, ARM_DIM)[:, :6].copy()
+        for h, a in enumerate(chunk.actions):
+            T_world_ee, grip = pose_from_ee_action(a)
+            for arm in range(self.arms):
+                q, ok = vx300s.inverse_kinematics(
+                    self.T_base_world[arm] @ T_world_ee[arm], q_prev[arm], restarts=1
+                )
+                if not ok:
+                    self.refusals.refuse(
+                        "ik_failed",
+                        f"chunk obs_seq {chunk.obs_seq} step {h} arm {arm}: pose unreachable",
+                    )
+                    return None
+                q_prev[arm] = q
+                out[h, arm * ARM_DIM : arm * ARM_DIM + 6] = q
+                out[h, arm * ARM_DIM + 6] = grip[arm]
+        return out
+
+    def admit(self, chunk: ActionChunk, q_now: np.ndarray) -> ActionChunk | None:
+        """The chunk as "joint_pos" (H, 7A), or None (refused, logged and counted).
+
+        ``q_now`` (7A,): the present joint state (the arm's last command while moving).
+        """
+        want = {"joint_pos": ARM_DIM * self.arms, "ee_pose": 10 * self.arms}[chunk.action_space]
+        if chunk.actions.shape[1] != want:
+            self.refusals.refuse(
+                "wrong_dimension",
+                f"chunk obs_seq {chunk.obs_seq}: {chunk.action_space} dimension "
+                f"{chunk.actions.shape[1]}, this robot has {want}",
+            )
+            return None
+        if chunk.action_space == "ee_pose":
+            per_arm = chunk.actions.reshape(len(chunk.actions), self.arms, 10)
+            ee = per_arm[..., :3].astype(np.float64)
+            joints = self._joints_from_ee(chunk, q_now)
+            if joints is None:
+                return None
+        else:
+            joints = chunk.actions.astype(np.float64)
+            ee = ee_positions_from_joints(joints, self.T_world_base)
+        ee_now = ee_positions_from_joints(q_now, self.T_world_base)
+        path = np.concatenate([ee_now[None], ee], axis=0)  # (H+1, A, 3)
+        jumps = np.linalg.norm(np.diff(path, axis=0), axis=-1)  # (H, A)
+        step, arm = np.unravel_index(int(np.argmax(jumps)), jumps.shape)
+        if jumps[step, arm] > self.max_jump:
+            where = "from the present pose" if step == 0 else f"between steps {step - 1} and {step}"
+            self.refusals.refuse(
+                "ee_jump",
+                f"chunk obs_seq {chunk.obs_seq}: arm {arm} end effector jumps "
+                f"{jumps[step, arm]:.3f} m {where} (limit {self.max_jump} m)",
+            )
+            return None
+        return chunk.model_copy(
+            update={"actions": joints.astype(np.float32), "action_space": "joint_pos"}
+        )
+
+
+@dataclass
+class LimitResult:
+    command: np.ndarray  # (J,)
+    clamped: list[str]
+
+
+class CommandLimiter:
+    """Clamps a joint command to the joint limits and to a maximum change per control step."""
+
+    def __init__(self, safety: SafetyConfig, arms: int) -> None:
+        lo = vx300s.JOINT_LIMITS[:, 0] + safety.joint_limit_margin_rad
+        hi = vx300s.JOINT_LIMITS[:, 1] - safety.joint_limit_margin_rad
+        self.lower = np.tile(np.append(lo, 0.0), arms)
+        self.upper = np.tile(np.append(hi, 1.0), arms)
+        step = np.append(np.full(6, safety.max_joint_step_rad), safety.max_gripper_step)
+        self.max_step = np.tile(step, arms)
+
+    def limit(self, target: np.ndarray, previous: np.ndarray) -> LimitResult:
+        """``target`` and ``previous`` command (J,) -> the command to send and what was clamped."""
+        clamped = []
+        cmd = np.clip(target, self.lower, self.upper)
+        if np.any(cmd != target):
+            clamped.append("joint_limit")
+        delta = cmd - previous
+        capped = np.clip(delta, -self.max_step, self.max_step)
+        if np.any(capped != delta):
+            clamped.append("max_joint_step")
+        return LimitResult(command=previous + capped, clamped=clamped)
