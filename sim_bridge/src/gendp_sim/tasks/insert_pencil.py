@@ -1,0 +1,115 @@
+"""Insert Pencil: pick a pencil lying on the table and stand it, tip down, in a sharpener.
+
+Success (GenDP's check, in this scene's frames): the pencil is upright (its axis within
+~37 degrees of vertical), its centre is higher than 0.05 m and its lower end is inside
+the sharpener's hole. The expert grasps the pencil top-down with the pencil along the
+gripper's z axis, lifts it, turns the gripper to point horizontally (which stands the
+pencil up, tip down), moves it over the hole from ground-truth poses, lowers and lets go.
+The hole is generous (14-17 mm half-width for 5-6.5 mm pencils) and the pads grip firmly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import sapien
+
+from gendp_sim.objects import PencilSpec, SharpenerSpec, build_pencil, build_sharpener
+from gendp_sim.poses import pose, rot_z
+from gendp_sim.tasks.base import Task, WaypointMotion, entity_pose
+
+GRASP_EE_HEIGHT = 0.027
+"""ee height for the top-down grasp (pad tips ~3 mm above the table)."""
+
+
+@dataclass(frozen=True)
+class PencilInstance:
+    seed: int
+    pencil: PencilSpec
+    sharpener: SharpenerSpec
+
+
+class InsertPencil(Task):
+    name = "insert_pencil"
+    max_steps = 200
+    n_train_instances = 3
+    n_test_instances = 2
+
+    def make_instance(self, instance_seed: int) -> PencilInstance:
+        rng = np.random.default_rng([instance_seed, 7])
+        return PencilInstance(instance_seed, PencilSpec.sample(rng), SharpenerSpec.sample(rng))
+
+    def build(
+        self, scene: sapien.Scene, instance: PencilInstance, rng: np.random.Generator
+    ) -> None:
+        spec = instance.pencil
+        tip_yaw = np.pi + rng.uniform(-0.6, 0.6)  # the tip points back towards the robot
+        p = [rng.uniform(-0.13, -0.05), rng.uniform(-0.16, -0.08), spec.radius + 0.0005]
+        self.pencil = build_pencil(scene, spec)
+        self.pencil.set_pose(sapien.Pose(pose(rot_z(tip_yaw), p).astype(np.float32)))
+        s = [rng.uniform(-0.12, -0.04), rng.uniform(0.06, 0.14), 0.0]
+        self.sharpener = build_sharpener(scene, instance.sharpener)
+        self.sharpener.set_pose(
+            sapien.Pose(pose(rot_z(rng.uniform(-0.4, 0.4)), s).astype(np.float32))
+        )
+
+    # --------------------------------------------------------------- checks
+    def pencil_axis(self) -> np.ndarray:
+        """Unit vector (3,) from the pencil's back end to its tip (world)."""
+        return entity_pose(self.pencil)[:3, 0]
+
+    def success(self) -> bool:
+        T = entity_pose(self.pencil)
+        axis = T[:3, 0]
+        upright = abs(axis[2]) > 0.8
+        high = T[2, 3] > 0.05
+        lower_end = T[:3, 3] - np.sign(axis[2]) * axis * self.instance.pencil.length / 2
+        hole = entity_pose(self.sharpener)
+        local = np.linalg.inv(hole) @ np.append(lower_end, 1.0)
+        inside = bool(np.all(np.abs(local[:2]) < self.instance.sharpener.hole_half + 0.004))
+        return bool(upright and high and inside)
+
+    # --------------------------------------------------------------- expert
+    def expert(self) -> Iterator[np.ndarray]:
+        arm = self.cell.arms[0]
+        spec = self.instance.pencil
+        T_p = entity_pose(self.pencil)
+        tip_dir = T_p[:3, 0].copy()
+        tip_dir[2] = 0
+        tip_dir /= np.linalg.norm(tip_dir)
+        # top-down grasp: gripper x down, gripper z along the pencil towards its back end
+        x_g = np.array([0.0, 0.0, -1.0])
+        z_g = -tip_dir
+        R_grasp = np.stack([x_g, np.cross(z_g, x_g), z_g], axis=1)
+        grasp_pt = T_p[:3, 3] - tip_dir * 0.18 * spec.length
+        grasp = pose(R_grasp, [grasp_pt[0], grasp_pt[1], GRASP_EE_HEIGHT])
+        motion = WaypointMotion(arm.ee_pose(), 1.0)
+        yield from motion.move(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.1]), 30, 1.0)
+        yield from motion.move(grasp, 15)
+        yield from motion.hold(10, 0.0)
+        yield from motion.hold(4)
+        yield from motion.move(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.17]), 18)
+        # from the ground truth: where the pencil sits in the hand
+        T_ee_pencil = np.linalg.inv(motion.T) @ entity_pose(self.pencil)
+        hole = entity_pose(self.sharpener)[:3, 3]
+        h = hole - arm.T_world_base[:3, 3]
+        h[2] = 0
+        h /= np.linalg.norm(h)
+        R_place = np.stack([h, np.cross([0, 0, 1.0], h), [0, 0, 1.0]], axis=1)
+        lower_end_in_ee = T_ee_pencil[:3, :3] @ [spec.length / 2, 0, 0] + T_ee_pencil[:3, 3]
+
+        def ee_for_tip(z: float) -> np.ndarray:
+            target = np.array([hole[0], hole[1], z])
+            return pose(R_place, target - R_place @ lower_end_in_ee)
+
+        above = self.instance.sharpener.height + 0.03
+        yield from motion.move(ee_for_tip(above), 35)
+        yield from motion.move(ee_for_tip(0.012), 20)
+        yield from motion.hold(8, 1.0)
+        back = motion.T.copy()
+        back[:3, 3] += -0.08 * h + [0, 0, 0.04]
+        yield from motion.move(back, 15)
+        while True:
+            yield from motion.hold(1)
