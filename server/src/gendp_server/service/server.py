@@ -348,11 +348,8 @@ class PolicyServer:
             )
             return
         assert self.registry is not None
-        before = self.registry.session(robot_id)
-        frame = self.registry.add_request_frame(obs, received, decode_ms)
-        session = self.registry.session(robot_id)
-        assert session is not None
-        if before is None or before.episodes != session.episodes:
+        session, frame, new_episode = self.registry.add_request_frame(obs, received, decode_ms)
+        if new_episode:
             self._episode_started(obs)
         self.worker.submit_request(Job(session, frame, "request", reply=query))
 

@@ -101,17 +101,20 @@ class SessionRegistry:
             self.cond.notify_all()
         return superseded, new_episode
 
-    def add_request_frame(self, obs: Observation, received_ns: int, decode_ms: float) -> Frame:
-        """Add the observation of an ``infer`` query to its robot's history (not pending)."""
+    def add_request_frame(
+        self, obs: Observation, received_ns: int, decode_ms: float
+    ) -> tuple[RobotSession, Frame, bool]:
+        """Add the observation of an ``infer`` query to its robot's history (not pending).
+        Returns (session, frame, new episode)."""
         frame = Frame(obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms)
         with self.cond:
-            session, _ = self._session_for(obs, received_ns)
+            session, new_episode = self._session_for(obs, received_ns)
             with session.lock:
                 session.ring.append(frame)
                 newest = max(f.capture_time_ns for f in session.ring)
                 while session.ring and session.ring[0].capture_time_ns < newest - self.window_ns:
                     session.ring.popleft()
-        return frame
+        return session, frame, new_episode
 
     def _session_for(self, obs: Observation, now_ns: int) -> tuple[RobotSession, bool]:
         session = self.sessions.get(obs.robot_id)
