@@ -200,10 +200,12 @@ def render_board_view(
     bw, bh = board_cfg.squares_x * px_per_square, board_cfg.squares_y * px_per_square
     margin = px_per_square // 2
     img = board.generateImage((bw + 2 * margin, bh + 2 * margin), marginSize=margin, borderBits=1)
-    # Board-image pixel (u, v) -> board metres. generateImage draws the board with the
-    # first corner at the top-left; OpenCV's board frame has y pointing down the image.
+    # Board-image pixel centre (u, v) -> board metres. generateImage puts the first corner
+    # on the edge between pixels margin-1 and margin (pixel-centre coordinate margin - 0.5);
+    # OpenCV's board frame has y pointing down the image.
     s = board_cfg.square_m / px_per_square
-    S = np.array([[s, 0, -margin * s], [0, s, -margin * s], [0, 0, 1]])
+    o = -(margin - 0.5) * s
+    S = np.array([[s, 0, o], [0, s, o], [0, 0, 1]])
     T_cb = np.linalg.inv(T_board_camera)
     H = K @ np.column_stack([T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]]) @ S
     h, w = size

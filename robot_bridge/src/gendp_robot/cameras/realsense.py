@@ -112,7 +112,7 @@ class RealSenseDriver:
         out = []
         for dev in rs.context().query_devices():
 
-            def info(key):
+            def info(key, dev=dev):
                 return dev.get_info(key) if dev.supports(key) else ""
 
             out.append(

@@ -51,6 +51,19 @@ class SyntheticScene:
         return color, depth
 
 
+class BoardScene:
+    """A ChArUco board seen from a fixed camera pose (for calibrating against the fake)."""
+
+    def __init__(self, board_cfg, K: np.ndarray, T_board_camera: np.ndarray, width: int, height: int):
+        from gendp_robot.calibration import render_board_view
+
+        self.color = render_board_view(board_cfg, K, T_board_camera, (height, width))
+        self.depth = np.full((height, width), 600, dtype=np.uint16)
+
+    def render(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        return self.color.copy(), self.depth.copy()
+
+
 class ReplayScene:
     """Frames of one camera from an episode store, looped: (color, depth mm) by time."""
 
@@ -170,6 +183,8 @@ class FakeRealSenseDevice:
 class FakeRealSense:
     """Driver with fake devices by serial; ``replay`` (an episode store) replaces synthetic frames.
 
+    ``scenes`` gives a device (by serial) a scene of its own (e.g. a :class:`BoardScene`).
+
     ``replay_cameras`` maps a configured camera name to the camera name in the store
     (the same name by default).
     """
@@ -180,12 +195,14 @@ class FakeRealSense:
         replay: Path | None = None,
         replay_episode: int = 0,
         replay_cameras: dict[str, str] | None = None,
+        scenes: dict[str, SyntheticScene | ReplayScene | BoardScene] | None = None,
         **device_kw: float,
     ) -> None:
         self.serials = list(serials)
         self.replay = replay
         self.replay_episode = replay_episode
         self.replay_cameras = replay_cameras or {}
+        self.scenes = scenes or {}
         self.device_kw = device_kw
         self.opened: dict[str, FakeRealSenseDevice] = {}
 
@@ -201,7 +218,9 @@ class FakeRealSense:
                 f"camera {config.name}: serial {config.serial} not connected (found {self.serials})"
             )
         seed = self.serials.index(config.serial)
-        if self.replay is not None:
+        if config.serial in self.scenes:
+            scene = self.scenes[config.serial]
+        elif self.replay is not None:
             scene = ReplayScene(
                 Path(self.replay),
                 self.replay_cameras.get(config.name, config.name),

@@ -1,0 +1,76 @@
+"""Capture from the fake RealSense: settings, intrinsics, host-clock timestamps, latest frame."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from gendp_robot.cameras.capture import CameraRig
+from gendp_robot.cameras.clock import ClockOffsetEstimator
+from gendp_robot.config import CameraConfig
+from gendp_robot.fake.realsense import FakeRealSense
+
+
+def test_clock_offset_from_windowed_minimum() -> None:
+    rng = np.random.default_rng(0)
+    est = ClockOffsetEstimator(window=60)
+    offset_ns = 1_700_000_000_000_000_000
+    errors = []
+    for k in range(200):
+        device_ms = 5e6 + k * 33.333
+        true_host = offset_ns + round(device_ms * 1e6)
+        receive = true_host + round((4.0 + rng.exponential(3.0)) * 1e6)
+        errors.append(est.update(device_ms, receive) - true_host)
+    late = np.array(errors[60:]) * 1e-6
+    # Bias = the smallest latency in the window (>= 4 ms base), never the mean latency.
+    assert np.all(late >= 4.0) and np.all(late < 4.5)
+    est.update(10.0, offset_ns)  # device clock went backwards: a reset
+    assert est.resets == 1
+
+
+def test_capture_applies_settings_and_stamps_host_time() -> None:
+    cfgs = [CameraConfig(name=f"cam{i}", serial=f"SN{i}", width=160, height=120) for i in range(2)]
+    driver = FakeRealSense(["SN0", "SN1"], latency_ms=5.0, latency_tail_ms=2.0)
+    rig = CameraRig(driver, cfgs)
+    rig.start()
+    try:
+        time.sleep(0.7)
+        frames = rig.frames()
+        for cap, frame in zip(rig.captures, frames):
+            s = cap.stats()
+            assert s.settings["color.exposure"] == 200.0
+            assert s.settings["color.gain"] == 64.0
+            assert s.settings["color.white_balance"] == 2800.0
+            assert s.settings["color.auto_exposure"] == 0.0
+            assert s.settings["depth.visual_preset"] == "high_density"
+            assert s.frames >= 10
+            assert frame.color.shape == (120, 160, 3) and frame.depth.shape == (120, 160)
+            assert frame.depth.dtype == np.uint16
+            assert frame.K[0, 0] > 0 and frame.K[2, 2] == 1.0
+            # Host-clock capture time: within the base USB latency of the true exposure.
+            dev = driver.opened[cap.config.serial]
+            true = list(dev.true_capture_ns.values())
+            err_ms = (frame.capture_time_ns - min(true, key=lambda t: abs(t - frame.capture_time_ns))) * 1e-6
+            assert -1.0 <= err_ms <= 5.0 + 3.0
+            assert abs(frame.capture_time_ns - time.time_ns()) < 0.5e9
+        # only the latest frame is kept: a new one replaces it
+        first = rig.frames()[0].capture_time_ns
+        time.sleep(0.1)
+        assert rig.frames()[0].capture_time_ns > first
+    finally:
+        rig.stop()
+
+
+def test_unknown_serial_is_named() -> None:
+    driver = FakeRealSense(["SN0"])
+    with pytest.raises(LookupError, match="SN9"):
+        CameraRig(driver, [CameraConfig(name="cam", serial="SN9")])
+
+
+def test_extrinsics_must_cover_every_camera() -> None:
+    driver = FakeRealSense(["SN0", "SN1"])
+    cfgs = [CameraConfig(name="a", serial="SN0"), CameraConfig(name="b", serial="SN1")]
+    with pytest.raises(ValueError, match="b"):
+        CameraRig(driver, cfgs, {"a": np.eye(4)})
