@@ -87,12 +87,16 @@ def _lines(proc: subprocess.Popen) -> queue.Queue[str]:
     return q
 
 
-def _wait_for_line(lines: queue.Queue[str], needle: str, timeout_s: float) -> list[str]:
+def _wait_for_line(
+    proc: subprocess.Popen, lines: queue.Queue[str], needle: str, timeout_s: float
+) -> list[str]:
     seen, deadline = [], time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         try:
             seen.append(lines.get(timeout=0.2))
         except queue.Empty:
+            if proc.poll() is not None and lines.empty():
+                break
             continue
         if needle in seen[-1]:
             return seen
@@ -132,7 +136,7 @@ def run_stream(rrd: Path, port: int) -> dict:
         )
         try:
             lines = _lines(proc)
-            _wait_for_line(lines, "subscribed to", timeout_s=30)
+            _wait_for_line(proc, lines, "subscribed to", timeout_s=30)
             deadline = time.monotonic() + 10
             while not all(p.matching_status.matching for p in pubs.values()):
                 assert time.monotonic() < deadline, "viewer's subscriptions never matched"
@@ -162,7 +166,7 @@ def run_stream(rrd: Path, port: int) -> dict:
                 time.sleep(0.3)  # one step at a time: the viewer keeps only the latest obs
             proc.send_signal(signal.SIGINT)
             proc.wait(timeout=30)
-            out = _wait_for_line(lines, "received", timeout_s=5)
+            out = _wait_for_line(proc, lines, "received", timeout_s=5)
         finally:
             if proc.poll() is None:
                 proc.kill()

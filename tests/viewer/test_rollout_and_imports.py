@@ -75,3 +75,16 @@ def test_viewer_never_imports_torch_or_the_server() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_screenshot_renders_the_view_headless(tmp_path: Path, port: int) -> None:
+    """A real rerun viewer (headless, lavapipe on CPU) renders the rollout to a PNG."""
+    import imageio.v3 as iio
+    from gendp_view.screenshot import screenshot_rrd
+
+    obs, chunks = _rollout(2)
+    rrd = log_rollout(tmp_path / "shot.rrd", obs, chunks)
+    png = screenshot_rrd(rrd, tmp_path / "shot.png", port=port, max_size=800, settle_s=2.0)
+    img = iio.imread(png)
+    assert img.ndim == 3 and max(img.shape[:2]) == 800
+    assert img[..., :3].std() > 10  # views were drawn, not a blank frame

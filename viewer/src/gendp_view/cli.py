@@ -73,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     out.add_argument("--save", metavar="FILE.rrd", help="write an .rrd file (no screen needed)")
     p.add_argument(
+        "--screenshot",
+        metavar="FILE.png",
+        default=None,
+        help="with --save: afterwards render the .rrd to a PNG (headless viewer)",
+    )
+    p.add_argument(
         "--jpeg-quality",
         type=int,
         default=None,
@@ -145,7 +151,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.jpeg_quality is not None and not 1 <= args.jpeg_quality <= 100:
         print("gendp-view: --jpeg-quality must be within 1..100", file=sys.stderr)
         return 2
-    sink = sink_from_args(args)
+    if args.screenshot and not args.save:
+        print("gendp-view: --screenshot needs --save FILE.rrd", file=sys.stderr)
+        return 2
+    rc = _run(args, sink_from_args(args))
+    if rc == 0 and args.screenshot:
+        from gendp_view.screenshot import screenshot_rrd
+
+        print(f"gendp-view: wrote {screenshot_rrd(args.save, args.screenshot)}", flush=True)
+    return rc
+
+
+def _run(args: argparse.Namespace, sink: Sink) -> int:
     if args.episode:
         from gendp_view.episode import parse_episode_ref, replay_episode
 

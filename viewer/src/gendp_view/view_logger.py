@@ -30,11 +30,10 @@ import numpy as np
 import rerun as rr
 from gendp_protocols.messages import ActionChunk, CameraFrame, Error, FieldsDebug, Observation
 
-from gendp_view.blueprint import default_blueprint
+from gendp_view.blueprint import CAPTURE_TIMELINE, default_blueprint
 from gendp_view.colormap import viridis
 from gendp_view.trajectory import arm_names, chunk_ee_positions, ee_positions, n_arms_of
 
-CAPTURE_TIMELINE = "capture_time"
 SEQ_TIMELINE = "seq"
 
 _ARM_COLORS = [(230, 90, 40), (40, 140, 230), (120, 200, 60), (200, 60, 200)]
@@ -106,7 +105,9 @@ class ViewLogger:
             color = color.compress(jpeg_quality=self.jpeg_quality)
         self.rec.log(f"{base}/image/color", color)
         meter = 1000.0 if cam.depth.dtype == np.uint16 else 1.0
-        self.rec.log(f"{base}/image/depth", rr.DepthImage(cam.depth, meter=meter))
+        self.rec.log(
+            f"{base}/image/depth", rr.DepthImage(cam.depth, meter=meter, point_fill_ratio=0.2)
+        )
 
     def log_proprio_base(self, obs: Observation) -> None:
         """Remember the arm base poses (for joint-space trajectories) without logging."""
