@@ -24,8 +24,8 @@ from gendp_protocols import (
     Error,
     Keys,
     Observation,
-    ProtocolError,
     Proprio,
+    ProtocolError,
     ServerInfo,
     decode,
     encode,
@@ -99,16 +99,34 @@ class FakeServer:
         self.received: list[Observation] = []
         self.robots_seen: list[tuple[str, bool]] = []
         self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)
+        self._in_flight = 0
         self._entities = [
-            session.declare_queryable(keys.server_info(server_id), self._on_info),
-            session.declare_subscriber(keys.all_obs(), self._on_obs),
-            session.declare_queryable(keys.all_infer(), self._on_infer),
+            session.declare_queryable(keys.server_info(server_id), self._tracked(self._on_info)),
+            session.declare_subscriber(keys.all_obs(), self._tracked(self._on_obs)),
+            session.declare_queryable(keys.all_infer(), self._tracked(self._on_infer)),
             session.liveliness().declare_subscriber(
                 keys.all_alive_robots(), self._on_robot, history=True
             ),
         ]
         # the token last: whoever sees it can query info straight away
         self._entities.append(session.liveliness().declare_token(keys.alive_server(server_id)))
+
+    def _tracked(self, fn):  # noqa: ANN001, ANN202
+        """Count callbacks in flight, so close() can wait for them (closing a session while
+        a callback still uses it fails with "Already borrowed")."""
+
+        def run(arg):  # noqa: ANN001, ANN202
+            with self._lock:
+                self._in_flight += 1
+            try:
+                fn(arg)
+            finally:
+                with self._idle:
+                    self._in_flight -= 1
+                    self._idle.notify_all()
+
+        return run
 
     def _on_info(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, encode(self.info))
@@ -181,6 +199,8 @@ class FakeServer:
     def close(self) -> None:
         for e in reversed(self._entities):
             e.undeclare()
+        with self._idle:
+            self._idle.wait_for(lambda: self._in_flight == 0, timeout=5)
 
 
 def main() -> None:

@@ -26,8 +26,16 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 
 import grpc
-from gendp_protocols import DEFAULT_MAX_BYTES, RAW, ActionChunk, Compression, Error, Observation
-from gendp_protocols import ProtocolError, ServerInfo
+from gendp_protocols import (
+    DEFAULT_MAX_BYTES,
+    RAW,
+    ActionChunk,
+    Compression,
+    Error,
+    Observation,
+    ProtocolError,
+    ServerInfo,
+)
 from gendp_protocols.rpc import gendp_v1_pb2 as pb
 from gendp_protocols.rpc import gendp_v1_pb2_grpc as pb_grpc
 from gendp_protocols.rpc.convert import (
@@ -135,7 +143,9 @@ class GrpcPolicyClient:
         while time.monotonic() < deadline:
             try:
                 info = info_from_pb(
-                    self._stub.GetInfo(pb.GetInfoRequest(), timeout=max(0.1, deadline - time.monotonic()))
+                    self._stub.GetInfo(
+                        pb.GetInfoRequest(), timeout=max(0.1, deadline - time.monotonic())
+                    )
                 )
             except (grpc.RpcError, ProtocolError) as e:
                 last = e
@@ -180,7 +190,9 @@ class GrpcPolicyClient:
         except grpc.RpcError as e:
             if e.code() == grpc.StatusCode.DEADLINE_EXCEEDED and not _has_error(e):
                 self.counters["infer_timeouts"] += 1
-                raise TimeoutError(f"no reply from {self.target} within {timeout_s:.1f} s") from None
+                raise TimeoutError(
+                    f"no reply from {self.target} within {timeout_s:.1f} s"
+                ) from None
             raise ServerError(error_from_rpc(e)) from None
         chunk = chunk_from_pb(reply, self.max_bytes)
         with self._lock:
@@ -246,7 +258,9 @@ class GrpcPolicyClient:
                 self._alive = alive
                 if alive:
                     try:
-                        self._info = info_from_pb(self._stub.GetInfo(pb.GetInfoRequest(), timeout=1.0))
+                        self._info = info_from_pb(
+                            self._stub.GetInfo(pb.GetInfoRequest(), timeout=1.0)
+                        )
                     except grpc.RpcError:
                         pass
                 sid = self.server_id or self.target

@@ -163,6 +163,7 @@ class PolicyClient:
         self._latest: ActionChunk | None = None
         self._last_incompatible: IncompatibleServer | None = None
         self._handshaking: set[str] = set()
+        self._threads: list[threading.Thread] = []
         self._closed = False
 
         self._obs_pub = session.declare_publisher(
@@ -213,7 +214,8 @@ class PolicyClient:
     def connect(self, timeout_s: float = 10.0) -> ServerInfo:
         """Wait for a server and handshake with it.
 
-        Raises :class:`IncompatibleServer` if the only servers seen are incompatible, or
+        Tries every server whose token is present. Raises :class:`IncompatibleServer` as
+        soon as every present server has refused (protocol version, action space), or
         :class:`NoServer` if none answered within ``timeout_s``.
         """
         deadline = time.monotonic() + timeout_s
@@ -223,15 +225,20 @@ class PolicyClient:
                 if self._info is not None and self._info.server_id in self._alive_servers:
                     return self._info
                 candidates = sorted(self._candidates() - tried)
+            refused: IncompatibleServer | None = None
             for sid in candidates:
                 tried.add(sid)
                 try:
                     return self.handshake(sid, timeout_s=max(0.1, deadline - time.monotonic()))
-                except IncompatibleServer:
-                    if self.preferred_server_id is not None:
-                        raise
+                except IncompatibleServer as e:
+                    refused = e
                 except TimeoutError:
                     tried.discard(sid)  # token seen but no info reply yet: try again
+            if refused is not None:
+                with self._lock:
+                    every_alive_refused = self._candidates() <= tried
+                if every_alive_refused:
+                    raise refused
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 with self._lock:
@@ -247,8 +254,8 @@ class PolicyClient:
 
     def handshake(self, server_id: str, timeout_s: float = 2.0) -> ServerInfo:
         """Query ``server_id``'s info, check it and make it the current server."""
-        info = self._query_info(server_id, timeout_s)
         try:
+            info = self._query_info(server_id, timeout_s)
             check_compatible(info, self.accept_action_spaces)
         except IncompatibleServer as e:
             with self._lock:
@@ -278,7 +285,9 @@ class PolicyClient:
                 err = self._decode_error_payload(payload)
                 raise ServerError(err)
             try:
-                info = decode(reply.ok.payload.to_bytes(), expect=ServerInfo, max_bytes=self.max_bytes)
+                info = decode(
+                    reply.ok.payload.to_bytes(), expect=ServerInfo, max_bytes=self.max_bytes
+                )
             except ProtocolError as e:
                 if e.code == "version_mismatch":
                     raise IncompatibleServer(server_id, "protocol_version", e.detail) from None
@@ -330,7 +339,9 @@ class PolicyClient:
                 raise ServerError(self._decode_error_payload(reply.err.payload.to_bytes()))
             try:
                 msg = decode(
-                    reply.ok.payload.to_bytes(), expect=(ActionChunk, Error), max_bytes=self.max_bytes
+                    reply.ok.payload.to_bytes(),
+                    expect=(ActionChunk, Error),
+                    max_bytes=self.max_bytes,
                 )
             except ProtocolError as e:
                 self._count("malformed_reply")
@@ -342,16 +353,16 @@ class PolicyClient:
             self._record_chunk(msg)
             return msg
         self._count("infer_timeouts")
-        raise TimeoutError(
-            f"no reply on {self.keys.infer(self.robot_id)} within {timeout_s:.1f} s"
-        )
+        raise TimeoutError(f"no reply on {self.keys.infer(self.robot_id)} within {timeout_s:.1f} s")
 
     def _decode_error_payload(self, payload: bytes) -> Error:
         try:
             return decode(payload, expect=Error, max_bytes=self.max_bytes)
         except ProtocolError as e:
             text = payload[:200].decode("utf-8", "replace")
-            return Error(code="malformed", field=e.field, message=f"undecodable error reply: {text}")
+            return Error(
+                code="malformed", field=e.field, message=f"undecodable error reply: {text}"
+            )
 
     # ------------------------------------------------------------------ zenoh callbacks
     def _on_actions(self, sample: zenoh.Sample) -> None:
@@ -385,7 +396,10 @@ class PolicyClient:
                 )
             )
             return
-        if self.accept_action_spaces is not None and chunk.action_space not in self.accept_action_spaces:
+        if (
+            self.accept_action_spaces is not None
+            and chunk.action_space not in self.accept_action_spaces
+        ):
             self._count("refused_chunks")
             self._deliver_error(
                 Error(
@@ -409,7 +423,10 @@ class PolicyClient:
     def _record_chunk(self, chunk: ActionChunk) -> None:
         with self._lock:
             self._count("chunks")
-            if self._latest is None or chunk.obs_capture_time_ns >= self._latest.obs_capture_time_ns:
+            if (
+                self._latest is None
+                or chunk.obs_capture_time_ns >= self._latest.obs_capture_time_ns
+            ):
                 self._latest = chunk
 
     def _on_errors(self, sample: zenoh.Sample) -> None:
@@ -479,12 +496,15 @@ class PolicyClient:
             if server_id in self._handshaking or self._closed:
                 return
             self._handshaking.add(server_id)
-        threading.Thread(
+        thread = threading.Thread(
             target=self._background_handshake,
             args=(server_id,),
             name=f"gendp-handshake-{server_id}",
             daemon=True,
-        ).start()
+        )
+        with self._lock:
+            self._threads = [t for t in self._threads if t.is_alive()] + [thread]
+        thread.start()
 
     def _background_handshake(self, server_id: str) -> None:
         try:
@@ -515,12 +535,24 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
-        """Undeclare everything this client declared (the session stays open)."""
+        """Undeclare everything this client declared (the session stays open).
+
+        Close the client before its session."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-        for entity in (self._alive_sub, self._token, self._actions_sub, self._errors_sub, self._obs_pub):
+            threads = list(self._threads)
+        # a handshake still querying would make closing the session fail ("Already borrowed")
+        for t in threads:
+            t.join(timeout=5)
+        for entity in (
+            self._alive_sub,
+            self._token,
+            self._actions_sub,
+            self._errors_sub,
+            self._obs_pub,
+        ):
             try:
                 entity.undeclare()
             except Exception:  # session already closed

@@ -190,7 +190,9 @@ class ActionScheduler:
                 return self._hold(self._last_drop)
             if self.expiry_s is not None and t_ns - self._newest_capture_ns > self.expiry_s * 1e9:
                 return self._hold("stale")
-            active = sorted((s for s in self._chunks if s.start_ns <= t_ns), key=lambda s: s.age_key)
+            active = sorted(
+                (s for s in self._chunks if s.start_ns <= t_ns), key=lambda s: s.age_key
+            )
             if not active:
                 return self._hold("not_started")
             if self.mode == "latest":
@@ -233,5 +235,7 @@ class ActionScheduler:
         """How many ticks held, per reason (no_chunk, not_started, exhausted, expired, stale)."""
         with self._lock:
             return {
-                k.removeprefix("held_"): v for k, v in self.counters.items() if k.startswith("held_")
+                k.removeprefix("held_"): v
+                for k, v in self.counters.items()
+                if k.startswith("held_")
             }

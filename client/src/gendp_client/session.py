@@ -83,7 +83,9 @@ class SessionConfig(BaseModel):
     def _endpoints(cls, v: list[str]) -> list[str]:
         for e in v:
             if not _ENDPOINT.match(e):
-                raise ValueError(f"endpoint {e!r} is not 'PROTOCOL/ADDRESS' (e.g. tcp/127.0.0.1:7447)")
+                raise ValueError(
+                    f"endpoint {e!r} is not 'PROTOCOL/ADDRESS' (e.g. tcp/127.0.0.1:7447)"
+                )
         return v
 
     # ------------------------------------------------------------------ sources
