@@ -30,6 +30,7 @@ per-frame arrays are buffered and written every ``flush_every`` frames and at fi
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import re
@@ -44,6 +45,7 @@ import zarr
 from zarr.abc.codec import ArrayBytesCodec
 from zarr.codecs import BloscCodec, BloscShuffle, BytesCodec, ZstdCodec
 from zarr.core.buffer import Buffer, NDBuffer
+from zarr.core.sync import sync
 
 from gendp_protocols.messages import CameraFrame, Observation, Proprio
 
@@ -91,24 +93,40 @@ class JpegCodec(ArrayBytesCodec):
         if chunks is not None and (chunks[0] != 1 or tuple(chunks[1:]) != tuple(shape[1:])):
             raise ValueError(f"gendp_jpeg needs chunks of one whole frame, got {chunks}")
 
-    async def _decode_single(self, chunk_bytes: Buffer, chunk_spec: Any) -> NDBuffer:
+    def _decode_sync(self, chunk_bytes: Buffer, chunk_spec: Any) -> NDBuffer:
         import simplejpeg
 
         img = simplejpeg.decode_jpeg(chunk_bytes.to_bytes(), colorspace="RGB")
         return chunk_spec.prototype.nd_buffer.from_ndarray_like(img.reshape(chunk_spec.shape))
 
-    async def _encode_single(self, chunk_array: NDBuffer, chunk_spec: Any) -> Buffer | None:
+    def _encode_sync(self, chunk_array: NDBuffer, chunk_spec: Any) -> Buffer:
         import simplejpeg
 
         a = np.ascontiguousarray(chunk_array.as_numpy_array().reshape(chunk_spec.shape[1:]))
         data = simplejpeg.encode_jpeg(a, quality=self.quality, colorspace="RGB")
         return chunk_spec.prototype.buffer.from_bytes(data)
 
+    # simplejpeg releases the GIL: run in threads so cameras encode/decode in parallel.
+    async def _decode_single(self, chunk_bytes: Buffer, chunk_spec: Any) -> NDBuffer:
+        return await asyncio.to_thread(self._decode_sync, chunk_bytes, chunk_spec)
+
+    async def _encode_single(self, chunk_array: NDBuffer, chunk_spec: Any) -> Buffer | None:
+        return await asyncio.to_thread(self._encode_sync, chunk_array, chunk_spec)
+
     def compute_encoded_size(self, input_byte_length: int, _chunk_spec: Any) -> int:
         raise NotImplementedError("JPEG size is data dependent")
 
 
 zarr.registry.register_codec("gendp_jpeg", JpegCodec)
+
+
+def _gather(coroutines: list[Any]) -> list[Any]:
+    """Run zarr reads/writes of several arrays concurrently (one frame of every camera)."""
+
+    async def run() -> list[Any]:
+        return list(await asyncio.gather(*coroutines))
+
+    return sync(run())
 
 
 @dataclass(frozen=True)
@@ -217,11 +235,13 @@ class EpisodeWriter:
             for path, arr in self._arrays.items():
                 if _is_image(path):
                     arr.resize((self._capacity, *arr.shape[1:]))
+        writes = []
         for path, value in frame.items():
             if _is_image(path):
-                self._arrays[path][t] = value
+                writes.append(self._arrays[path].async_array.setitem(t, value))
             else:
                 self._pending[path].append(np.asarray(value))
+        _gather(writes)
         self.length += 1
         if self.length - self._flushed >= self._flush_every:
             self._flush()
@@ -401,6 +421,7 @@ class EpisodeStore:
             self.root = zarr.open_group(str(self.path), mode="a")
             self.root.attrs.put({"format": FORMAT, "format_version": FORMAT_VERSION})
         self._cache: dict[int, tuple[EpisodeInfo, zarr.Group]] = {}
+        self._small: dict[int, dict[str, np.ndarray]] = {}
 
     # -- writing -------------------------------------------------------------------
     def begin_episode(self, meta: dict[str, Any] | None = None) -> EpisodeWriter:
@@ -489,6 +510,20 @@ class EpisodeStore:
         self._cache[int(index)] = entry
         return entry
 
+    def _small_arrays(self, index: int) -> dict[str, np.ndarray]:
+        """Every per-frame array except images, read once per episode (finished
+        episodes never change): {"actions": (T, D), "cameras/c0/K": (T, 3, 3), ...}."""
+        if index not in self._small:
+            _, g = self._episode(index)
+            paths = ["capture_time_ns", "seq", "actions"]
+            paths += [f"proprio/{n}" for n in _PROPRIO_FIELDS]
+            for name in self.info(index).cameras:
+                paths += [f"cameras/{name}/{k}" for k in ("K", "T_world_camera", "capture_time_ns")]
+            present = [p for p in paths if p in g]
+            values = _gather([g[p].async_array.getitem(slice(None)) for p in present])
+            self._small[index] = dict(zip(present, values))
+        return self._small[index]
+
     def _frame_index(self, info: EpisodeInfo, t: int) -> int:
         if not -info.length <= t < info.length:
             raise IndexError(
@@ -508,24 +543,24 @@ class EpisodeStore:
     # -- reading -------------------------------------------------------------------
     def actions(self, index: int) -> np.ndarray:
         """(T, D) float32 actions of an episode."""
-        info, g = self._episode(index)
-        if "actions" not in g:
+        small = self._small_arrays(index)
+        if "actions" not in small:
             raise KeyError(f"episode {index} was recorded without actions")
-        return g["actions"][:]
+        return small["actions"].copy()
 
     def proprio(self, index: int, name: str = "joint_pos") -> np.ndarray:
         """(T, J) joint positions, or another proprio field: ``ee_pose`` (T, A, 4, 4),
         ``gripper`` (T, A), ``T_world_base`` (T, A, 4, 4)."""
         if name not in _PROPRIO_FIELDS:
             raise KeyError(f"proprio field {name!r} (known: {', '.join(_PROPRIO_FIELDS)})")
-        info, g = self._episode(index)
-        if f"proprio/{name}" not in g:
+        small = self._small_arrays(index)
+        if f"proprio/{name}" not in small:
             raise KeyError(f"episode {index} was recorded without proprio.{name}")
-        return g[f"proprio/{name}"][:]
+        return small[f"proprio/{name}"].copy()
 
     def capture_times(self, index: int) -> np.ndarray:
         """(T,) int64 observation capture times in ns."""
-        return self._episode(index)[1]["capture_time_ns"][:]
+        return self._small_arrays(index)["capture_time_ns"].copy()
 
     def read_camera(
         self, index: int, camera: str, start: int = 0, stop: int | None = None
@@ -536,34 +571,50 @@ class EpisodeStore:
         if camera not in info.cameras:
             raise KeyError(f"camera {camera!r} not in episode {index} (has {info.cameras})")
         sl = self._window(info, start, stop)
-        c = g[f"cameras/{camera}"]
-        return {k: c[k][sl] for k in ("color", "depth", "K", "T_world_camera", "capture_time_ns")}
+        p = f"cameras/{camera}"
+        color, depth = _gather([g[f"{p}/{k}"].async_array.getitem(sl) for k in ("color", "depth")])
+        small = self._small_arrays(index)
+        out = {"color": color, "depth": depth}
+        out.update(
+            {k: small[f"{p}/{k}"][sl].copy() for k in ("K", "T_world_camera", "capture_time_ns")}
+        )
+        return out
 
     def read_observation(self, index: int, t: int) -> Observation:
         """Frame ``t`` of an episode as the Observation that was recorded (colour
         JPEG-decoded when stored as JPEG); its action, if any, is ``demo_action``."""
         info, g = self._episode(index)
         t = self._frame_index(info, t)
+        small = self._small_arrays(index)
+        images = _gather(
+            [
+                g[f"cameras/{name}/{k}"].async_array.getitem(t)
+                for name in info.cameras
+                for k in ("color", "depth")
+            ]
+        )
         cams = []
-        for name in info.cameras:
-            c = g[f"cameras/{name}"]
+        for i, name in enumerate(info.cameras):
+            p = f"cameras/{name}"
             cams.append(
                 CameraFrame(
                     name=name,
-                    capture_time_ns=int(c["capture_time_ns"][t]),
-                    color=c["color"][t],
-                    depth=c["depth"][t],
-                    K=c["K"][t],
-                    T_world_camera=c["T_world_camera"][t],
+                    capture_time_ns=int(small[f"{p}/capture_time_ns"][t]),
+                    color=images[2 * i],
+                    depth=images[2 * i + 1],
+                    K=small[f"{p}/K"][t].copy(),
+                    T_world_camera=small[f"{p}/T_world_camera"][t].copy(),
                 )
             )
-        proprio = {n: g[f"proprio/{n}"][t] for n in _PROPRIO_FIELDS if f"proprio/{n}" in g}
-        action = g["actions"][t] if "actions" in g else None
+        proprio = {
+            n: small[f"proprio/{n}"][t].copy() for n in _PROPRIO_FIELDS if f"proprio/{n}" in small
+        }
+        action = small["actions"][t].copy() if "actions" in small else None
         return Observation(
             robot_id=info.robot_id or "unknown",
             episode_id=info.episode_id or info.name,
-            seq=int(g["seq"][t]),
-            capture_time_ns=int(g["capture_time_ns"][t]),
+            seq=int(small["seq"][t]),
+            capture_time_ns=int(small["capture_time_ns"][t]),
             cameras=cams,
             proprio=Proprio(**proprio),
             demo_action=action,
