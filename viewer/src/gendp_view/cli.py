@@ -172,9 +172,14 @@ def _run(args: argparse.Namespace, sink: Sink) -> int:
             print(f"gendp-view: {e}", file=sys.stderr)
             return 2
         rec = open_recording(sink, f"episode {store.name}:{index}")
-        n = replay_episode(ViewLogger(rec, args.jpeg_quality), store, index, args.action_space)
+        try:
+            n = replay_episode(ViewLogger(rec, args.jpeg_quality), store, index, args.action_space)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"gendp-view: {e}", file=sys.stderr)
+            return 2
+        finally:
+            rec.disconnect()
         print(f"gendp-view: replayed {n} steps of {store}:{index}", flush=True)
-        rec.disconnect()
         return 0
     rec = open_recording(sink, f"live {args.robot}")
     try:

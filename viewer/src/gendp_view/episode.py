@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import rerun as rr
 from gendp_protocols.messages import ACTION_SPACES
 from tqdm import tqdm
 
@@ -41,20 +42,32 @@ def replay_episode(
     Returns the number of steps logged."""
     from gendp_protocols.episodes import EpisodeStore
 
-    store = EpisodeStore(store_path)
+    store = EpisodeStore(store_path, mode="r")
     infos = {e.index: e for e in store.episodes()}
     if index not in infos:
         known = ", ".join(str(i) for i in sorted(infos)) or "none"
         raise ValueError(f"episode {index} is not in {store_path} (finished episodes: {known})")
     info = infos[index]
-    actions = np.asarray(store.actions(index))
-    action_space = action_space or guess_action_space(dict(info.meta), actions.shape[-1])
+    try:
+        actions = np.asarray(store.actions(index))
+    except KeyError:  # recorded without actions (e.g. observation-only)
+        actions = np.zeros((0, 0), np.float32)
+    action_space = (
+        action_space
+        or info.action_space
+        or (guess_action_space(dict(info.meta), actions.shape[-1]) if actions.size else None)
+    )
     first = store.read_observation(index, 0)
     logger.log_proprio_base(first)
     if action_space is not None and actions.size:
         logger.log_trajectory("world/episode/actions", actions, action_space)
-    steps = range(info.length)
-    for t in tqdm(steps, desc=f"episode {index}", unit="step", disable=not progress):
+    logger.set_time(first.capture_time_ns, first.seq)
+    outcome = {True: "success", False: "failure", None: "no outcome"}[info.success]
+    logger.rec.log(
+        "episode",
+        rr.TextLog(f"episode {index} ({info.episode_id}, {outcome}): {info.meta}", level="INFO"),
+    )
+    for t in tqdm(range(info.length), desc=f"episode {index}", unit="step", disable=not progress):
         obs = first if t == 0 else store.read_observation(index, t)
         logger.log_observation(obs)
         if t < len(actions):
