@@ -190,6 +190,7 @@ def render_board_view(
     T_board_camera: np.ndarray,
     size: tuple[int, int] = (480, 640),
     px_per_square: int = 120,
+    supersample: int = 4,
 ) -> np.ndarray:
     """A synthetic (H, W, 3) uint8 RGB image of the board seen from ``T_board_camera``.
 
@@ -206,12 +207,19 @@ def render_board_view(
     s = board_cfg.square_m / px_per_square
     o = -(margin - 0.5) * s
     S = np.array([[s, 0, o], [0, s, o], [0, 0, 1]])
+    # Render at ``supersample`` x the resolution and area-average down (anti-aliasing, like
+    # a real sensor integrating over each pixel). Pixel centres: x_f = f * x + (f - 1) / 2.
+    f = supersample
+    Kf = np.array(K, dtype=np.float64) * [[f], [f], [1]]
+    Kf[0, 2] += (f - 1) / 2
+    Kf[1, 2] += (f - 1) / 2
     T_cb = np.linalg.inv(T_board_camera)
-    H = K @ np.column_stack([T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]]) @ S
+    H = Kf @ np.column_stack([T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]]) @ S
     h, w = size
-    warped = cv2.warpPerspective(
-        img, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=180
+    big = cv2.warpPerspective(
+        img, H, (w * f, h * f), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=180
     )
+    warped = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
     return np.repeat(warped[..., None], 3, axis=2)
 
 

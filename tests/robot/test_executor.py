@@ -1,0 +1,136 @@
+"""The 50 Hz executor on the fake arms: execution, refusals, holds, emergency stop."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from gendp_protocols.messages import ActionChunk
+
+from gendp_robot.estop import EStop
+from gendp_robot.runner import build_executor, wait_for
+
+from .test_safety import BASES
+
+
+def make_chunk(q0: np.ndarray, deltas: np.ndarray, dt: float = 0.1, lead_s: float = 0.05, **kw) -> ActionChunk:
+    """Chunk of len(deltas) steps: q0 + delta_i on the waist of the left arm."""
+    now = time.time_ns()
+    a = np.tile(q0, (len(deltas), 1))
+    a[:, 0] += deltas
+    fields = dict(
+        robot_id="r", obs_seq=1, obs_capture_time_ns=now, start_time_ns=now + round(lead_s * 1e9),
+        dt=dt, actions=a.astype(np.float32), action_space="joint_pos",
+    )
+    fields.update(kw)
+    return ActionChunk(**fields)
+
+
+@pytest.fixture
+def executor(fake_cfg, rig):
+    estop = EStop(hold_s=0.2)
+    alive = {"server": True}
+    ex = build_executor(fake_cfg, rig, BASES, estop, server_alive=lambda: alive["server"])
+    ex.alive = alive
+    ex.start()
+    yield ex
+    ex.stop()
+
+
+def test_executes_interpolated_chunk(executor) -> None:
+    q0 = executor.present_state()
+    deltas = np.linspace(0.02, 0.16, 8)
+    assert executor.admit_now(make_chunk(q0, deltas))
+    time.sleep(0.1 + 0.1 * 4)
+    mid = executor.command.copy()
+    assert 0.02 < mid[0] - q0[0] < 0.16  # interpolating, not jumping to the end
+    assert wait_for(lambda: abs(executor.present_state()[0] - (q0[0] + 0.16)) < 0.01, 2.0)
+    assert executor.executed_ticks >= 30  # 0.7 s of chunk at 50 Hz
+    assert np.allclose(executor.present_state()[1:], q0[1:], atol=0.01)
+
+
+def test_jump_chunk_refused_and_arm_holds(executor, caplog) -> None:
+    q0 = executor.present_state()
+    deltas = np.array([0.01, 0.02, 1.2, 1.2])  # waist swings the gripper ~0.5 m in one step
+    assert not executor.admit_now(make_chunk(q0, deltas))
+    assert executor.refusals.snapshot()["ee_jump"] == 1
+    assert "ee_jump" in caplog.text
+    time.sleep(0.3)
+    assert np.allclose(executor.present_state(), q0, atol=0.005)
+    assert executor.refusals.snapshot().get("hold_no_chunk", 0) > 5
+
+
+def test_step_past_joint_change_limit_is_clamped(executor) -> None:
+    q0 = executor.present_state()
+    # A 0.09 rad step (small enough for the 0.1 m gate) due at the chunk's first control
+    # tick: the limiter caps it at 0.05 rad per tick, and the next tick completes it.
+    c = make_chunk(q0, np.full(10, 0.09), dt=0.02)
+    assert executor.admit_now(c)
+    assert wait_for(lambda: executor.refusals.snapshot().get("max_joint_step", 0) >= 1, 1.0)
+    assert wait_for(lambda: abs(executor.command[0] - (q0[0] + 0.09)) < 1e-6, 1.0)
+    assert executor.refusals.snapshot()["max_joint_step"] == 1
+
+
+def test_expired_chunk_holds(executor) -> None:
+    q0 = executor.present_state()
+    now = time.time_ns()
+    c = make_chunk(q0, np.linspace(0.05, 0.4, 8), lead_s=0.2, expires_time_ns=now + 50_000_000)
+    assert executor.admit_now(c)  # admitted, but it expires before its first action is due
+    time.sleep(0.6)
+    holds = executor.scheduler.hold_counts()
+    assert holds.get("expired", 0) > 0
+    assert executor.executed_ticks == 0
+    assert np.allclose(executor.present_state(), q0, atol=0.005)
+
+
+def test_stale_chunk_holds(executor) -> None:
+    q0 = executor.present_state()
+    old = time.time_ns() - 3_000_000_000  # observation 3 s old: past chunk_expiry_s = 1 s
+    c = make_chunk(q0, np.linspace(0.05, 0.4, 8), obs_capture_time_ns=old)
+    executor.admit_now(c)
+    time.sleep(0.3)
+    assert executor.scheduler.hold_counts().get("stale", 0) > 0
+    assert executor.executed_ticks == 0
+    assert np.allclose(executor.present_state(), q0, atol=0.005)
+
+
+def test_lost_server_holds_mid_chunk(executor) -> None:
+    q0 = executor.present_state()
+    assert executor.admit_now(make_chunk(q0, np.linspace(0.02, 0.3, 15)))
+    time.sleep(0.4)
+    executor.alive["server"] = False
+    time.sleep(0.05)
+    held = executor.command.copy()
+    time.sleep(0.4)
+    assert np.array_equal(executor.command, held)
+    assert abs(executor.present_state()[0] - held[0]) < 0.005
+    assert held[0] - q0[0] < 0.2  # stopped well before the chunk's end
+    assert executor.refusals.snapshot()["hold_server_lost"] > 10
+    assert executor.scheduler.num_chunks == 0  # chunks of a lost server are dropped
+
+
+def test_estop_signal_holds_then_disables_torque(executor, rig) -> None:
+    estop = executor.estop
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGUSR1)}
+    try:
+        estop.install_signal_handlers()
+        q0 = executor.present_state()
+        assert executor.admit_now(make_chunk(q0, np.linspace(0.02, 0.3, 15)))
+        time.sleep(0.2)
+        os.kill(os.getpid(), signal.SIGUSR1)
+        assert wait_for(lambda: estop.triggered, 1.0)
+        assert estop.reason == "signal SIGUSR1"
+        t_stop = time.monotonic()
+        assert wait_for(lambda: executor.torque_disabled, 2.0)
+        assert time.monotonic() - t_stop >= estop.hold_s * 0.8  # held first
+        executor.join(1.0)
+        assert not executor.running
+        assert not rig.puppet_torque().any()  # read back from the servos
+        held = executor.command.copy()
+        assert held[0] - q0[0] < 0.15
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
