@@ -1,0 +1,109 @@
+"""Teleoperated recording into the episode store, then replay of cameras and arms from it."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gendp_protocols.episodes import EpisodeStore
+
+from gendp_robot.arms import control_table as ct
+from gendp_robot.estop import EStop
+from gendp_robot.fake.realsense import FakeRealSense
+from gendp_robot.hardware import fake_hardware
+from gendp_robot.keys import KeyReader
+from gendp_robot.replay import replay_actions
+from gendp_robot.runner import build_executor
+from gendp_robot.teleop import TeleopRecorder
+from gendp_robot.cameras.capture import CameraRig
+
+from .test_safety import BASES
+
+
+def move_leaders_by_hand(hw, amplitude_rad: float = 0.25, hz: float = 0.5) -> None:
+    """The operator: leader waists swing, grippers open and close (torque is off on leaders)."""
+    t0 = time.monotonic()
+    for arm in hw.config.arms:
+        chain = hw.fake_network.chains[arm.leader.port]
+        waist, gripper = chain.servos[arm.leader.ids[0]], chain.servos[arm.leader.ids[6]]
+        w0, g0 = waist.position, gripper.position
+        waist.hand = lambda t, w0=w0: w0 + amplitude_rad / ct.RAD_PER_TICK * math.sin(2 * math.pi * hz * (t - t0))
+        gripper.hand = lambda t, g0=g0: g0 + 0.2 / ct.RAD_PER_TICK * math.sin(2 * math.pi * hz * (t - t0))
+
+
+def press(keys: KeyReader, schedule: list[tuple[float, str]]) -> threading.Thread:
+    def run() -> None:
+        t0 = time.monotonic()
+        for at, key in schedule:
+            time.sleep(max(0.0, t0 + at - time.monotonic()))
+            keys.put(key)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path) -> None:
+    fake_cfg.control.record_every = 5  # 10 Hz episodes from the 50 Hz loop
+    hw = fake_hardware(fake_cfg)
+    rig, cams = hw.arms(), hw.cameras()
+    rig.connect()
+    cams.start()
+    move_leaders_by_hand(hw)
+    store_path = tmp_path / "episodes.zarr"
+    store = EpisodeStore(store_path)
+    keys = KeyReader()
+    rec = TeleopRecorder(fake_cfg, rig, cams, store, keys, EStop(), BASES, task="swing")
+    # s: start; s: stop (success); s ... f: failed; s ... d: discard; q: quit
+    press(keys, [(0.1, "s"), (1.6, "s"), (1.8, "s"), (2.4, "f"), (2.6, "s"), (2.9, "d"), (3.1, "q")])
+    try:
+        summary = rec.run(duration_s=10.0)
+    finally:
+        cams.stop()
+    assert [s for _, s in summary.finished] == [True, False]
+    assert summary.discarded == 1
+    episodes = EpisodeStore(store_path, mode="r").episodes()
+    assert [e.success for e in episodes] == [True, False]  # the discarded one is not listed
+    ep = episodes[0]
+    assert 12 <= ep.length <= 16  # ~1.5 s at 10 Hz
+    assert ep.meta["task"] == "swing" and ep.meta["source"] == "teleop"
+    assert sorted(ep.cameras) == ["cam0", "cam1"]
+    actions = store.actions(ep.index)
+    proprio = store.proprio(ep.index)
+    assert actions.shape == (ep.length, 14) and proprio.shape == (ep.length, 14)
+    assert np.ptp(actions[:, 0]) > 0.1  # the leader waist swung
+    # the puppet followed the leader while recording (50 Hz mirroring, one step behind)
+    assert np.abs(proprio[:, 0] - actions[:, 0]).max() < 0.06
+    times = store.capture_times(ep.index)
+    assert np.all(np.diff(times) > 0)
+    assert np.median(np.diff(times)) * 1e-9 == pytest.approx(0.1, abs=0.04)
+
+    # Replay the arms: the recorded leader actions through the safe executor.
+    rig.set_puppet_torque(True)
+    estop = EStop()
+    ex = build_executor(fake_cfg, rig, BASES, estop, expiry_s=None)
+    ex.start()
+    try:
+        states, _ = replay_actions(ex, actions.astype(np.float64), dt=0.1, approach_s=0.6)
+    finally:
+        ex.stop()
+    assert np.abs(states[:, 0] - actions[:, 0]).max() < 0.03
+    assert np.abs(states[:, 6] - actions[:, 6]).max() < 0.03
+    assert ex.refusals.snapshot().get("ee_jump", 0) == 0
+
+    # Replay the cameras: the fake RealSense serves the stored frames.
+    driver = FakeRealSense([c.serial for c in fake_cfg.cameras], replay=store_path, replay_episode=ep.index)
+    replay_cams = CameraRig(driver, fake_cfg.cameras)
+    replay_cams.start()
+    try:
+        frame = replay_cams.frames()[0]
+        stored = [store.read_observation(ep.index, t).camera("cam0") for t in range(ep.length)]
+        assert any(np.array_equal(frame.color, s.color) for s in stored)
+        assert any(np.array_equal(frame.depth, s.depth) for s in stored)
+    finally:
+        replay_cams.stop()
+        rig.close()
