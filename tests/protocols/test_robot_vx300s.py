@@ -96,3 +96,34 @@ def test_gripper_points_open_wider_than_closed() -> None:
     tip = lambda p: p[np.abs(p[:, 0] - 0.1) < 0.02]  # noqa: E731  points near the ee plane
     assert np.ptp(tip(open_pts)[:, 1]) > np.ptp(tip(closed_pts)[:, 1]) + 0.05
     assert np.linalg.norm(tip(closed_pts) - T[:3, 3], axis=1).min() < 0.01
+
+
+def test_closed_form_candidates_contain_the_true_joints() -> None:
+    rng = np.random.default_rng(7)
+    lo, hi = vx300s.JOINT_LIMITS.T
+    for _ in range(50):
+        q_true = rng.uniform(lo * 0.9, hi * 0.9)
+        candidates = vx300s.analytic_ik_candidates(vx300s.forward_kinematics(q_true))
+        assert min(np.abs(c - q_true).max() for c in candidates) < 1e-6
+        for c in candidates:
+            np.testing.assert_allclose(
+                vx300s.forward_kinematics(c), vx300s.forward_kinematics(q_true), atol=1e-6
+            )
+
+
+def test_inverse_kinematics_follows_a_path_continuously() -> None:
+    """Small target steps give small joint steps (no branch jumps)."""
+    q = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])
+    T0 = vx300s.forward_kinematics(q)
+    down = np.array([[0, 0, 1.0], [0, 1.0, 0], [-1.0, 0, 0]])  # gripper x pointing down
+    for s in np.linspace(0, 1, 40)[1:]:
+        T = np.eye(4)
+        T[:3, 3] = (1 - s) * T0[:3, 3] + s * np.array([0.4, -0.1, 0.1])
+        # interpolate the orientation about y
+        a = s * np.pi / 2
+        T[:3, :3] = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        q_next, ok = vx300s.inverse_kinematics(T, q)
+        assert ok
+        assert np.abs(q_next - q).max() < 0.3
+        q = q_next
+    np.testing.assert_allclose(vx300s.forward_kinematics(q)[:3, :3], down, atol=2e-3)

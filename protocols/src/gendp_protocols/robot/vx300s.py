@@ -180,6 +180,63 @@ def _rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
     return angle * v / (2.0 * np.sin(angle))
 
 
+WRIST_TO_EE_M = JOINT_OFFSETS[5, 0] + EE_OFFSET_M
+"""The three wrist axes meet at the wrist_link origin (a spherical wrist), this far behind the ee."""
+
+
+def _wrap_candidates(angle: float, lo: float, hi: float) -> list[float]:
+    return [a for a in (angle - 2 * np.pi, angle, angle + 2 * np.pi) if lo - 1e-9 <= a <= hi + 1e-9]
+
+
+def analytic_ik_candidates(T_base_ee: np.ndarray) -> list[np.ndarray]:
+    """Closed-form solutions (each (6,)) within JOINT_LIMITS, from the spherical wrist.
+
+    Waist from the wrist centre's azimuth (and its flip), shoulder and elbow from the
+    planar two-link problem (elbow up/down), wrist from an X-Y-X Euler decomposition
+    (both signs). Empty when the pose is out of reach.
+    """
+    T = np.asarray(T_base_ee, dtype=np.float64)
+    p_w = T[:3, 3] - T[:3, 0] * WRIST_TO_EE_M
+    a = np.array([JOINT_OFFSETS[2, 0], JOINT_OFFSETS[2, 2]])  # upper arm (x, z)
+    b_len = JOINT_OFFSETS[3, 0] + JOINT_OFFSETS[4, 0]  # forearm to the wrist centre
+    rho = float(np.linalg.norm(a))
+    phi = float(np.arctan2(a[1], a[0]))
+    z = p_w[2] - JOINT_OFFSETS[0, 2] - JOINT_OFFSETS[1, 2]
+    r_xy = float(np.hypot(p_w[0], p_w[1]))
+    out: list[np.ndarray] = []
+    lim = JOINT_LIMITS
+    for q0, r in ((np.arctan2(p_w[1], p_w[0]), r_xy), (np.arctan2(p_w[1], p_w[0]) + np.pi, -r_xy)):
+        w = np.array([r, z])
+        c = (w @ w - a @ a - b_len**2) / (2 * b_len * rho)
+        if abs(c) > 1.0:
+            continue
+        for sign in (1.0, -1.0):
+            q2 = sign * np.arccos(c) - phi
+            v = a + b_len * np.array([np.cos(q2), -np.sin(q2)])
+            q1 = np.arctan2(v[1], v[0]) - np.arctan2(w[1], w[0])
+            q1 = (q1 + np.pi) % (2 * np.pi) - np.pi
+            R04 = _rot(JOINT_AXES[0], np.array(q0)) @ _rot(JOINT_AXES[1], np.array(q1 + q2))
+            M = R04.T @ T[:3, :3]
+            q4 = float(np.arccos(np.clip(M[0, 0], -1.0, 1.0)))
+            sb = np.sin(q4)
+            if abs(sb) < 1e-6:
+                wrist = [(0.0, q4, float(np.arctan2(M[2, 1], M[1, 1])))]
+            else:
+                q3 = float(np.arctan2(M[1, 0] / sb, -M[2, 0] / sb))
+                q5 = float(np.arctan2(M[0, 1] / sb, M[0, 2] / sb))
+                wrist = [(q3, q4, q5), (q3 + np.pi, -q4, q5 + np.pi)]
+            for q3, q4_, q5 in wrist:
+                for j0 in _wrap_candidates(q0, *lim[0]):
+                    if not (lim[1, 0] <= q1 <= lim[1, 1] and lim[2, 0] <= q2 <= lim[2, 1]):
+                        continue
+                    if not lim[4, 0] <= q4_ <= lim[4, 1]:
+                        continue
+                    for j3 in _wrap_candidates((q3 + np.pi) % (2 * np.pi) - np.pi, *lim[3]):
+                        for j5 in _wrap_candidates((q5 + np.pi) % (2 * np.pi) - np.pi, *lim[5]):
+                            out.append(np.array([j0, q1, q2, j3, q4_, j5]))
+    return out
+
+
 def inverse_kinematics(
     T_base_ee: np.ndarray,
     q_init: np.ndarray,
@@ -190,15 +247,16 @@ def inverse_kinematics(
     damping: float = 0.05,
     max_step: float = 0.3,
     rot_weight: float = 0.3,
-    restarts: int = 4,
+    restarts: int = 2,
     seed: int = 0,
 ) -> tuple[np.ndarray, bool]:
     """Joint positions (6,) reaching the ee pose (4, 4) (base frame), and whether it converged.
 
-    Damped least squares from ``q_init`` (6,), clamped to JOINT_LIMITS every step; if it
-    does not converge, retries from ``restarts`` deterministic random starts near
-    ``q_init`` and returns the best. ``rot_weight`` (m/rad) trades orientation against
-    position error during the iterations (the tolerances are applied separately).
+    Seeds: the closed-form solution nearest to ``q_init`` (6,) (so a stream of nearby
+    targets gives a continuous joint path), then ``q_init`` itself, then ``restarts``
+    deterministic random starts near it. From each seed, damped least squares clamped
+    to JOINT_LIMITS every step; the first converged result is returned, else the best.
+    ``rot_weight`` (m/rad) trades orientation against position error while iterating.
     """
     T_t = np.asarray(T_base_ee, dtype=np.float64)
     if T_t.shape != (4, 4):
@@ -206,9 +264,14 @@ def inverse_kinematics(
     q0 = np.clip(np.asarray(q_init, dtype=np.float64).reshape(6), *JOINT_LIMITS.T)
     rng = np.random.default_rng(seed)
     W = np.diag([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
+    seeds = []
+    candidates = analytic_ik_candidates(T_t)
+    if candidates:
+        seeds.append(min(candidates, key=lambda c: float(np.abs(c - q0).sum())))
+    seeds.append(q0)
+    seeds += [np.clip(q0 + rng.normal(0, 0.6, 6), *JOINT_LIMITS.T) for _ in range(restarts)]
     best_q, best_cost = q0, np.inf
-    for attempt in range(restarts + 1):
-        q = q0 if attempt == 0 else np.clip(q0 + rng.normal(0, 0.6, 6), *JOINT_LIMITS.T)
+    for q in seeds:
         for _ in range(max_iters):
             T = forward_kinematics(q)
             e_pos = T_t[:3, 3] - T[:3, 3]
