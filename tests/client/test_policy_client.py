@@ -256,3 +256,17 @@ def test_rehandshake_refusal_is_reported_through_on_error(
 def test_rejects_unknown_accepted_action_space(client_session: zenoh.Session) -> None:
     with pytest.raises(ValueError, match="accept_action_spaces"):
         PolicyClient(client_session, ROBOT, accept_action_spaces=["torque"])
+
+
+def test_wait_ready_polls_until_the_server_is_ready(
+    server_session: zenoh.Session, client_session: zenoh.Session
+) -> None:
+    server = FakeServer(server_session, "srv-warm")
+    server.info = server.info.model_copy(update={"state": "warming"})
+    with PolicyClient(client_session, ROBOT) as c:
+        assert c.connect(timeout_s=5).state == "warming"
+        with pytest.raises(NoServer, match="still 'warming'"):
+            c.wait_ready(timeout_s=0.5, poll_s=0.1)
+        server.info = server.info.model_copy(update={"state": "ready"})
+        assert c.wait_ready(timeout_s=5, poll_s=0.1).state == "ready"
+    server.close()

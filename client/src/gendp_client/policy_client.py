@@ -277,6 +277,23 @@ class PolicyClient:
             raise NoServer("refresh_info: no server handshaken yet; call connect() first")
         return self.handshake(sid, timeout_s)
 
+    def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.5) -> ServerInfo:
+        """Connect if needed, then poll the server's info until its state is ``ready``
+        (a server reports ``starting``/``warming`` while it loads and warms up)."""
+        deadline = time.monotonic() + timeout_s
+        info = self.connect(timeout_s)
+        while info.state != "ready":
+            if time.monotonic() + poll_s > deadline:
+                raise NoServer(
+                    f"server {info.server_id!r} is still {info.state!r} after {timeout_s:.1f} s"
+                )
+            time.sleep(poll_s)
+            try:
+                info = self.refresh_info(timeout_s=max(0.1, min(2.0, deadline - time.monotonic())))
+            except TimeoutError:
+                info = self.connect(max(0.1, deadline - time.monotonic()))
+        return info
+
     def _query_info(self, server_id: str, timeout_s: float) -> ServerInfo:
         replies = self.session.get(self.keys.server_info(server_id), timeout=timeout_s)
         for reply in replies:
