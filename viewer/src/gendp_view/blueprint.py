@@ -33,6 +33,6 @@ def default_blueprint(cameras: list[str] | None = None) -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Vertical(top, bottom, row_shares=[3, 2]),
-        rrb.TimePanel(timeline=CAPTURE_TIMELINE),
+        rrb.TimePanel(timeline=CAPTURE_TIMELINE, state="collapsed"),
         collapse_panels=True,
     )
