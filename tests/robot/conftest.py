@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-
 from gendp_robot.arms.rig import ArmRig
 from gendp_robot.config import RobotConfig, fake_config
 from gendp_robot.hardware import Hardware, fake_hardware

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from gendp_robot import cli
 from gendp_robot.calibration import (
     BoardConfig,
@@ -50,7 +49,10 @@ def test_recovers_known_camera_pose(eye: np.ndarray, target: np.ndarray) -> None
 
 def test_no_board_no_detection() -> None:
     rng = np.random.default_rng(0)
-    assert detect_board(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), BoardConfig().board()) is None
+    assert (
+        detect_board(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), BoardConfig().board())
+        is None
+    )
 
 
 def test_base_from_touch_points_recovers_rigid_transform() -> None:

@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-
 from gendp_robot.cameras.capture import CameraRig
 from gendp_robot.cameras.clock import ClockOffsetEstimator
 from gendp_robot.config import CameraConfig
@@ -52,7 +51,9 @@ def test_capture_applies_settings_and_stamps_host_time() -> None:
             # Host-clock capture time: within the base USB latency of the true exposure.
             dev = driver.opened[cap.config.serial]
             true = list(dev.true_capture_ns.values())
-            err_ms = (frame.capture_time_ns - min(true, key=lambda t: abs(t - frame.capture_time_ns))) * 1e-6
+            err_ms = (
+                frame.capture_time_ns - min(true, key=lambda t: abs(t - frame.capture_time_ns))
+            ) * 1e-6
             assert -1.0 <= err_ms <= 5.0 + 3.0
             assert abs(frame.capture_time_ns - time.time_ns()) < 0.5e9
         # only the latest frame is kept: a new one replaces it

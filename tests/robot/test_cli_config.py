@@ -6,10 +6,9 @@ import json
 from pathlib import Path
 
 import pytest
-from pydantic import ValidationError
-
 from gendp_robot import cli
 from gendp_robot.config import RobotConfig, fake_config
+from pydantic import ValidationError
 
 
 def test_config_round_trip_and_errors_name_the_field(tmp_path: Path) -> None:
@@ -20,7 +19,10 @@ def test_config_round_trip_and_errors_name_the_field(tmp_path: Path) -> None:
     loaded = RobotConfig.load(path)
     assert loaded.cameras == cfg.cameras and loaded.arms == cfg.arms
     assert loaded.calibration_file == tmp_path / "cal.yaml"  # relative to the config file
-    assert loaded.cameras[0].color.exposure == 200 and loaded.cameras[0].depth.visual_preset == "high_density"
+    assert (
+        loaded.cameras[0].color.exposure == 200
+        and loaded.cameras[0].depth.visual_preset == "high_density"
+    )
     bad = cfg.model_dump(mode="json")
     bad["cameras"][1]["serial"] = bad["cameras"][0]["serial"]
     with pytest.raises(ValidationError, match="duplicate serial"):

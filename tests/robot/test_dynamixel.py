@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-
 from gendp_robot.arms import control_table as ct
 from gendp_robot.arms.arm import normalize_gripper, unnormalize_gripper
 from gendp_robot.arms.bus import DynamixelBus, DynamixelError

@@ -9,21 +9,27 @@ import time
 import numpy as np
 import pytest
 from gendp_protocols.messages import ActionChunk
-
 from gendp_robot.estop import EStop
 from gendp_robot.runner import build_executor, wait_for
 
 from .test_safety import BASES
 
 
-def make_chunk(q0: np.ndarray, deltas: np.ndarray, dt: float = 0.1, lead_s: float = 0.05, **kw) -> ActionChunk:
+def make_chunk(
+    q0: np.ndarray, deltas: np.ndarray, dt: float = 0.1, lead_s: float = 0.05, **kw
+) -> ActionChunk:
     """Chunk of len(deltas) steps: q0 + delta_i on the waist of the left arm."""
     now = time.time_ns()
     a = np.tile(q0, (len(deltas), 1))
     a[:, 0] += deltas
     fields = dict(
-        robot_id="r", obs_seq=1, obs_capture_time_ns=now, start_time_ns=now + round(lead_s * 1e9),
-        dt=dt, actions=a.astype(np.float32), action_space="joint_pos",
+        robot_id="r",
+        obs_seq=1,
+        obs_capture_time_ns=now,
+        start_time_ns=now + round(lead_s * 1e9),
+        dt=dt,
+        actions=a.astype(np.float32),
+        action_space="joint_pos",
     )
     fields.update(kw)
     return ActionChunk(**fields)

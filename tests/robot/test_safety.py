@@ -10,7 +10,6 @@ import pytest
 from gendp_protocols.messages import ActionChunk
 from gendp_protocols.robot import vx300s
 from gendp_protocols.rotations import ee_action_from_pose
-
 from gendp_robot.calibration import default_arm_bases
 from gendp_robot.config import SafetyConfig
 from gendp_robot.hardware import FAKE_START_RAD
@@ -23,8 +22,13 @@ Q0 = np.tile(np.append(FAKE_START_RAD, 0.5), 2)
 def chunk(actions: np.ndarray, space: str = "joint_pos") -> ActionChunk:
     now = time.time_ns()
     return ActionChunk(
-        robot_id="r", obs_seq=3, obs_capture_time_ns=now, start_time_ns=now, dt=0.1,
-        actions=actions.astype(np.float32), action_space=space,
+        robot_id="r",
+        obs_seq=3,
+        obs_capture_time_ns=now,
+        start_time_ns=now,
+        dt=0.1,
+        actions=actions.astype(np.float32),
+        action_space=space,
     )
 
 
@@ -48,7 +52,9 @@ def test_ee_jump_refused_logged_and_counted(where: str, caplog: pytest.LogCaptur
     a = small_steps()
     k = 0 if where == "first" else 4
     a[k:, 1] += 0.6  # shoulder: the gripper moves ~0.3 m in one step
-    jump = np.linalg.norm(np.diff(ee_positions_from_joints(np.vstack([Q0, a]), BASES), axis=0), axis=-1)
+    jump = np.linalg.norm(
+        np.diff(ee_positions_from_joints(np.vstack([Q0, a]), BASES), axis=0), axis=-1
+    )
     assert jump.max() > 0.1
     with caplog.at_level(logging.WARNING, logger="gendp_robot.safety"):
         assert gate.admit(chunk(a), Q0) is None

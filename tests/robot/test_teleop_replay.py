@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from gendp_protocols.episodes import EpisodeStore
-
 from gendp_robot.arms import control_table as ct
+from gendp_robot.cameras.capture import CameraRig
 from gendp_robot.estop import EStop
 from gendp_robot.fake.realsense import FakeRealSense
 from gendp_robot.hardware import fake_hardware
@@ -19,7 +19,6 @@ from gendp_robot.keys import KeyReader
 from gendp_robot.replay import replay_actions
 from gendp_robot.runner import build_executor
 from gendp_robot.teleop import TeleopRecorder
-from gendp_robot.cameras.capture import CameraRig
 
 from .test_safety import BASES
 
@@ -31,8 +30,12 @@ def move_leaders_by_hand(hw, amplitude_rad: float = 0.25, hz: float = 0.5) -> No
         chain = hw.fake_network.chains[arm.leader.port]
         waist, gripper = chain.servos[arm.leader.ids[0]], chain.servos[arm.leader.ids[6]]
         w0, g0 = waist.position, gripper.position
-        waist.hand = lambda t, w0=w0: w0 + amplitude_rad / ct.RAD_PER_TICK * math.sin(2 * math.pi * hz * (t - t0))
-        gripper.hand = lambda t, g0=g0: g0 + 0.2 / ct.RAD_PER_TICK * math.sin(2 * math.pi * hz * (t - t0))
+        waist.hand = lambda t, w0=w0: (
+            w0 + amplitude_rad / ct.RAD_PER_TICK * math.sin(2 * math.pi * hz * (t - t0))
+        )
+        gripper.hand = lambda t, g0=g0: (
+            g0 + 0.2 / ct.RAD_PER_TICK * math.sin(2 * math.pi * hz * (t - t0))
+        )
 
 
 def press(keys: KeyReader, schedule: list[tuple[float, str]]) -> threading.Thread:
@@ -59,7 +62,9 @@ def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path) -> None:
     keys = KeyReader()
     rec = TeleopRecorder(fake_cfg, rig, cams, store, keys, EStop(), BASES, task="swing")
     # s: start; s: stop (success); s ... f: failed; s ... d: discard; q: quit
-    press(keys, [(0.1, "s"), (1.6, "s"), (1.8, "s"), (2.4, "f"), (2.6, "s"), (2.9, "d"), (3.1, "q")])
+    press(
+        keys, [(0.1, "s"), (1.6, "s"), (1.8, "s"), (2.4, "f"), (2.6, "s"), (2.9, "d"), (3.1, "q")]
+    )
     try:
         summary = rec.run(duration_s=10.0)
     finally:
@@ -96,7 +101,9 @@ def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path) -> None:
     assert ex.refusals.snapshot().get("ee_jump", 0) == 0
 
     # Replay the cameras: the fake RealSense serves the stored frames.
-    driver = FakeRealSense([c.serial for c in fake_cfg.cameras], replay=store_path, replay_episode=ep.index)
+    driver = FakeRealSense(
+        [c.serial for c in fake_cfg.cameras], replay=store_path, replay_episode=ep.index
+    )
     replay_cams = CameraRig(driver, fake_cfg.cameras)
     replay_cams.start()
     try:

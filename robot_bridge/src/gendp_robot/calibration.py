@@ -217,7 +217,12 @@ def render_board_view(
     H = Kf @ np.column_stack([T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]]) @ S
     h, w = size
     big = cv2.warpPerspective(
-        img, H, (w * f, h * f), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=180
+        img,
+        H,
+        (w * f, h * f),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=180,
     )
     warped = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
     return np.repeat(warped[..., None], 3, axis=2)

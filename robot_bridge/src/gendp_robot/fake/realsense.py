@@ -54,7 +54,9 @@ class SyntheticScene:
 class BoardScene:
     """A ChArUco board seen from a fixed camera pose (for calibrating against the fake)."""
 
-    def __init__(self, board_cfg, K: np.ndarray, T_board_camera: np.ndarray, width: int, height: int):
+    def __init__(
+        self, board_cfg, K: np.ndarray, T_board_camera: np.ndarray, width: int, height: int
+    ):
         from gendp_robot.calibration import render_board_view
 
         self.color = render_board_view(board_cfg, K, T_board_camera, (height, width))

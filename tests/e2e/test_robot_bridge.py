@@ -1,0 +1,119 @@
+"""The ALOHA bridge on fake hardware against a real server subprocess over zenoh.
+
+A random-weight checkpoint whose normalizer spans +-0.03 rad around the fake arms' ready
+pose: its chunks pass the 0.1 m gate and are executed at 50 Hz. Killing the server must
+leave the arms holding still.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gendp_client.policy_client import PolicyClient
+from gendp_client.session import loopback, open_session
+from gendp_robot.calibration import Calibration, CameraExtrinsics, default_arm_bases, look_at
+from gendp_robot.config import fake_config
+from gendp_robot.estop import EStop
+from gendp_robot.hardware import FAKE_START_RAD, fake_hardware
+from gendp_robot.runner import PolicyRunner, wait_for
+
+from tests.conftest import free_port
+from tests.e2e.server_fixture import ServerProcess, make_checkpoint
+
+pytestmark = pytest.mark.timeout(240)
+
+IMAGE = (120, 160)
+
+
+def bridge_config():
+    cfg = fake_config(num_cameras=2, num_arms=2, robot_id="aloha-e2e")
+    for c in cfg.cameras:
+        c.height, c.width = IMAGE
+    return cfg
+
+
+def calibration(cfg) -> Calibration:
+    cal = Calibration()
+    for i, c in enumerate(cfg.cameras):
+        eye = np.array([0.0, -0.6 if i == 0 else 0.6, 0.6])
+        T = look_at(eye, np.zeros(3))
+        cal.cameras[c.name] = CameraExtrinsics(
+            serial=c.serial,
+            K=np.eye(3).tolist(),
+            dist=[0.0] * 5,
+            T_world_camera=T.tolist(),
+            reprojection_rms_px=0.0,
+            corners=0,
+        )
+    bases = default_arm_bases([a.name for a in cfg.arms])
+    cal.arm_bases = {k: v.tolist() for k, v in bases.items()}
+    return cal
+
+
+def test_run_against_server_then_server_lost_holds(tmp_path: Path) -> None:
+    cfg = bridge_config()
+    centre = np.tile(np.append(FAKE_START_RAD, 0.5), 2)
+    ckpt = make_checkpoint(
+        tmp_path / "ckpt",
+        image_size=IMAGE,
+        cameras=tuple(c.name for c in cfg.cameras),
+        action_limits=(centre - 0.03, centre + 0.03),
+    )
+    port = free_port()
+    server = ServerProcess(ckpt, port, tmp_path / "server.log", server_id="robot-e2e")
+    server.start()
+    session = None
+    try:
+        server.wait_ready()
+        hw = fake_hardware(cfg, calibration=calibration(cfg))
+        rig, cams = hw.arms(), hw.cameras()
+        rig.connect(leaders=False)
+        cams.start()
+        session = open_session(loopback(port))
+        client = PolicyClient(session, cfg.robot_id, accept_action_spaces=["joint_pos", "ee_pose"])
+        q_start = rig.read_puppets()
+        runner = PolicyRunner(cfg, rig, cams, client, hw.T_world_base(), EStop())
+        result = {}
+        th = threading.Thread(target=lambda: result.update(summary=runner.run(12.0, 60.0)))
+        th.start()
+        assert wait_for(
+            lambda: runner.executor is not None and runner.executor.executed_ticks > 50, 60.0
+        ), server.log_tail()
+        moved = np.abs(runner.executor.present_state() - q_start).max()
+        assert moved > 0.002  # the policy's chunks move the arms
+        server.kill()
+        assert wait_for(
+            lambda: runner.executor.refusals.snapshot().get("hold_server_lost", 0) > 5, 10.0
+        )
+        held = runner.executor.command.copy()
+        time.sleep(0.5)
+        assert np.array_equal(runner.executor.command, held)
+        assert np.abs(runner.executor.present_state() - held).max() < 0.01
+        th.join(30.0)
+        s = result["summary"]
+        assert s.chunks_received >= 3 and s.chunks_admitted >= 3
+        assert (
+            s.chunks_admitted
+            + sum(
+                v
+                for k, v in s.refusals.items()
+                if not k.startswith("hold_") and k not in ("joint_limit", "max_joint_step")
+            )
+            == s.chunks_received
+        )
+        assert s.server.action_space == "joint_pos" and s.server.action_dim == 14
+        print(
+            f"e2e: {s.observations} observations, {s.chunks_received} chunks, control loop {s.timing.line()}"
+        )
+        cams.stop()
+        rig.close()
+        client.close()
+    finally:
+        if session is not None:
+            session.close()
+        if server.proc is not None and server.proc.poll() is None:
+            server.kill()
