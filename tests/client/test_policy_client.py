@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from collections.abc import Iterator
 
@@ -269,4 +270,69 @@ def test_wait_ready_polls_until_the_server_is_ready(
             c.wait_ready(timeout_s=0.5, poll_s=0.1)
         server.info = server.info.model_copy(update={"state": "ready"})
         assert c.wait_ready(timeout_s=5, poll_s=0.1).state == "ready"
+    server.close()
+
+
+def test_invalid_chunks_are_reported_with_their_field(
+    server_session: zenoh.Session, client_session: zenoh.Session
+) -> None:
+    server = FakeServer(server_session, "srv-a")
+    inbox = Inbox()
+    keys = Keys()
+    with PolicyClient(
+        client_session, ROBOT, accept_action_spaces=["joint_pos"], **inbox.callbacks()
+    ) as c:
+        c.connect(timeout_s=5)
+        good = server.chunk_for(make_observation(ROBOT, 3, h=48, w=64))
+        body = msgpack.unpackb(encode(good))
+        body["actions"]["dtype"] = "float64"  # 8-byte items: data length no longer fits
+        wrong_dtype = msgpack.packb(body, use_bin_type=True)
+        foreign = encode(good.model_copy(update={"robot_id": "someone-else"}))
+        ee = encode(
+            good.model_copy(
+                update={"action_space": "ee_pose", "actions": np.zeros((16, 20), np.float32)}
+            )
+        )
+        pub = server_session.declare_publisher(keys.actions(ROBOT))
+        time.sleep(0.2)  # the client's subscription reaches the server session
+        fields = []
+        for payload in (wrong_dtype, foreign, ee):
+            pub.put(payload)
+            fields.append(inbox.errors.get(timeout=5).field)
+        assert fields == ["actions", "robot_id", "action_space"]
+        assert inbox.chunks.empty() and c.latest_chunk() is None
+        pub.put(encode(good))
+        assert inbox.chunks.get(timeout=5).obs_seq == 3
+        pub.undeclare()
+    server.close()
+
+
+def test_publish_from_many_threads(
+    server_session: zenoh.Session, client_session: zenoh.Session
+) -> None:
+    server = FakeServer(server_session, "srv-a")
+    inbox = Inbox()
+    with PolicyClient(client_session, ROBOT, **inbox.callbacks()) as c:
+        c.connect(timeout_s=5)
+        publish_until(c, inbox.chunks, lambda s: make_observation(ROBOT, 10_000 + s, h=48, w=64))
+        obs = [make_observation(ROBOT, seq, h=48, w=64) for seq in range(40)]
+
+        def send(part: list) -> None:  # noqa: ANN001
+            for o in part:
+                c.publish(o)
+
+        threads = [threading.Thread(target=send, args=(obs[i::4],)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        got = set()
+        deadline = time.monotonic() + 10
+        while len(got) < 40 and time.monotonic() < deadline:
+            try:
+                got.add(inbox.chunks.get(timeout=0.5).obs_seq)
+            except queue.Empty:
+                pass
+        assert got == set(range(40))
+        assert c.latest_chunk().obs_seq in got
     server.close()
