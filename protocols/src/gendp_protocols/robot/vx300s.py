@@ -237,6 +237,18 @@ def analytic_ik_candidates(T_base_ee: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+def _keep_roll_seed(q: np.ndarray, q_init: np.ndarray, T_base_ee: np.ndarray) -> np.ndarray:
+    """q with forearm_roll kept at q_init's and the wrist angles re-solved for it (6,)."""
+    R04 = _rot(JOINT_AXES[0], np.array(q[0])) @ _rot(JOINT_AXES[1], np.array(q[1] + q[2]))
+    N = _rot(JOINT_AXES[3], np.array(-q_init[3])) @ R04.T @ T_base_ee[:3, :3]
+    out = q.copy()
+    out[3] = q_init[3]
+    out[4] = np.arctan2(-N[2, 0], N[0, 0])
+    rot = np.arctan2(-N[1, 2], N[1, 1])
+    out[5] = min(_wrap_candidates(rot, -4 * np.pi, 4 * np.pi), key=lambda a: abs(a - q_init[5]))
+    return np.clip(out, *JOINT_LIMITS.T)
+
+
 def inverse_kinematics(
     T_base_ee: np.ndarray,
     q_init: np.ndarray,
@@ -267,7 +279,11 @@ def inverse_kinematics(
     seeds = []
     candidates = analytic_ik_candidates(T_t)
     if candidates:
-        seeds.append(min(candidates, key=lambda c: float(np.abs(c - q0).sum())))
+        nearest = min(candidates, key=lambda c: float(np.abs(c - q0).sum()))
+        if np.abs(nearest - q0).max() > 0.5:
+            # near the wrist singularity roll and rotate trade off: keep the roll instead
+            seeds.append(_keep_roll_seed(nearest, q0, T_t))
+        seeds.append(nearest)
     seeds.append(q0)
     seeds += [np.clip(q0 + rng.normal(0, 0.6, 6), *JOINT_LIMITS.T) for _ in range(restarts)]
     best_q, best_cost = q0, np.inf
