@@ -7,14 +7,17 @@ leave the arms holding still.
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from gendp_client.policy_client import PolicyClient
 from gendp_client.session import loopback, open_session
+from gendp_robot import cli
 from gendp_robot.calibration import Calibration, CameraExtrinsics, default_arm_bases, look_at
 from gendp_robot.config import fake_config
 from gendp_robot.estop import EStop
@@ -54,21 +57,55 @@ def calibration(cfg) -> Calibration:
     return cal
 
 
-def test_run_against_server_then_server_lost_holds(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     cfg = bridge_config()
+    root = tmp_path_factory.mktemp("robot_e2e")
     centre = np.tile(np.append(FAKE_START_RAD, 0.5), 2)
     ckpt = make_checkpoint(
-        tmp_path / "ckpt",
+        root / "ckpt",
         image_size=IMAGE,
         cameras=tuple(c.name for c in cfg.cameras),
         action_limits=(centre - 0.03, centre + 0.03),
     )
-    port = free_port()
-    server = ServerProcess(ckpt, port, tmp_path / "server.log", server_id="robot-e2e")
-    server.start()
+    proc = ServerProcess(ckpt, free_port(), root / "server.log", server_id="robot-e2e")
+    proc.start()
+    try:
+        proc.wait_ready()
+        yield proc
+    finally:
+        if proc.proc is not None and proc.proc.poll() is None:
+            proc.kill()
+
+
+def test_run_command_with_fake_hardware(server: ServerProcess, tmp_path: Path, capsys) -> None:
+    cfg = bridge_config()
+    cfg.robot_id = "aloha-cli"
+    cfg.zenoh = loopback(server.port)
+    cfg.calibration_file = tmp_path / "calibration.yaml"
+    calibration(cfg).save(cfg.calibration_file)
+    path = tmp_path / "robot.yaml"
+    cfg.dump(path)
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGUSR1)}
+    try:
+        assert cli.main(["--config", str(path), "--fake", "run", "--duration", "4"]) == 0
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    out = capsys.readouterr().out
+    assert "server robot-e2e:" in out
+    chunks = int(out.split(" chunks (")[0].rsplit(", ", 1)[1])
+    admitted = int(out.split(" chunks (")[1].split(" admitted")[0])
+    assert chunks >= 2 and admitted >= 1
+    assert "control loop: " in out and "start jitter p50" in out
+
+
+def test_run_against_server_then_server_lost_holds(server: ServerProcess) -> None:
+    """Runs last in this module: it kills the server."""
+    cfg = bridge_config()
+    port = server.port
     session = None
     try:
-        server.wait_ready()
         hw = fake_hardware(cfg, calibration=calibration(cfg))
         rig, cams = hw.arms(), hw.cameras()
         rig.connect(leaders=False)
@@ -115,5 +152,3 @@ def test_run_against_server_then_server_lost_holds(tmp_path: Path) -> None:
     finally:
         if session is not None:
             session.close()
-        if server.proc is not None and server.proc.poll() is None:
-            server.kill()

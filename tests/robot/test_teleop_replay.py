@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import signal
 import threading
 import time
 from pathlib import Path
@@ -10,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from gendp_protocols.episodes import EpisodeStore
+from gendp_robot import cli
 from gendp_robot.arms import control_table as ct
 from gendp_robot.cameras.capture import CameraRig
 from gendp_robot.estop import EStop
@@ -50,7 +53,7 @@ def press(keys: KeyReader, schedule: list[tuple[float, str]]) -> threading.Threa
     return th
 
 
-def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path) -> None:
+def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path, capsys) -> None:
     fake_cfg.control.record_every = 5  # 10 Hz episodes from the 50 Hz loop
     hw = fake_hardware(fake_cfg)
     rig, cams = hw.arms(), hw.cameras()
@@ -100,6 +103,32 @@ def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path) -> None:
     assert np.abs(states[:, 6] - actions[:, 6]).max() < 0.03
     assert ex.refusals.snapshot().get("ee_jump", 0) == 0
 
+    # The replay command does the same on fresh fake arms.
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGUSR1)}
+    try:
+        assert (
+            cli.main(
+                [
+                    "--fake",
+                    "replay",
+                    "--store",
+                    str(store_path),
+                    "--episode",
+                    "0",
+                    "--approach-s",
+                    "0.6",
+                ]
+            )
+            == 0
+        )
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    out = capsys.readouterr().out
+    assert f"replayed episode 0: {ep.length} steps at 10.0 Hz" in out
+    errs = json.loads(out.split("per joint: ")[1].splitlines()[0])
+    assert max(errs) < 0.03
+
     # Replay the cameras: the fake RealSense serves the stored frames.
     driver = FakeRealSense(
         [c.serial for c in fake_cfg.cameras], replay=store_path, replay_episode=ep.index
@@ -113,4 +142,24 @@ def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path) -> None:
         assert any(np.array_equal(frame.depth, s.depth) for s in stored)
     finally:
         replay_cams.stop()
+        rig.close()
+
+
+def test_estop_key_during_teleop_discards_and_disables_torque(fake_cfg, tmp_path: Path) -> None:
+    hw = fake_hardware(fake_cfg)
+    rig, cams = hw.arms(), hw.cameras()
+    rig.connect()
+    cams.start()
+    keys = KeyReader()
+    estop = EStop(hold_s=0.2)
+    rec = TeleopRecorder(fake_cfg, rig, cams, EpisodeStore(tmp_path / "e.zarr"), keys, estop, BASES)
+    press(keys, [(0.05, "s"), (0.5, "x")])
+    try:
+        summary = rec.run(duration_s=5.0)
+        assert estop.triggered and estop.reason == "key x"
+        assert rec.torque_disabled and not rig.puppet_torque().any()
+        assert summary.discarded == 1 and summary.finished == []
+        assert EpisodeStore(tmp_path / "e.zarr", mode="r").episodes() == []
+    finally:
+        cams.stop()
         rig.close()

@@ -1,4 +1,4 @@
-"""``gendp-robot``: calibrate, record, run, check (``--fake`` for the fake hardware)."""
+"""``gendp-robot``: calibrate, record, replay, run, check (``--fake`` for the fake hardware)."""
 
 from __future__ import annotations
 
@@ -119,6 +119,37 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from gendp_protocols.episodes import EpisodeStore
+
+    from gendp_robot.estop import EStop
+    from gendp_robot.replay import replay_actions
+    from gendp_robot.runner import build_executor
+
+    cfg = _config(args)
+    hw = _hardware(args, cfg)
+    store = EpisodeStore(args.store or cfg.episode_store, mode="r")
+    info = store.info(args.episode)
+    actions = store.actions(args.episode).astype(np.float64)
+    dt = 1.0 / float(info.meta.get("record_hz", cfg.control.rate_hz / cfg.control.record_every))
+    estop = EStop()
+    estop.install_signal_handlers()
+    rig = hw.arms()
+    rig.connect(leaders=False)
+    ex = build_executor(cfg, rig, hw.T_world_base(), estop, expiry_s=None)
+    ex.start()
+    try:
+        states, _ = replay_actions(ex, actions, dt, approach_s=args.approach_s)
+    finally:
+        ex.stop()
+        rig.close()
+    err = np.abs(states - actions).max(axis=0)
+    print(f"replayed episode {args.episode}: {len(actions)} steps at {1 / dt:.1f} Hz")
+    print(f"max |state - action| per joint: {np.round(err, 4).tolist()}")
+    print(f"refusals/holds: {ex.refusals.snapshot()}")
+    return 0
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import imageio.v3 as iio
 
@@ -208,6 +239,12 @@ def main(argv: list[str] | None = None) -> int:
     x.add_argument("--connect-timeout", type=float, default=30.0)
     x.add_argument("--replay", type=Path, help="with --fake: cameras replay this episode store")
     x.set_defaults(fn=cmd_run)
+
+    y = sub.add_parser("replay", help="replay a recorded episode's actions on the puppets")
+    y.add_argument("--store", type=Path)
+    y.add_argument("--episode", type=int, required=True)
+    y.add_argument("--approach-s", type=float, default=2.0, help="slow move to the first pose")
+    y.set_defaults(fn=cmd_replay)
 
     k = sub.add_parser("calibrate", help="ChArUco camera extrinsics")
     k.add_argument("--out", type=Path)

@@ -97,15 +97,26 @@ class PolicyRunner:
         self.executor: SafeExecutor | None = None
         self.observations = 0
         self.chunks_received = 0
+        self.server_errors = 0
 
     def _on_chunk(self, chunk) -> None:
         self.chunks_received += 1
         self.executor.submit(chunk)
 
+    def _on_error(self, err) -> None:
+        self.server_errors += 1
+        log.warning("server error %s on field %r: %s", err.code, err.field, err.message)
+
     def _check_server(self, info: ServerInfo) -> None:
         ours = [c.name for c in self.config.cameras]
         if info.cameras and sorted(info.cameras) != sorted(ours):
             raise ValueError(f"server expects cameras {info.cameras}, this robot has {ours}")
+        sizes = {(c.height, c.width) for c in self.config.cameras}
+        if sizes != {tuple(info.image_size)}:
+            raise ValueError(
+                f"server expects images of (height, width) {tuple(info.image_size)}, "
+                f"cameras are configured for {sorted(sizes)}"
+            )
         per_arm = {"joint_pos": 7, "ee_pose": 10}[info.action_space]
         if info.action_dim != per_arm * len(self.config.arms):
             raise ValueError(
@@ -132,6 +143,7 @@ class PolicyRunner:
             horizon=info.action_horizon,
         )
         self.client.on_chunk = self._on_chunk
+        self.client.on_error = self._on_error
         self.executor.start()
         interval = max(self.config.control.obs_interval_s, info.obs_interval_s)
         t_end = None if duration_s is None else time.monotonic() + duration_s
@@ -160,6 +172,7 @@ class PolicyRunner:
                 self.executor.join(self.estop.hold_s + 2.0)
         finally:
             self.client.on_chunk = None
+            self.client.on_error = None
             self.executor.stop()
         return RunSummary(
             server=info,
