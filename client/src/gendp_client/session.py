@@ -20,6 +20,8 @@ Environment variables (each overrides the file named by ``GENDP_ZENOH_CONFIG``):
 ``GENDP_ZENOH_TLS_ROOT_CA``    root CA certificate (PEM) for ``tls/`` endpoints
 ``GENDP_ZENOH_TLS_CERT``       this side's certificate (PEM)
 ``GENDP_ZENOH_TLS_KEY``        this side's private key (PEM)
+``GENDP_ZENOH_TLS_MUTUAL``     ``1``/``0``: require the peer's certificate (default 1)
+``GENDP_ZENOH_ACL``            YAML/JSON5 file of a :class:`~gendp_client.security.AclSpec`
 ``GENDP_ZENOH_NATIVE_CONFIG``  a native zenoh JSON5 config file used as the base
 =============================  ===================================================
 """
@@ -37,6 +39,8 @@ import json5
 import yaml
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from gendp_client.security import AclSpec
 
 DEFAULT_PORT = 7447
 DEFAULT_SHM_POOL_MB = 64
@@ -75,6 +79,10 @@ class SessionConfig(BaseModel):
     tls_root_ca: Path | None = None
     tls_certificate: Path | None = None
     tls_private_key: Path | None = None
+    tls_mutual: bool = True
+    """With a root CA, certificate and key all set: refuse peers without a valid certificate."""
+    access_control: AclSpec | None = None
+    """zenoh access control for the protected side (GPU box or router); see security.py."""
     native_config: Path | None = None
     zenoh_overrides: dict[str, Any] = Field(default_factory=dict)
 
@@ -158,6 +166,10 @@ class SessionConfig(BaseModel):
             # the same pair authenticates this side when it connects (mutual TLS).
             settings["transport/link/tls/connect_certificate"] = str(self.tls_certificate)
             settings["transport/link/tls/connect_private_key"] = str(self.tls_private_key)
+            if self.tls_root_ca is not None and self.tls_mutual:
+                settings["transport/link/tls/enable_mtls"] = True
+        if self.access_control is not None:
+            settings["access_control"] = self.access_control.to_zenoh()
         settings.update(self.zenoh_overrides)
         for key, value in settings.items():
             try:
@@ -198,6 +210,8 @@ _ENV_SETTINGS: list[tuple[str, str, Any]] = [
     ("TLS_ROOT_CA", "tls_root_ca", str.strip),
     ("TLS_CERT", "tls_certificate", str.strip),
     ("TLS_KEY", "tls_private_key", str.strip),
+    ("TLS_MUTUAL", "tls_mutual", _parse_bool),
+    ("ACL", "access_control", lambda v: _read_mapping(Path(v.strip()))),
     ("NATIVE_CONFIG", "native_config", str.strip),
 ]
 
