@@ -151,7 +151,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    import imageio.v3 as iio
+    import cv2
 
     from gendp_robot.calibration import (
         BoardConfig,
@@ -186,15 +186,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             det = detect_board(frame.color, board)
             if det is None:
                 failed.append(cap.name)
-                iio.imwrite(png_dir / f"{cap.name}.png", frame.color)
+                cv2.imwrite(str(png_dir / f"{cap.name}.png"), frame.color[..., ::-1])
                 print(f"{cap.name}: board not found (image in {png_dir / (cap.name + '.png')})")
                 continue
             K, dist = cap.intrinsics.K, cap.intrinsics.dist
             T_board_cam, rms = estimate_camera_pose(det, K, dist)
-            iio.imwrite(
-                png_dir / f"{cap.name}.png",
-                draw_detection(frame.color, det, K, dist, T_board_cam, 2 * board_cfg.square_m),
-            )
+            drawn = draw_detection(frame.color, det, K, dist, T_board_cam, 2 * board_cfg.square_m)
+            cv2.imwrite(str(png_dir / f"{cap.name}.png"), drawn[..., ::-1])
             cal.cameras[cap.name] = CameraExtrinsics(
                 serial=cap.config.serial,
                 K=K.tolist(),
