@@ -152,8 +152,9 @@ def draw_detection(
     dist: np.ndarray,
     T_board_camera: np.ndarray,
     axis_m: float,
+    label: str = "",
 ) -> np.ndarray:
-    """RGB image with the detected corners and the board axes drawn."""
+    """RGB image with the detected corners, the board axes and ``label`` drawn."""
     bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
     cv2.aruco.drawDetectedCornersCharuco(
         bgr, det.corners.reshape(-1, 1, 2).astype(np.float32), det.ids.reshape(-1, 1)
@@ -161,6 +162,10 @@ def draw_detection(
     T_cb = np.linalg.inv(T_board_camera)
     rvec = cv2.Rodrigues(T_cb[:3, :3])[0]
     cv2.drawFrameAxes(bgr, K, dist, rvec, T_cb[:3, 3], axis_m)
+    if label:
+        cv2.putText(
+            bgr, label, (10, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2, cv2.LINE_AA
+        )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 

@@ -32,6 +32,12 @@ def run_check(hw: Hardware, seconds: float = 3.0, out_json: Path | None = None) 
     report: dict = {"robot_id": cfg.robot_id, "cameras": [], "arms": []}
     devices = {d.serial: d for d in hw.camera_driver.devices()}
     report["camera_devices"] = [asdict(d) for d in devices.values()]
+    if hw.fake_network is None:
+        from serial.tools import list_ports
+
+        report["serial_ports"] = [f"{p.device} ({p.description})" for p in list_ports.comports()]
+    else:
+        report["serial_ports"] = [f"{port} (fake chain)" for port in hw.fake_network.chains]
     cams = hw.cameras()
     cams.start()
     rig = hw.arms()
@@ -73,7 +79,8 @@ def run_check(hw: Hardware, seconds: float = 3.0, out_json: Path | None = None) 
 
 
 def format_report(report: dict) -> str:
-    lines = [f"robot {report['robot_id']}", "cameras:"]
+    lines = [f"robot {report['robot_id']}", "serial ports: " + ", ".join(report["serial_ports"])]
+    lines.append("cameras:")
     for c in report["cameras"]:
         s = c["settings"]
         lines.append(

@@ -191,7 +191,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 continue
             K, dist = cap.intrinsics.K, cap.intrinsics.dist
             T_board_cam, rms = estimate_camera_pose(det, K, dist)
-            drawn = draw_detection(frame.color, det, K, dist, T_board_cam, 2 * board_cfg.square_m)
+            label = f"{cap.name}: {len(det.ids)} corners, reprojection RMS {rms:.3f} px"
+            drawn = draw_detection(
+                frame.color, det, K, dist, T_board_cam, 2 * board_cfg.square_m, label
+            )
             cv2.imwrite(str(png_dir / f"{cap.name}.png"), drawn[..., ::-1])
             cal.cameras[cap.name] = CameraExtrinsics(
                 serial=cap.config.serial,
