@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
 from gendp_protocols.messages import Observation
 from gendp_protocols.synthetic import synthetic_observation
 

@@ -11,12 +11,12 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-
 from gendp_client.policy_client import PolicyClient, ServerError
 from gendp_client.session import loopback, open_session
 from gendp_protocols.codec import decode, encode
 from gendp_protocols.keys import Keys
 from gendp_protocols.messages import ActionChunk, CameraFrame, Error, Observation
+
 from tests.e2e.server_fixture import (  # noqa: F401
     FrameSource,
     ServerProcess,
@@ -44,7 +44,12 @@ def _with_array(d: dict, path: list, values: np.ndarray) -> dict:
     for p in path[:-1]:
         node = node[p]
     a = np.ascontiguousarray(values)
-    node[path[-1]] = {"__nd__": "raw", "dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+    node[path[-1]] = {
+        "__nd__": "raw",
+        "dtype": a.dtype.name,
+        "shape": list(a.shape),
+        "data": a.tobytes(),
+    }
     return d
 
 
@@ -67,23 +72,36 @@ KINDS: dict[str, Kind] = {
     "wrong_type": (
         lambda o: encode(
             ActionChunk(
-                robot_id=ROBOT, obs_seq=0, obs_capture_time_ns=0, start_time_ns=0, dt=0.1,
-                actions=np.zeros((4, 14), np.float32), action_space="joint_pos",
+                robot_id=ROBOT,
+                obs_seq=0,
+                obs_capture_time_ns=0,
+                start_time_ns=0,
+                dt=0.1,
+                actions=np.zeros((4, 14), np.float32),
+                action_space="joint_pos",
             )
         ),
-        ROBOT, "unknown_type", "type",
+        ROBOT,
+        "unknown_type",
+        "type",
     ),  # fmt: skip
     "missing_camera": (
         lambda o: encode(o.model_copy(update={"cameras": o.cameras[:3]})),
-        ROBOT, "camera_mismatch", "cameras",
+        ROBOT,
+        "camera_mismatch",
+        "cameras",
     ),  # fmt: skip
     "renamed_camera": (
         lambda o: encode(
             o.model_copy(
-                update={"cameras": [o.cameras[0].model_copy(update={"name": "wrist"}), *o.cameras[1:]]}
+                update={
+                    "cameras": [o.cameras[0].model_copy(update={"name": "wrist"}), *o.cameras[1:]]
+                }
             )
         ),
-        ROBOT, "camera_mismatch", "cameras",
+        ROBOT,
+        "camera_mismatch",
+        "cameras",
     ),  # fmt: skip
     "image_size": (
         lambda o: encode(
@@ -92,53 +110,79 @@ KINDS: dict[str, Kind] = {
                     "cameras": [
                         *o.cameras[:2],
                         CameraFrame(
-                            name=o.cameras[2].name, capture_time_ns=o.capture_time_ns,
+                            name=o.cameras[2].name,
+                            capture_time_ns=o.capture_time_ns,
                             color=o.cameras[2].color[:60, :80].copy(),
                             depth=o.cameras[2].depth[:60, :80].copy(),
-                            K=o.cameras[2].K, T_world_camera=o.cameras[2].T_world_camera,
+                            K=o.cameras[2].K,
+                            T_world_camera=o.cameras[2].T_world_camera,
                         ),
                         o.cameras[3],
                     ]
                 }
             )
         ),
-        ROBOT, "camera_mismatch", "cameras[2].color",
+        ROBOT,
+        "camera_mismatch",
+        "cameras[2].color",
     ),  # fmt: skip
     "color_dtype": (
-        lambda o: _pack(_with_array(_wire(o), ["cameras", 0, "color"], o.cameras[0].color.astype(np.float32))),
-        ROBOT, "invalid_field", "cameras[0].color",
+        lambda o: _pack(
+            _with_array(_wire(o), ["cameras", 0, "color"], o.cameras[0].color.astype(np.float32))
+        ),
+        ROBOT,
+        "invalid_field",
+        "cameras[0].color",
     ),  # fmt: skip
     "depth_shape": (
-        lambda o: _pack(_with_array(_wire(o), ["cameras", 1, "depth"], o.cameras[1].depth[:, :100].copy())),
-        ROBOT, "invalid_field", "cameras[1].depth",
+        lambda o: _pack(
+            _with_array(_wire(o), ["cameras", 1, "depth"], o.cameras[1].depth[:, :100].copy())
+        ),
+        ROBOT,
+        "invalid_field",
+        "cameras[1].depth",
     ),  # fmt: skip
     "nan_depth": (lambda o: _float_depth(o, 3, np.nan), ROBOT, "invalid_field", "cameras[3].depth"),
     "inf_depth": (lambda o: _float_depth(o, 0, np.inf), ROBOT, "invalid_field", "cameras[0].depth"),
     "nan_pose": (
-        lambda o: _pack(_with_array(_wire(o), ["cameras", 1, "T_world_camera"], np.full((4, 4), np.nan))),
-        ROBOT, "invalid_field", "cameras[1].T_world_camera",
+        lambda o: _pack(
+            _with_array(_wire(o), ["cameras", 1, "T_world_camera"], np.full((4, 4), np.nan))
+        ),
+        ROBOT,
+        "invalid_field",
+        "cameras[1].T_world_camera",
     ),  # fmt: skip
     "inf_joint": (
         lambda o: _pack(_with_array(_wire(o), ["proprio", "joint_pos"], np.full(14, np.inf))),
-        ROBOT, "invalid_field", "proprio.joint_pos",
+        ROBOT,
+        "invalid_field",
+        "proprio.joint_pos",
     ),  # fmt: skip
     "missing_proprio": (
         lambda o: _pack({k: v for k, v in _wire(o).items() if k != "proprio"}),
-        ROBOT, "invalid_field", "proprio",
+        ROBOT,
+        "invalid_field",
+        "proprio",
     ),  # fmt: skip
     "negative_seq": (lambda o: _pack({**_wire(o), "seq": -3}), ROBOT, "invalid_field", "seq"),
     "oversize": (lambda o: b"\x00" * (MAX_BYTES + 10), ROBOT, "too_large", "payload"),
     "robot_mismatch": (
         lambda o: encode(o.model_copy(update={"robot_id": "someone-else"})),
-        ROBOT, "invalid_field", "robot_id",
+        ROBOT,
+        "invalid_field",
+        "robot_id",
     ),  # fmt: skip
     "stale": (
         lambda o: encode(o.model_copy(update={"capture_time_ns": time.time_ns() - 5_000_000_000})),
-        ROBOT, "stale", "capture_time_ns",
+        ROBOT,
+        "stale",
+        "capture_time_ns",
     ),  # fmt: skip
     "unknown_robot": (
         lambda o: encode(o.model_copy(update={"robot_id": INTRUDER})),
-        INTRUDER, "unknown_robot", "robot_id",
+        INTRUDER,
+        "unknown_robot",
+        "robot_id",
     ),  # fmt: skip
 }
 

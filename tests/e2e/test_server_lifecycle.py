@@ -10,12 +10,12 @@ import urllib.request
 
 import numpy as np
 import pytest
-
 from gendp_client.policy_client import PolicyClient
 from gendp_client.session import loopback, open_session
 from gendp_protocols.codec import decode
 from gendp_protocols.keys import Keys
 from gendp_protocols.messages import FieldsDebug
+
 from tests.e2e.server_fixture import (  # noqa: F401
     FULL_IMAGE,
     FrameSource,
@@ -36,7 +36,7 @@ def _wait(cond, timeout_s: float) -> bool:
     return cond()
 
 
-def test_killed_server_leaves_and_restarted_server_comes_back(
+def test_killed_server_leaves_restarted_comes_back_sigterm_exits_zero(
     small_checkpoint, server_factory, port
 ) -> None:
     events: list[tuple[str, bool]] = []
@@ -65,29 +65,16 @@ def test_killed_server_leaves_and_restarted_server_comes_back(
             client.publish(source.next())
             time.sleep(1 / 30)
         assert _wait(lambda: len(chunks) > n, 10)
-        assert client.refresh_info().started_time_ns > 0
-        client.close()
-    assert second.proc is not None and second.proc.poll() is None
-
-
-def test_sigterm_withdraws_the_token_and_exits_zero(small_checkpoint, server_factory, port) -> None:
-    server = server_factory(small_checkpoint, port, server_id="polite")
-    gone = threading.Event()
-    with open_session(loopback(port)) as session:
-        client = PolicyClient(
-            session, "arm-t", on_server=lambda sid, alive: (not alive) and gone.set()
-        )
-        client.connect(timeout_s=15)
-        source = FrameSource("arm-t")
-        for _ in range(5):  # frames in flight while the signal arrives
+        # SIGTERM with frames in flight: finishes, withdraws its token, exits 0
+        for _ in range(5):
             client.publish(source.next())
-        code = server.terminate(timeout_s=30)
-        assert code == 0, server.log_tail()
-        assert gone.wait(10)
+        code = second.terminate(timeout_s=30)
+        assert code == 0, second.log_tail()
+        assert _wait(lambda: events[-1] == ("phoenix", False), 10), events
         client.close()
-    events = [e["event"] for e in server.events()]
-    assert events.index("signal") < events.index("stopped")
-    assert events[-1] == "stopped"
+    logged = [e["event"] for e in second.events()]
+    assert logged.index("signal") < logged.index("stopped")
+    assert logged[-1] == "stopped"
 
 
 def test_full_size_frame_health_check_and_debug_fields(tmp_path, server_factory, port) -> None:

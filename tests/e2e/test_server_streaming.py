@@ -5,13 +5,12 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
-
 from gendp_client.policy_client import PolicyClient
 from gendp_client.session import loopback, open_session
 from gendp_protocols.messages import ActionChunk
+
 from tests.conftest import free_port
 from tests.e2e.server_fixture import FrameSource, ServerProcess, make_checkpoint
 
@@ -68,9 +67,7 @@ def stream(clients: list[tuple[PolicyClient, FrameSource]], seconds: float, hz: 
 def test_stream_at_30hz_gets_chunks_with_increasing_times(server: ServerProcess) -> None:
     col = Collector()
     with open_session(loopback(server.port)) as session:
-        client = PolicyClient(
-            session, "arm-a", on_chunk=col.on_chunk, on_error=col.on_error
-        )
+        client = PolicyClient(session, "arm-a", on_chunk=col.on_chunk, on_error=col.on_error)
         info = client.connect(timeout_s=15)
         assert info.state == "ready" and info.server_id == "stream-server"
         assert info.cameras == [f"camera_{i}" for i in range(4)]

@@ -6,9 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from gendp_protocols.messages import Observation
-
 from gendp_server.fields import FieldsConfig, FieldsPipeline
 from gendp_server.policy import LoadedPolicy, load_checkpoint
 from gendp_server.service.pipeline import FrameFeatures, PipelineSpec

@@ -10,6 +10,9 @@ import socket
 from pathlib import Path
 from typing import Any, Literal
 
+from gendp_client.session import DEFAULT_PORT, SessionConfig
+from gendp_protocols.codec import DEFAULT_MAX_BYTES
+from gendp_protocols.keys import DEFAULT_PREFIX
 from pydantic import Field
 from pydantic_settings import (
     BaseSettings,
@@ -17,10 +20,6 @@ from pydantic_settings import (
     SettingsConfigDict,
     YamlConfigSettingsSource,
 )
-
-from gendp_client.session import DEFAULT_PORT, SessionConfig
-from gendp_protocols.codec import DEFAULT_MAX_BYTES
-from gendp_protocols.keys import DEFAULT_PREFIX
 
 
 def default_zenoh() -> SessionConfig:

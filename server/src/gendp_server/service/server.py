@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
 from gendp_client.session import open_session
 from gendp_protocols.codec import decode, encode
 from gendp_protocols.errors import MALFORMED, NOT_READY, STALE, ProtocolError
@@ -37,7 +36,6 @@ from gendp_protocols.messages import (
     ServerInfo,
     ServerState,
 )
-
 from gendp_server.service.config import ServerSettings
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
@@ -193,9 +191,7 @@ class PolicyServer:
                 obs = [warmup_observation(spec, seq=i * 10 + j) for j in range(b)]
                 feats = self.pipeline.compute_frames(obs)
                 self.pipeline.predict([[f] * spec.obs_horizon for f in feats])
-        log_event(
-            log, "warmed_up", seconds=round(time.perf_counter() - t, 3), batch_sizes=batches
-        )
+        log_event(log, "warmed_up", seconds=round(time.perf_counter() - t, 3), batch_sizes=batches)
 
     def stop(self) -> None:
         """Stop serving: intake off, finish the current batch, withdraw the token, close."""
@@ -344,7 +340,9 @@ class PolicyServer:
         except Exception as e:
             log.exception("infer_callback_failed")
             query.reply_err(
-                encode(self._error(MALFORMED, "payload", f"{type(e).__name__}: {e}", robot_id, None))
+                encode(
+                    self._error(MALFORMED, "payload", f"{type(e).__name__}: {e}", robot_id, None)
+                )
             )
             return
         assert self.registry is not None

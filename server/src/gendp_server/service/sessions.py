@@ -15,7 +15,6 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from gendp_protocols.messages import Observation
-
 from gendp_server.service.pipeline import FrameFeatures
 
 

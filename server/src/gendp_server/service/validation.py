@@ -10,10 +10,14 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
-from gendp_protocols.errors import CAMERA_MISMATCH, INVALID_FIELD, STALE, UNKNOWN_ROBOT, ProtocolError
+from gendp_protocols.errors import (
+    CAMERA_MISMATCH,
+    INVALID_FIELD,
+    STALE,
+    UNKNOWN_ROBOT,
+    ProtocolError,
+)
 from gendp_protocols.messages import Observation
-
 from gendp_server.service.pipeline import PipelineSpec
 
 

@@ -18,10 +18,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
-
 from gendp_protocols.errors import INFERENCE_FAILED, NOT_READY
 from gendp_protocols.messages import ActionChunk, Error, FieldsDebug
-
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import Pipeline, PipelineSpec

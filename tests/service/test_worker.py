@@ -1,0 +1,124 @@
+"""The inference worker with the real fields + policy pipeline of a random checkpoint."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from gendp_protocols.messages import ActionChunk, Error, FieldsDebug, Observation
+from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
+from gendp_server.service.metrics import ServiceMetrics
+from gendp_server.service.pipeline import FrameFeatures
+from gendp_server.service.sessions import SessionRegistry
+from gendp_server.service.worker import InferenceWorker, Job
+
+from tests.e2e.server_fixture import FrameSource, make_checkpoint
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory) -> CheckpointPipeline:
+    return CheckpointPipeline.load(make_checkpoint(tmp_path_factory.mktemp("ckpt")))
+
+
+class Counting:
+    """The real pipeline, recording the batch size of every call."""
+
+    def __init__(self, inner: CheckpointPipeline) -> None:
+        self.inner = inner
+        self.spec = inner.spec
+        self.fields_batches: list[int] = []
+        self.policy_batches: list[int] = []
+
+    def compute_frames(self, observations: list[Observation]) -> list[FrameFeatures]:
+        self.fields_batches.append(len(observations))
+        return self.inner.compute_frames(observations)
+
+    def predict(self, histories: list[list[FrameFeatures]]) -> np.ndarray:
+        self.policy_batches.append(len(histories))
+        return self.inner.predict(histories)
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.chunks: list[ActionChunk] = []
+        self.errors: list[Error] = []
+        self.fields_debug: list[FieldsDebug] = []
+        self.cond = threading.Condition()
+
+    def chunk(self, job: Job, chunk: ActionChunk) -> None:
+        with self.cond:
+            self.chunks.append(chunk)
+            self.cond.notify_all()
+
+    def error(self, job: Job, error: Error) -> None:
+        with self.cond:
+            self.errors.append(error)
+            self.cond.notify_all()
+
+    def fields(self, job: Job, debug: FieldsDebug) -> None:
+        self.fields_debug.append(debug)
+
+    def wait(self, n: int, timeout_s: float = 30) -> None:
+        with self.cond:
+            assert self.cond.wait_for(
+                lambda: len(self.chunks) + len(self.errors) >= n, timeout_s
+            ), (self.chunks, self.errors)
+
+
+def _worker(pipe, reg: SessionRegistry, rec: Recorder, debug: bool = False) -> InferenceWorker:
+    return InferenceWorker(pipe, reg, rec, ServiceMetrics("t"), "t", 8, 0.05, 0.8, debug)
+
+
+def test_waiting_robots_share_one_batch_and_fields_are_computed_once(pipeline) -> None:
+    pipe = Counting(pipeline)
+    reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
+    rec = Recorder()
+    sources = {r: FrameSource(r, seed=i) for i, r in enumerate(("a", "b", "c"))}
+    t0 = time.time_ns()
+    for r, src in sources.items():
+        reg.receive(src.next(t0), time.time_ns(), 1.0)
+    worker = _worker(pipe, reg, rec, debug=True)
+    worker.start()
+    try:
+        rec.wait(3)
+        assert pipe.fields_batches == [3] and pipe.policy_batches == [3]
+        assert sorted(c.robot_id for c in rec.chunks) == ["a", "b", "c"]
+        assert all(c.timings["batch_size"] == 3 for c in rec.chunks)
+        assert all(c.start_time_ns == t0 + 50_000_000 for c in rec.chunks)  # action offset
+        assert all(c.expires_time_ns == c.start_time_ns + 800_000_000 for c in rec.chunks)
+        assert [d.points.shape for d in rec.fields_debug] == [(64, 3)] * 3
+        # robot a's next step, 100 ms later: only the new frame needs fields
+        reg.receive(sources["a"].next(t0 + 100_000_000), time.time_ns(), 1.0)
+        rec.wait(4)
+        assert pipe.fields_batches == [3, 1] and pipe.policy_batches == [3, 1]
+        assert rec.chunks[-1].robot_id == "a" and rec.chunks[-1].obs_seq == 1
+    finally:
+        worker.stop()
+    assert not worker.alive and not rec.errors
+
+
+def test_one_robots_failure_does_not_cost_the_others_their_chunks(pipeline) -> None:
+    pipe = Counting(pipeline)
+    reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
+    rec = Recorder()
+    for r in ("good-1", "good-2"):
+        reg.receive(FrameSource(r).next(), time.time_ns(), 1.0)
+    bad = FrameSource("bad").next()
+    empty = [c.model_copy(update={"depth": np.zeros_like(c.depth)}) for c in bad.cameras]
+    reg.receive(bad.model_copy(update={"cameras": empty}), time.time_ns(), 1.0)
+    worker = _worker(pipe, reg, rec)
+    worker.start()
+    try:
+        rec.wait(3)
+    finally:
+        worker.stop()
+    assert sorted(c.robot_id for c in rec.chunks) == ["good-1", "good-2"]
+    (err,) = rec.errors
+    assert (err.code, err.field, err.robot_id) == ("inference_failed", "fields", "bad")
+    assert "EmptyPointCloud" in err.message
+    # the batch of three failed, then each robot was retried alone
+    assert pipe.fields_batches[0] == 3 and sorted(pipe.fields_batches[1:]) == [1, 1, 1]
