@@ -229,7 +229,9 @@ class PolicyClient:
             for sid in candidates:
                 tried.add(sid)
                 try:
-                    return self.handshake(sid, timeout_s=max(0.1, deadline - time.monotonic()))
+                    # bounded per server, so one unresponsive server does not use up the timeout
+                    per_server_s = min(2.0, max(0.1, deadline - time.monotonic()))
+                    return self.handshake(sid, timeout_s=per_server_s)
                 except IncompatibleServer as e:
                     refused = e
                 except TimeoutError:
