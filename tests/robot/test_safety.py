@@ -111,3 +111,15 @@ def test_limiter_clamps_joint_limits_and_step() -> None:
     assert prev[6] == pytest.approx(1.0)
     ok = lim.limit(Q0 + 0.01, Q0)
     assert ok.clamped == [] and np.allclose(ok.command, Q0 + 0.01)
+
+
+def test_every_clamp_counted_but_logged_at_most_once_per_interval(caplog) -> None:
+    refusals = RefusalLog(clamp_log_interval_s=60.0)
+    with caplog.at_level(logging.INFO, logger="gendp_robot.safety"):
+        for k in range(100):
+            refusals.clamp("max_joint_step", f"tick {k}")
+        refusals.hold("stale")
+        refusals.hold("stale")
+    assert refusals.snapshot() == {"max_joint_step": 100, "hold_stale": 2}
+    assert caplog.text.count("clamped (max_joint_step)") == 1
+    assert caplog.text.count("holding the arm: stale") == 1

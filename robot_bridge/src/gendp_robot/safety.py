@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -32,12 +33,16 @@ ARM_DIM = 7
 
 
 class RefusalLog:
-    """Counts refusals by reason; logs each chunk refusal, and each change of hold reason."""
+    """Counts refusals by reason. Logs every chunk refusal; a per-tick clamp at most once
+    per ``clamp_log_interval_s`` per reason (with the running count); a hold when its
+    reason changes (every held tick is still counted)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clamp_log_interval_s: float = 1.0) -> None:
         self.counts: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._last_hold: str | None = None
+        self._clamp_log_interval_s = clamp_log_interval_s
+        self._last_clamp_log: dict[str, float] = {}
 
     def refuse(self, reason: str, detail: str) -> None:
         with self._lock:
@@ -45,9 +50,15 @@ class RefusalLog:
         log.warning("refused (%s): %s", reason, detail)
 
     def clamp(self, reason: str, detail: str) -> None:
+        now = time.monotonic()
         with self._lock:
             self.counts[reason] += 1
-        log.info("clamped (%s): %s", reason, detail)
+            count = self.counts[reason]
+            due = now - self._last_clamp_log.get(reason, -1e9) >= self._clamp_log_interval_s
+            if due:
+                self._last_clamp_log[reason] = now
+        if due:
+            log.info("clamped (%s): %s [%d so far]", reason, detail, count)
 
     def hold(self, reason: str) -> None:
         """One control tick held for ``reason`` (logged when the reason changes)."""
