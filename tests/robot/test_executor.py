@@ -108,7 +108,7 @@ def test_lost_server_holds_mid_chunk(executor) -> None:
     assert executor.admit_now(make_chunk(q0, np.linspace(0.02, 0.3, 15)))
     time.sleep(0.4)
     executor.alive["server"] = False
-    time.sleep(0.05)
+    assert wait_for(lambda: executor.refusals.snapshot().get("hold_server_lost", 0) >= 2, 2.0)
     held = executor.command.copy()
     time.sleep(0.4)
     assert np.array_equal(executor.command, held)
@@ -140,3 +140,19 @@ def test_estop_signal_holds_then_disables_torque(executor, rig) -> None:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def test_bus_errors_skip_ticks_then_trigger_estop(executor, fake_hw, rig) -> None:
+    # rig's fake chains belong to fake_hw's network
+    chain = fake_hw.fake_network.chains[fake_hw.config.arms[0].puppet.port]
+    chain.drop_replies = 2  # two lost status packets: two failed sync reads
+    assert wait_for(lambda: executor.bus_errors >= 1, 1.0)
+    time.sleep(0.2)
+    assert executor.running and not executor.estop.triggered
+    assert executor.refusals.snapshot()["bus_error"] >= 1
+    chain.drop_replies = 10_000  # the cable is gone
+    assert wait_for(lambda: executor.estop.triggered, 5.0)
+    assert "bus errors in a row" in executor.estop.reason
+    assert wait_for(lambda: executor.torque_disabled, 5.0)
+    chain.drop_replies = 0
+    assert not rig.puppet_torque().any()

@@ -7,6 +7,8 @@ puppets, asks the scheduler for the action at that time (linear interpolation be
 chunk steps), clamps it (:class:`~gendp_robot.safety.CommandLimiter`) and writes it.
 No chunk, a stale or expired chunk, or a lost server: the arms hold their last command.
 Emergency stop: hold for ``estop.hold_s``, then torque off, then the loop ends.
+A failed bus transfer is counted and the tick skipped (the servos hold their last goal);
+``max_consecutive_bus_errors`` in a row trigger the emergency stop.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from gendp_client.scheduling import ActionScheduler, IncompatibleChunk
 from gendp_protocols.messages import ActionChunk
 
+from gendp_robot.arms.bus import DynamixelError
 from gendp_robot.arms.rig import ArmRig
 from gendp_robot.control_loop import RateLoop
 from gendp_robot.estop import EStop
@@ -44,6 +47,7 @@ class SafeExecutor:
         rate_hz: float = 50.0,
         server_alive: Callable[[], bool] | None = None,
         horizon: int | None = None,
+        max_consecutive_bus_errors: int = 10,
     ) -> None:
         self.rig = rig
         self.scheduler = scheduler
@@ -64,6 +68,9 @@ class SafeExecutor:
         self._thread: threading.Thread | None = None
         self.admitted = 0
         self.executed_ticks = 0
+        self.bus_errors = 0
+        self._consecutive_bus_errors = 0
+        self.max_consecutive_bus_errors = max_consecutive_bus_errors
 
     # ------------------------------------------------------------------ chunks
     def submit(self, chunk: ActionChunk) -> None:
@@ -114,28 +121,43 @@ class SafeExecutor:
             return min(self._history, key=lambda h: abs(h[0] - t_ns))[1].copy()
 
     # ------------------------------------------------------------------ loop
+    def _read_arms(self) -> np.ndarray | None:
+        """Present state, or None after a bus error (counted; too many in a row: e-stop)."""
+        try:
+            q = self.rig.read_puppets()
+        except DynamixelError as e:
+            self.bus_errors += 1
+            self._consecutive_bus_errors += 1
+            self.refusals.refuse("bus_error", str(e))
+            if self._consecutive_bus_errors >= self.max_consecutive_bus_errors:
+                self.estop.trigger(f"{self._consecutive_bus_errors} bus errors in a row ({e})")
+            return None
+        self._consecutive_bus_errors = 0
+        return q
+
+    def _write(self, q: np.ndarray) -> None:
+        try:
+            self.rig.write_puppets(q)
+        except DynamixelError as e:
+            self.bus_errors += 1
+            self.refusals.refuse("bus_error", str(e))
+
     def _tick(self, t_ns: int, k: int) -> bool:
-        q = self.rig.read_puppets()
+        q = self._read_arms()
+        if q is None:
+            if self.estop.triggered and self.command is not None:
+                return self._estop_tick(t_ns)
+            return True  # the servos keep holding their last goal on their own
         with self._state_lock:
             self._history.append((t_ns, q))
         if self.command is None:
             self.command = q.copy()  # hold where the arm is
         if self.estop.triggered:
-            if self._estop_seen_ns is None:
-                self._estop_seen_ns = t_ns
-                self.scheduler.reset()
-            if (t_ns - self._estop_seen_ns) * 1e-9 >= self.estop.hold_s:
-                self.rig.set_puppet_torque(False)
-                self.torque_disabled = True
-                log.error("emergency stop (%s): torque disabled", self.estop.reason)
-                return False
-            self.refusals.hold("estop")
-            self.rig.write_puppets(self.command)
-            return True
+            return self._estop_tick(t_ns)
         if self.server_alive is not None and not self.server_alive():
             self.scheduler.reset()
             self.refusals.hold("server_lost")
-            self.rig.write_puppets(self.command)
+            self._write(self.command)
             return True
         target = self.scheduler.action_at(t_ns)
         if target is None:
@@ -147,7 +169,25 @@ class SafeExecutor:
             self.command = result.command
             self.executed_ticks += 1
             self.refusals.moving()
-        self.rig.write_puppets(self.command)
+        self._write(self.command)
+        return True
+
+    def _estop_tick(self, t_ns: int) -> bool:
+        """Hold for ``estop.hold_s``, then torque off (retried until the bus takes it)."""
+        if self._estop_seen_ns is None:
+            self._estop_seen_ns = t_ns
+            self.scheduler.reset()
+        if (t_ns - self._estop_seen_ns) * 1e-9 >= self.estop.hold_s:
+            try:
+                self.rig.set_puppet_torque(False)
+            except DynamixelError as e:
+                self.refusals.refuse("bus_error", f"torque off failed, retrying: {e}")
+                return True
+            self.torque_disabled = True
+            log.error("emergency stop (%s): torque disabled", self.estop.reason)
+            return False
+        self.refusals.hold("estop")
+        self._write(self.command)
         return True
 
     def start(self) -> None:

@@ -2,7 +2,7 @@
 
 Keys: ``s`` start an episode (or stop it: success), ``f`` stop and mark it failed, ``d``
 discard it, ``x`` emergency stop, ``q`` quit (an open episode is discarded).
-Every ``record_every`` control steps the newest camera frames, the puppet state and the
+Every ``record_every`` control periods (by time) the newest camera frames, the puppet state and the
 leader command (the action, ALOHA convention) are appended; the writes run on a writer
 thread so a slow disk never stalls the control loop.
 """
@@ -98,6 +98,8 @@ class TeleopRecorder:
         self._episode: EpisodeWriter | None = None
         self._episode_id = ""
         self._seq = 0
+        self._record_period_ns = round(1e9 * config.control.record_every / config.control.rate_hz)
+        self._next_record_ns = 0
         self._command: np.ndarray | None = None
         self._estop_seen_ns: int | None = None
         self.torque_disabled = False
@@ -126,6 +128,7 @@ class TeleopRecorder:
         }
         self._episode = self.store.begin_episode(meta)
         self._seq = 0
+        self._next_record_ns = 0
         log.info("episode %s: recording", self._episode_id)
 
     def stop_episode(self, success: bool | None) -> None:
@@ -190,7 +193,11 @@ class TeleopRecorder:
             self.refusals.clamp(reason, f"teleop tick {k}")
         self._command = result.command
         self.rig.write_puppets(self._command)
-        if self._episode is not None and k % self.config.control.record_every == 0:
+        if self._episode is not None and t_ns >= self._next_record_ns:
+            # On time, not on tick count: a skipped (overrun) tick must not drop a frame.
+            self._next_record_ns += self._record_period_ns
+            if self._next_record_ns <= t_ns:
+                self._next_record_ns = t_ns + self._record_period_ns
             obs = make_observation(
                 self.config.robot_id,
                 self._episode_id,

@@ -170,6 +170,7 @@ class FakeChain:
         self.transfer_s_per_byte = transfer_s_per_byte
         self.lock = threading.Lock()
         self.packets = 0
+        self.drop_replies = 0  # fault injection: stay silent for this many packets
 
     def handle(self, packet: bytes) -> bytes:
         """One instruction packet -> the bytes the chain sends back."""
@@ -186,6 +187,9 @@ class FakeChain:
         with self.lock:
             self.packets += 1
             reply = self._dispatch(sid, inst, params)
+            if self.drop_replies > 0 and reply:
+                self.drop_replies -= 1
+                reply = b""  # e.g. a loose cable: the SDK times out
         if self.transfer_s_per_byte:
             time.sleep(self.transfer_s_per_byte * (len(packet) + len(reply)))
         return reply
