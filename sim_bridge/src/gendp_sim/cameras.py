@@ -42,7 +42,7 @@ def default_rig(center: tuple[float, float, float] = (-0.08, 0.0, 0.06)) -> list
         a = np.deg2rad(az)
         specs.append(
             CameraSpec(
-                f"cam_{i}",
+                f"camera_{i}",
                 (cx + r * float(np.cos(a)), cy + r * float(np.sin(a)), h),
                 (cx, cy, cz),
             )

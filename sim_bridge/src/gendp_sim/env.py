@@ -97,12 +97,18 @@ class SimEnv:
         )
 
     def observe(
-        self, demo_action: np.ndarray | None = None, demo_action_space: str | None = None
+        self,
+        demo_action: np.ndarray | None = None,
+        demo_action_space: str | None = None,
+        capture_time_ns: int | None = None,
     ) -> Observation:
-        """Render every camera and package the state as an :class:`Observation`."""
+        """Render every camera and package the state as an :class:`Observation`.
+
+        ``capture_time_ns`` overrides the simulated clock (closed loop stamps wall time).
+        """
         if self.cell.rig is None:
             raise RuntimeError("observe: this SimEnv was created with render=False")
-        t = self.time_ns
+        t = self.time_ns if capture_time_ns is None else int(capture_time_ns)
         obs = Observation(
             robot_id=self.robot_id,
             episode_id=self.episode_id,

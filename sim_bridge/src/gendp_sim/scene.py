@@ -28,6 +28,10 @@ CONTROL_DT = PHYSICS_DT * SUBSTEPS
 ARM_BASES = (pose(rot_z(0.0), (-0.469, 0.0, 0.0)), pose(rot_z(np.pi), (0.469, 0.0, 0.0)))
 ARM_NAMES = ("left", "right")
 TABLE_COLOR = (0.55, 0.45, 0.35, 1.0)
+MAX_JOINT_STEP_RAD = 0.25
+"""Largest change of an arm joint target per control step (6.25 rad/s): a jumpy action
+(an IK branch flip, a bad policy output) is spread over several steps instead of
+whipping the arm."""
 
 
 class Workcell:
@@ -47,7 +51,7 @@ class Workcell:
         self.scene.set_timestep(PHYSICS_DT)
         table_mat = sapien.render.RenderMaterial(base_color=list(TABLE_COLOR), roughness=0.9)
         phys = self.scene.create_physical_material(1.0, 1.0, 0.0)
-        self.scene.add_ground(0.0, render_material=table_mat, material=phys)
+        self.ground = self.scene.add_ground(0.0, render_material=table_mat, material=phys)
         self.scene.set_ambient_light([0.45, 0.45, 0.45])
         self.scene.add_directional_light([0.3, 0.4, -1.0], [0.7, 0.7, 0.7], shadow=False)
         self.scene.add_directional_light([-0.5, -0.2, -1.0], [0.35, 0.35, 0.35], shadow=False)
@@ -76,9 +80,15 @@ class Workcell:
             )
         if action_space == "joint_pos":
             per = a.reshape(self.n_arms, 7)
-            return [(per[i, :6].copy(), float(per[i, 6])) for i in range(self.n_arms)]
-        T, g = pose_from_ee_action(a)
-        return [(arm.joint_target_from_ee(T[i]), float(g[i])) for i, arm in enumerate(self.arms)]
+            raw = [(per[i, :6].copy(), float(per[i, 6])) for i in range(self.n_arms)]
+        else:
+            T, g = pose_from_ee_action(a)
+            raw = [(arm.joint_target_from_ee(T[i]), float(g[i])) for i, arm in enumerate(self.arms)]
+        out = []
+        for arm, (q, grip) in zip(self.arms, raw):
+            step = np.clip(q - arm.target, -MAX_JOINT_STEP_RAD, MAX_JOINT_STEP_RAD)
+            out.append((arm.target + step, float(np.clip(grip, 0.0, 1.0))))
+        return out
 
     def step(self, action: np.ndarray, action_space: str) -> None:
         """One control step: drive every arm toward the action over SUBSTEPS physics steps."""

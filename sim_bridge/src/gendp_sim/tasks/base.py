@@ -14,9 +14,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 import sapien
+from gendp_protocols.robot import vx300s
 from gendp_protocols.rotations import ee_action_from_pose
 
 from gendp_sim.poses import interpolate_pose
+from gendp_sim.robot import SimArm
 from gendp_sim.scene import Workcell
 
 SPLITS = ("train", "test")
@@ -96,27 +98,68 @@ class Task(ABC):
 
 
 class WaypointMotion:
-    """Helper for experts: interpolated moves of one arm's ee from its last commanded pose."""
+    """Expert motions of one arm, planned from its last planned pose.
 
-    def __init__(self, T_start: np.ndarray, gripper: float = 1.0):
-        self.T = np.asarray(T_start, dtype=np.float64).copy()
+    ``move`` interpolates in joint space between IK solutions of the waypoints (the
+    solution nearest the previous one, preferring a small forearm roll), so the arm
+    never swings through a wrist flip; ``move_linear`` interpolates the ee pose in a
+    straight line (for short approach and lift moves). Both yield ee-pose actions
+    (FK of the planned joints), which the environment's IK follows continuously.
+    """
+
+    def __init__(self, arm: SimArm, gripper: float = 1.0):
+        self.arm = arm
+        self.q = arm.target.copy()
+        self.T = arm.T_world_base @ vx300s.forward_kinematics(self.q)
         self.gripper = float(gripper)
+
+    def _action(self) -> np.ndarray:
+        return ee_action_from_pose(self.T[None], np.array([self.gripper]))
+
+    def solve(self, T_target: np.ndarray) -> np.ndarray:
+        """Joints (6,) for a world ee pose, nearest the planned joints (best effort)."""
+        T_base = self.arm.T_base_world @ T_target
+        candidates = vx300s.analytic_ik_candidates(T_base)
+        if candidates:
+            seed = min(candidates, key=lambda c: float(np.abs(c - self.q).sum() + 0.5 * abs(c[3])))
+        else:
+            seed = self.q
+        q, _ = vx300s.inverse_kinematics(T_base, seed)  # best effort when out of reach
+        return q
 
     def move(
         self, T_target: np.ndarray, steps: int, gripper: float | None = None
     ) -> Iterator[np.ndarray]:
-        """Yield ``steps`` actions moving to T_target (smoothstep timing), gripper ramped."""
+        """Joint-space move to T_target in ``steps`` control steps (smoothstep timing)."""
+        q0, q1 = self.q.copy(), self.solve(T_target)
+        g0 = self.gripper
+        g1 = g0 if gripper is None else float(gripper)
+        for k in range(1, steps + 1):
+            s = k / steps
+            s = s * s * (3 - 2 * s)
+            self.q = (1 - s) * q0 + s * q1
+            self.T = self.arm.T_world_base @ vx300s.forward_kinematics(self.q)
+            self.gripper = (1 - s) * g0 + s * g1
+            yield self._action()
+
+    def move_linear(
+        self, T_target: np.ndarray, steps: int, gripper: float | None = None
+    ) -> Iterator[np.ndarray]:
+        """Straight-line ee move (geodesic rotation) to T_target."""
         T0, g0 = self.T.copy(), self.gripper
         g1 = g0 if gripper is None else float(gripper)
         for k in range(1, steps + 1):
             s = k / steps
             s = s * s * (3 - 2 * s)
-            self.T = interpolate_pose(T0, T_target, s)
+            T = interpolate_pose(T0, T_target, s)
+            q, _ = vx300s.inverse_kinematics(self.arm.T_base_world @ T, self.q)
+            self.q = q  # best effort when out of reach; the success check tells
+            self.T = self.arm.T_world_base @ vx300s.forward_kinematics(q)
             self.gripper = (1 - s) * g0 + s * g1
-            yield ee_action_from_pose(self.T[None], np.array([self.gripper]))
+            yield self._action()
 
     def hold(self, steps: int, gripper: float | None = None) -> Iterator[np.ndarray]:
-        yield from self.move(self.T.copy(), steps, gripper)
+        yield from self.move_linear(self.T.copy(), steps, gripper)
 
 
 def entity_pose(entity: sapien.Entity) -> np.ndarray:

@@ -5,7 +5,8 @@ Success (GenDP's check, in this scene's frames): the pencil is upright (its axis
 the sharpener's hole. The expert grasps the pencil top-down with the pencil along the
 gripper's z axis, lifts it, turns the gripper to point horizontally (which stands the
 pencil up, tip down), moves it over the hole from ground-truth poses, lowers and lets go.
-The hole is generous (14-17 mm half-width for 5-6.5 mm pencils) and the pads grip firmly.
+The hole is generous (13.5-15 mm half-width for 5-6.5 mm pencils, walls 50-60 mm high so
+a pencil standing in it leans at most ~31 degrees) and the pads grip firmly.
 """
 
 from __future__ import annotations
@@ -85,12 +86,12 @@ class InsertPencil(Task):
         R_grasp = np.stack([x_g, np.cross(z_g, x_g), z_g], axis=1)
         grasp_pt = T_p[:3, 3] - tip_dir * 0.18 * spec.length
         grasp = pose(R_grasp, [grasp_pt[0], grasp_pt[1], GRASP_EE_HEIGHT])
-        motion = WaypointMotion(arm.ee_pose(), 1.0)
+        motion = WaypointMotion(arm, 1.0)
         yield from motion.move(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.1]), 30, 1.0)
-        yield from motion.move(grasp, 15)
+        yield from motion.move_linear(grasp, 15)
         yield from motion.hold(10, 0.0)
         yield from motion.hold(4)
-        yield from motion.move(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.17]), 18)
+        yield from motion.move_linear(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.17]), 18)
         # from the ground truth: where the pencil sits in the hand
         T_ee_pencil = np.linalg.inv(motion.T) @ entity_pose(self.pencil)
         hole = entity_pose(self.sharpener)[:3, 3]
@@ -106,10 +107,11 @@ class InsertPencil(Task):
 
         above = self.instance.sharpener.height + 0.03
         yield from motion.move(ee_for_tip(above), 35)
-        yield from motion.move(ee_for_tip(0.012), 20)
+        yield from motion.move_linear(ee_for_tip(0.008), 20)
         yield from motion.hold(8, 1.0)
         back = motion.T.copy()
-        back[:3, 3] += -0.08 * h + [0, 0, 0.04]
-        yield from motion.move(back, 15)
-        while True:
-            yield from motion.hold(1)
+        back[:3, 3] -= 0.07 * h  # slide the open fingers off the pencil, then rise
+        yield from motion.move_linear(back, 12)
+        back[2, 3] += 0.05
+        yield from motion.move_linear(back, 8)
+        yield from motion.hold(4)

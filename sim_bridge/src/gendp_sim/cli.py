@@ -1,0 +1,161 @@
+"""``gendp-sim``: collect demonstrations, run a policy closed loop, evaluate success.
+
+gendp-sim collect --task insert_pencil --episodes 100 --out data/pencil.zarr --workers 2
+gendp-sim run --task insert_pencil --connect tcp/127.0.0.1:7447
+gendp-sim eval --task insert_pencil --split unseen --episodes 20 [--policy expert]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from gendp_sim.tasks import TASKS
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, choices=sorted(TASKS))
+    p.add_argument("--split", default="train", help="train|test (aliases seen|unseen)")
+    p.add_argument(
+        "--width", type=int, default=None, help="camera width (default 640 or the server's)"
+    )
+    p.add_argument(
+        "--height", type=int, default=None, help="camera height (default 480 or the server's)"
+    )
+    p.add_argument("--seed-start", type=int, default=0, help="first episode seed")
+
+
+def _server_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--connect", action="append", default=None, help="zenoh endpoint(s) of the server"
+    )
+    p.add_argument("--robot-id", default="sim")
+    p.add_argument("--server-id", default=None)
+    p.add_argument("--connect-timeout", type=float, default=30.0)
+    p.add_argument("--infer-timeout", type=float, default=30.0)
+    p.add_argument("--scheduler", default="latest", choices=["latest", "ensemble"])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gendp-sim", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("collect", help="scripted-expert demonstrations into an episode store")
+    _common(c)
+    c.add_argument("--episodes", type=int, required=True)
+    c.add_argument("--out", required=True, help="episode store directory (zarr)")
+    c.add_argument("--workers", type=int, default=1)
+    c.add_argument("--action-space", default="ee_pose", choices=["ee_pose", "joint_pos"])
+    c.add_argument("--record-every", type=int, default=1, help="record every k-th control step")
+    c.add_argument("--keep-failures", action="store_true")
+    c.add_argument("--color-codec", default="jpeg", choices=["jpeg", "zstd"])
+
+    r = sub.add_parser("run", help="closed loop against a running server")
+    _common(r)
+    _server_args(r)
+    r.add_argument("--episodes", type=int, default=1)
+    r.add_argument("--out", default=None, help="write the report (and GIF) here")
+
+    e = sub.add_parser("eval", help="success table (JSON + Markdown) and a GIF of rollouts")
+    _common(e)
+    _server_args(e)
+    e.add_argument("--episodes", type=int, required=True)
+    e.add_argument("--policy", default="server", choices=["server", "expert"])
+    e.add_argument("--out", default=None, help="report directory (default reports/sim/TASK-SPLIT)")
+    e.add_argument("--gif-episodes", type=int, default=4)
+    e.add_argument("--gif-every", type=int, default=2, help="GIF frame every k replans/steps")
+    return parser
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from gendp_sim.collect import CollectConfig, collect
+
+    cfg = CollectConfig(
+        task=args.task,
+        out=args.out,
+        split=args.split,
+        width=args.width or 640,
+        height=args.height or 480,
+        action_space=args.action_space,
+        record_every=args.record_every,
+        keep_failures=args.keep_failures,
+        color_codec=args.color_codec,
+    )
+    results = collect(cfg, args.episodes, args.workers, args.seed_start)
+    ok = sum(r.success for r in results)
+    failed = [r.seed for r in results if not r.success]
+    print(json.dumps({"episodes": len(results), "successes": ok, "failed_seeds": failed}))
+    return 0
+
+
+def _rollouts(args: argparse.Namespace, policy: str) -> list:
+    from gendp_sim.env import SimEnv
+    from gendp_sim.rollout import run_expert_rollout, run_policy_rollout
+
+    seeds = range(args.seed_start, args.seed_start + args.episodes)
+    gif_every = getattr(args, "gif_every", 2)
+    gif_eps = getattr(args, "gif_episodes", 4)
+    if policy == "expert":
+        env = SimEnv(args.task, args.width or 320, args.height or 240)
+        return [
+            run_expert_rollout(env, s, args.split, gif_every * 4 if i < gif_eps else 0)
+            for i, s in enumerate(seeds)
+        ]
+    from gendp_client.policy_client import PolicyClient
+    from gendp_client.session import SessionConfig, open_session
+
+    cfg = SessionConfig.from_env()
+    if args.connect:
+        cfg = cfg.model_copy(update={"connect": args.connect})
+    results = []
+    with open_session(cfg) as session:
+        client = PolicyClient(session, args.robot_id, server_id=args.server_id)
+        try:
+            info = client.connect(timeout_s=args.connect_timeout)
+            h, w = info.image_size
+            env = SimEnv(args.task, args.width or w, args.height or h, robot_id=args.robot_id)
+            for i, s in enumerate(seeds):
+                r = run_policy_rollout(
+                    env,
+                    client,
+                    s,
+                    args.split,
+                    scheduler_mode=args.scheduler,
+                    infer_timeout_s=args.infer_timeout,
+                    record_every=gif_every if i < gif_eps else 0,
+                )
+                print(json.dumps({"seed": s, "success": r.success, "steps": r.steps}), flush=True)
+                results.append(r)
+        finally:
+            client.close()
+    return results
+
+
+def _report(args: argparse.Namespace, results: list, default_out: str | None) -> int:
+    from gendp_sim.evaluate import markdown_table, success_table, write_report
+    from gendp_sim.tasks.base import split_name
+
+    table = success_table(args.task, split_name(args.split), results)
+    out = args.out or default_out
+    if out:
+        paths = write_report(Path(out), table, results, getattr(args, "gif_episodes", 4))
+        table["files"] = {k: str(v) for k, v in paths.items()}
+    print(markdown_table(table))
+    print(json.dumps(table))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "collect":
+        return _collect(args)
+    if args.command == "run":
+        return _report(args, _rollouts(args, "server"), None)
+    default = f"reports/sim/{args.task}-{args.split}-{args.policy}"
+    return _report(args, _rollouts(args, args.policy), default)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

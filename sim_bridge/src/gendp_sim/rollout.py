@@ -1,0 +1,129 @@
+"""Episode rollouts: the scripted expert, or a policy served over zenoh.
+
+Closed loop against a server (``run_policy_episode``), synchronously: the simulation
+pauses while the server thinks. Every ``replan_steps`` control steps the bridge renders
+an observation, asks the server (``PolicyClient.infer``) and schedules the chunk in an
+``ActionScheduler``; each control step then executes ``scheduler.action_at(t)`` on a
+virtual clock that advances ``CONTROL_DT`` per step from the observation's capture
+time (which is the wall clock, so the server's freshness check holds).
+``obs_interval_s`` of simulated time before each request one more observation is
+published (wall-clock stamped too), so the server has its ``obs_horizon`` history. ``None`` from the scheduler holds the arm.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gendp_sim.collect import SETTLE_STEPS
+from gendp_sim.env import SimEnv
+from gendp_sim.scene import CONTROL_DT, SUBSTEPS
+
+
+@dataclass
+class RolloutResult:
+    seed: int
+    split: str
+    instance_index: int
+    success: bool
+    steps: int
+    frames: list[np.ndarray] = field(default_factory=list)
+    """Camera mosaics (H, W*cams, 3) uint8 for the GIF, when recorded."""
+    holds: int = 0
+    chunks: int = 0
+
+
+def mosaic(obs) -> np.ndarray:
+    """All camera colours of an observation side by side (H, W * N, 3)."""
+    return np.concatenate([c.color for c in obs.cameras], axis=1)
+
+
+def run_expert_rollout(env: SimEnv, seed: int, split: str, record_every: int = 0) -> RolloutResult:
+    """The scripted expert on one seed; ``record_every`` > 0 keeps GIF frames."""
+    env.reset(seed, split)
+    expert = env.task.expert()
+    frames = []
+    steps = 0
+    for t in range(env.task.max_steps):
+        try:
+            action = next(expert)
+        except StopIteration:
+            break
+        if record_every and t % record_every == 0:
+            frames.append(mosaic(env.observe()))
+        env.step(action, "ee_pose")
+        steps += 1
+    for _ in range(SETTLE_STEPS):
+        env.cell.settle(10)
+    return RolloutResult(seed, env.split, env.instance_index, env.success(), steps, frames)
+
+
+def run_policy_rollout(
+    env: SimEnv,
+    client,
+    seed: int,
+    split: str,
+    scheduler_mode: str = "latest",
+    infer_timeout_s: float = 30.0,
+    record_every: int = 0,
+    max_steps: int | None = None,
+) -> RolloutResult:
+    """One closed-loop episode against the server ``client`` is connected to."""
+    from gendp_client.scheduling import ActionScheduler
+
+    info = client.info
+    if info is None:
+        raise RuntimeError("run_policy_rollout: connect the PolicyClient first")
+    per_arm = {"joint_pos": 7, "ee_pose": 10}[info.action_space]
+    if info.action_dim != per_arm * env.task.n_arms:
+        raise ValueError(
+            f"server action_dim {info.action_dim} ({info.action_space}) does not fit "
+            f"{env.task.n_arms} arm(s) of task {env.task.name} ({per_arm * env.task.n_arms})"
+        )
+    env.reset(seed, split)
+    scheduler = ActionScheduler.for_server(info, mode=scheduler_mode, expiry_s=None)
+    replan_steps = max(1, round(info.action_horizon * info.dt / CONTROL_DT))
+    history_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
+    limit = max_steps or env.task.max_steps
+    frames: list[np.ndarray] = []
+    holds = chunks = steps = 0
+    while steps < limit:
+        if info.obs_horizon > 1 and steps == 0:
+            client.publish(env.observe(capture_time_ns=time.time_ns()))
+            for _ in range(history_steps):
+                _hold_step(env)
+                steps += 1
+        t_wall = time.time_ns()
+        obs = env.observe(capture_time_ns=t_wall)
+        if record_every and (steps // replan_steps) % record_every == 0:
+            frames.append(mosaic(obs))
+        chunk = client.infer(obs, timeout_s=infer_timeout_s)
+        scheduler.add(chunk)
+        chunks += 1
+        for k in range(1, replan_steps + 1):
+            if steps >= limit:
+                break
+            action = scheduler.action_at(t_wall + round(k * CONTROL_DT * 1e9))
+            if action is None:
+                holds += 1
+                _hold_step(env)
+            else:
+                env.step(action, info.action_space)
+            steps += 1
+            if info.obs_horizon > 1 and k == replan_steps - history_steps:
+                client.publish(env.observe(capture_time_ns=time.time_ns()))
+        if env.success():
+            break
+    for _ in range(SETTLE_STEPS):
+        env.cell.settle(10)
+    return RolloutResult(
+        seed, env.split, env.instance_index, env.success(), steps, frames, holds, chunks
+    )
+
+
+def _hold_step(env: SimEnv) -> None:
+    """One control step holding every arm's current targets."""
+    env.cell.settle(SUBSTEPS)
+    env.cell.step_count += 1
