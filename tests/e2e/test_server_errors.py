@@ -17,11 +17,8 @@ from gendp_protocols.codec import decode, encode
 from gendp_protocols.keys import Keys
 from gendp_protocols.messages import ActionChunk, CameraFrame, Error, Observation
 
-from tests.e2e.server_fixture import (  # noqa: F401
+from tests.e2e.server_fixture import (
     FrameSource,
-    ServerProcess,
-    server_factory,
-    small_checkpoint,
 )
 
 pytestmark = pytest.mark.timeout(180)

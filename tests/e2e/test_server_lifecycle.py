@@ -16,12 +16,10 @@ from gendp_protocols.codec import decode
 from gendp_protocols.keys import Keys
 from gendp_protocols.messages import FieldsDebug
 
-from tests.e2e.server_fixture import (  # noqa: F401
+from tests.e2e.server_fixture import (
     FULL_IMAGE,
     FrameSource,
     make_checkpoint,
-    server_factory,
-    small_checkpoint,
 )
 
 pytestmark = pytest.mark.timeout(240)

@@ -79,7 +79,7 @@ def test_waiting_robots_share_one_batch_and_fields_are_computed_once(pipeline) -
     rec = Recorder()
     sources = {r: FrameSource(r, seed=i) for i, r in enumerate(("a", "b", "c"))}
     t0 = time.time_ns()
-    for r, src in sources.items():
+    for src in sources.values():
         reg.receive(src.next(t0), time.time_ns(), 1.0)
     worker = _worker(pipe, reg, rec, debug=True)
     worker.start()
