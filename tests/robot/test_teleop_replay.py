@@ -163,3 +163,20 @@ def test_estop_key_during_teleop_discards_and_disables_torque(fake_cfg, tmp_path
     finally:
         cams.stop()
         rig.close()
+
+
+def test_autostart_finishes_with_unknown_success(fake_cfg, tmp_path: Path) -> None:
+    hw = fake_hardware(fake_cfg)
+    rig, cams = hw.arms(), hw.cameras()
+    rig.connect()
+    cams.start()
+    store = EpisodeStore(tmp_path / "a.zarr")
+    rec = TeleopRecorder(fake_cfg, rig, cams, store, KeyReader(), EStop(), BASES)
+    try:
+        summary = rec.run(duration_s=0.6, autostart=True)
+    finally:
+        cams.stop()
+        rig.close()
+    assert [s for _, s in summary.finished] == [None]
+    (ep,) = EpisodeStore(tmp_path / "a.zarr", mode="r").episodes()
+    assert ep.success is None and 4 <= ep.length <= 7

@@ -60,7 +60,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     print("keys: s start/stop (success), f stop as failed, d discard, x e-stop, q quit")
     rec = TeleopRecorder(cfg, rig, cams, store, keys, estop, hw.T_world_base(), task=args.task)
     try:
-        summary = rec.run(args.duration)
+        summary = rec.run(args.duration, autostart=args.autostart)
     finally:
         keys.stop()
         cams.stop()
@@ -232,6 +232,11 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--store", type=Path)
     r.add_argument("--task", default="")
     r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.add_argument(
+        "--autostart",
+        action="store_true",
+        help="start an episode at once; finish it (success unknown) when --duration ends",
+    )
     r.set_defaults(fn=cmd_record)
 
     x = sub.add_parser("run", help="execute a policy server's chunks")

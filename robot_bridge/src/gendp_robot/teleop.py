@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class RecordingSummary:
-    finished: list[tuple[str, bool]] = field(default_factory=list)  # (episode id, success)
+    finished: list[tuple[str, bool | None]] = field(default_factory=list)  # (id, success)
     discarded: int = 0
     steps: int = 0
 
@@ -135,7 +135,7 @@ class TeleopRecorder:
         if self._episode is None:
             return
         self._writer_thread.submit(self._episode.finish, success)
-        self.summary.finished.append((self._episode_id, bool(success)))
+        self.summary.finished.append((self._episode_id, success))
         log.info(
             "episode %s: finished (success=%s, %d steps)", self._episode_id, success, self._seq
         )
@@ -212,11 +212,21 @@ class TeleopRecorder:
             self.summary.steps += 1
         return True
 
-    def run(self, duration_s: float | None = None) -> RecordingSummary:
+    def run(self, duration_s: float | None = None, autostart: bool = False) -> RecordingSummary:
+        """Record until ``q``, e-stop or ``duration_s``. ``autostart``: begin an episode at
+        once and, if it is still open when the time is up, finish it with success unknown
+        (headless use). Otherwise an open episode is discarded."""
+        completed = False
         try:
+            if autostart:
+                self.start_episode()
             self.loop.run(duration_s)
+            completed = True
         finally:
             if self._episode is not None:
-                self.discard_episode()
+                if autostart and completed and not self.estop.triggered:
+                    self.stop_episode(None)
+                else:
+                    self.discard_episode()
             self._writer_thread.close()
         return self.summary
