@@ -1,0 +1,121 @@
+"""Hang Mug: pick a mug standing on the table and hang it by its handle on a mug tree.
+
+Success (GenDP's check): the mug's body centre is within 0.1 m of the tree's pole in
+xy and 0.1 m < z < 0.3 m. The expert pinches the rim top-down on the side opposite the
+handle, lifts the mug, turns it so the handle's hole faces along the branch, threads
+the hole onto the branch from beyond its tip (moving along the tilted branch line),
+lowers the handle onto the branch and lets go, all from ground-truth poses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import sapien
+
+from gendp_sim.objects import MugSpec, MugTreeSpec, build_mug, build_mug_tree
+from gendp_sim.poses import pose, rot_z
+from gendp_sim.tasks.base import Task, WaypointMotion, entity_pose
+
+PAD_BELOW_RIM = 0.012
+"""The ee (pad centre) sits this far below the rim when pinching it."""
+
+
+@dataclass(frozen=True)
+class MugInstance:
+    seed: int
+    mug: MugSpec
+    tree: MugTreeSpec
+
+
+class HangMug(Task):
+    name = "hang_mug"
+    max_steps = 240
+    n_train_instances = 3
+    n_test_instances = 2
+
+    def make_instance(self, instance_seed: int) -> MugInstance:
+        rng = np.random.default_rng([instance_seed, 11])
+        return MugInstance(instance_seed, MugSpec.sample(rng), MugTreeSpec.sample(rng))
+
+    def build(self, scene: sapien.Scene, instance: MugInstance, rng: np.random.Generator) -> None:
+        handle_yaw = rng.uniform(-0.7, 0.7)  # the handle points away from the robot (+x)
+        p = [rng.uniform(-0.12, -0.06), rng.uniform(-0.15, -0.08), 0.0]
+        self.mug = build_mug(scene, instance.mug)
+        self.mug.set_pose(sapien.Pose(pose(rot_z(handle_yaw), p).astype(np.float32)))
+        branch_yaw = -np.pi / 2 + rng.uniform(-0.35, 0.35)  # the branch points at the mug side
+        t = [rng.uniform(-0.1, -0.04), rng.uniform(0.1, 0.15), 0.0]
+        self.tree = build_mug_tree(scene, instance.tree)
+        self.tree.set_pose(sapien.Pose(pose(rot_z(branch_yaw), t).astype(np.float32)))
+
+    def mug_center(self) -> np.ndarray:
+        T = entity_pose(self.mug)
+        return T[:3, 3] + T[:3, 2] * self.instance.mug.height / 2
+
+    def success(self) -> bool:
+        c = self.mug_center()
+        pole = entity_pose(self.tree)[:3, 3]
+        return bool(np.linalg.norm(c[:2] - pole[:2]) < 0.1 and 0.1 < c[2] < 0.3)
+
+    def expert(self) -> Iterator[np.ndarray]:
+        arm = self.cell.arms[0]
+        mug, tree = self.instance.mug, self.instance.tree
+        T_m = entity_pose(self.mug)
+        d = T_m[:3, 0].copy()  # handle direction
+        d[2] = 0
+        d /= np.linalg.norm(d)
+        rim = T_m[:3, 3] - d * (mug.radius - mug.wall / 2)
+        down = np.array([0.0, 0.0, -1.0])
+        R_grasp = np.stack([down, d, np.cross(down, d)], axis=1)
+        grasp = pose(R_grasp, [rim[0], rim[1], mug.height - PAD_BELOW_RIM])
+        motion = WaypointMotion(arm, 1.0)
+        yield from motion.move(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.08]), 30, 1.0)
+        yield from motion.move_linear(grasp, 15)
+        yield from motion.hold(10, 0.0)
+        yield from motion.hold(4)
+        yield from motion.move_linear(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.12]), 15)
+
+        # where the handle hole sits in the hand (ground truth)
+        T_ee_mug = np.linalg.inv(motion.T) @ entity_pose(self.mug)
+        hole_in_mug = np.array([mug.radius + mug.handle_reach / 2 - 0.001, 0, mug.height / 2, 1])
+        T_tree = entity_pose(self.tree)
+        b3 = T_tree[:3, :3] @ np.array([np.cos(tree.branch_tilt), 0, np.sin(tree.branch_tilt)])
+        b = b3.copy()
+        b[2] = 0
+        b /= np.linalg.norm(b)
+        start = T_tree[:3, :3] @ np.array([tree.pole_radius * 0.5, 0, tree.branch_height])
+        start += T_tree[:3, 3]
+        length = np.linalg.norm(tree.branch_tip() - [tree.pole_radius * 0.5, 0, tree.branch_height])
+        # mug yaw at the tree: handle direction across the branch, gripper on the robot side
+        best = None
+        for sign in (1.0, -1.0):
+            d_place = sign * np.cross([0, 0, 1.0], b)
+            R_ee = np.stack([down, d_place, np.cross(down, d_place)], axis=1)
+            ee_at = lambda s, R_ee=R_ee: _ee_for_hole(  # noqa: E731
+                start + b3 * s, R_ee, T_ee_mug, hole_in_mug
+            )
+            reach = np.linalg.norm(ee_at(0.5 * length)[:2, 3] - arm.T_world_base[:2, 3])
+            if best is None or reach < best[0]:
+                best = (reach, ee_at)
+        ee_at = best[1]
+        yield from motion.move(ee_at(length + 0.05), 40)
+        yield from motion.move_linear(ee_at(0.5 * length), 25)
+        hole_half = (mug.handle_height - mug.handle_thickness) / 2
+        lowered = ee_at(0.5 * length)
+        lowered[2, 3] -= hole_half - tree.branch_radius - 0.003
+        yield from motion.move_linear(lowered, 12)
+        yield from motion.hold(8, 1.0)
+        up = motion.T.copy()
+        up[2, 3] += 0.07
+        yield from motion.move_linear(up, 12)
+        yield from motion.hold(15)
+
+
+def _ee_for_hole(
+    hole_world: np.ndarray, R_ee: np.ndarray, T_ee_mug: np.ndarray, hole_in_mug: np.ndarray
+) -> np.ndarray:
+    """ee pose (4, 4) with rotation R_ee that puts the mug's handle hole at hole_world."""
+    hole_in_ee = (T_ee_mug @ hole_in_mug)[:3]
+    return pose(R_ee, hole_world - R_ee @ hole_in_ee)
