@@ -1,0 +1,49 @@
+"""A simulated episode runs closed loop over zenoh against a real server subprocess.
+
+The server serves a random-weight tiny checkpoint for the sim's 4 cameras at 160x120
+whose ee-pose normalizer spans a small box of top-down poses above the table, so every
+chunk it sends is a reachable target: the arm must end up inside that box.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gendp_client.policy_client import PolicyClient
+from gendp_client.session import loopback, open_session
+from gendp_sim.env import SimEnv
+from gendp_sim.rollout import run_policy_rollout
+
+from tests.e2e.server_fixture import make_checkpoint, server_factory  # noqa: F401
+
+pytestmark = pytest.mark.timeout(300)
+
+BOX_LO = np.array([-0.16, -0.06, 0.14])
+BOX_HI = np.array([-0.08, 0.02, 0.22])
+TOP_DOWN_6D = np.array([0.0, 0.0, -1.0, 0.0, 1.0, 0.0])
+
+
+def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -> None:  # noqa: F811
+    lo = np.concatenate([BOX_LO, TOP_DOWN_6D - 0.02, [0.0]])
+    hi = np.concatenate([BOX_HI, TOP_DOWN_6D + 0.02, [1.0]])
+    ckpt = make_checkpoint(
+        tmp_path / "ckpt", action_space="ee_pose", action_dim=10, action_limits=(lo, hi)
+    )
+    server_factory(ckpt, port)
+    env = SimEnv("insert_pencil", width=160, height=120, robot_id="sim-e2e")
+    with open_session(loopback(port)) as session:
+        client = PolicyClient(session, "sim-e2e", accept_action_spaces=["ee_pose"])
+        try:
+            info = client.connect(timeout_s=30)
+            assert info.action_space == "ee_pose" and info.action_dim == 10
+            result = run_policy_rollout(env, client, seed=0, split="train", max_steps=40)
+        finally:
+            client.close()
+    assert result.steps == 40
+    assert result.chunks >= 2
+    assert result.holds < result.steps
+    ee = env.cell.arms[0].ee_pose()
+    assert np.all(ee[:3, 3] > BOX_LO - 0.03) and np.all(ee[:3, 3] < BOX_HI + 0.03), ee[:3, 3]
+    assert ee[2, 0] < -0.9  # pointing down like the policy's poses
