@@ -144,7 +144,12 @@ def main() -> None:
     ap.add_argument("--backbones", nargs="+", default=["rgb", "dinov2-small", "dinov2-large"])
     ap.add_argument("--points", type=int, nargs="+", default=[1000, 4000])
     ap.add_argument("--out", default="reports/bench/fields.json")
+    ap.add_argument(
+        "--threads", type=int, default=0, help="torch intra-op threads (0 = torch default)"
+    )
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     obs = SyntheticScene().observation()  # 4 x 640x480, depth uint16 mm
     results = []
