@@ -122,6 +122,8 @@ class ServerProcess:
             "0",
             "--metrics-addr",
             "127.0.0.1",
+            "--grpc-port",  # gRPC on a free port (the ready event's grpc_port), not 50051
+            "0",
             *(extra_args or []),
         ]
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}

@@ -52,6 +52,8 @@ from gendp_client.policy_client import NoServer, ServerError, check_compatible
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = "gendp.v1.PolicyService"
+ROBOT_ID_METADATA = "gendp-robot-id"
+"""Call metadata naming the robot (what the zenoh key's robot id is on zenoh)."""
 
 
 def channel_options(max_bytes: int = DEFAULT_MAX_BYTES) -> list[tuple[str, int]]:
@@ -103,6 +105,7 @@ class GrpcPolicyClient:
             else grpc.insecure_channel(target, options=opts)
         )
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
+        self._metadata = ((ROBOT_ID_METADATA, robot_id),)
         self._health = health_pb2_grpc.HealthStub(self._channel)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -186,7 +189,9 @@ class GrpcPolicyClient:
         """One chunk for one observation; raises ServerError (field named) or TimeoutError."""
         self._check_obs(obs)
         try:
-            reply = self._stub.Infer(observation_to_pb(obs, self.compression), timeout=timeout_s)
+            reply = self._stub.Infer(
+                observation_to_pb(obs, self.compression), timeout=timeout_s, metadata=self._metadata
+            )
         except grpc.RpcError as e:
             if e.code() == grpc.StatusCode.DEADLINE_EXCEEDED and not _has_error(e):
                 self.counters["infer_timeouts"] += 1
@@ -212,7 +217,7 @@ class GrpcPolicyClient:
     def _stream_loop(self) -> None:
         while not self._closed.is_set():
             try:
-                call = self._stub.Stream(self._requests())
+                call = self._stub.Stream(self._requests(), metadata=self._metadata)
                 self._stream_call = call
                 for reply in call:
                     self._deliver(reply)

@@ -48,6 +48,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--debug-fields", action="store_true", default=None)
     s.add_argument("--no-streaming", dest="streaming", action="store_false", default=None)
     s.add_argument("--no-request", dest="request", action="store_false", default=None)
+    s.add_argument("--grpc-port", type=int, help="gRPC port (default 50051, 0 = any free port)")
+    s.add_argument("--grpc-host", help="gRPC listen address (default 0.0.0.0)")
+    s.add_argument("--no-grpc", action="store_true", help="no gRPC endpoint")
+    s.add_argument(
+        "--no-zenoh", dest="zenoh_enabled", action="store_false", default=None,
+        help="no zenoh session (gRPC only)",
+    )  # fmt: skip
     s.add_argument("--metrics-port", type=int, help="Prometheus port (0 = any free port)")
     s.add_argument("--no-metrics", action="store_true", help="no Prometheus endpoint")
     s.add_argument("--metrics-addr")
@@ -82,6 +89,9 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "request",
             "metrics_port",
             "metrics_addr",
+            "grpc_port",
+            "grpc_host",
+            "zenoh_enabled",
             "log_level",
             "log_format",
         )
@@ -97,6 +107,8 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
     updates: dict[str, Any] = {}
     if getattr(args, "no_metrics", False):
         updates["metrics_port"] = None
+    if getattr(args, "no_grpc", False):
+        updates["grpc_port"] = None
     z = {
         k: v
         for k, v in (("mode", args.mode), ("listen", args.listen), ("connect", args.connect))

@@ -21,6 +21,9 @@ from pydantic_settings import (
     YamlConfigSettingsSource,
 )
 
+DEFAULT_GRPC_PORT = 50051
+"""The conventional gRPC port."""
+
 
 def default_zenoh() -> SessionConfig:
     """A peer listening on every interface at port 7447; bridges connect to it."""
@@ -50,6 +53,13 @@ class ServerSettings(BaseSettings):
     zenoh: SessionConfig = Field(default_factory=default_zenoh)
     """zenoh session (see :class:`gendp_client.session.SessionConfig`); ``mode: client`` with
     ``connect`` joins a router instead."""
+
+    zenoh_enabled: bool = True
+    """Serve over zenoh (``--no-zenoh`` turns it off; gRPC alone then)."""
+    grpc_port: int | None = Field(default=DEFAULT_GRPC_PORT, ge=0, le=65535)
+    """gRPC endpoint port (``gendp.v1.PolicyService`` + ``grpc.health.v1``); None (``--no-grpc``)
+    turns gRPC off, 0 picks a free port (logged in the ``ready`` event as ``grpc_port``)."""
+    grpc_host: str = "0.0.0.0"
 
     streaming: bool = True
     """Publish a chunk whenever a new observation arrives on ``.../obs`` and the model is free."""

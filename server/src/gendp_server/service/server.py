@@ -69,6 +69,8 @@ class PolicyServer:
         self.registry: SessionRegistry | None = None
         self.worker: InferenceWorker | None = None
         self._allowed = set(settings.robots) if settings.robots is not None else None
+        self.grpc: Any = None
+        """The :class:`~gendp_server.service.grpc_server.GrpcFrontend` when gRPC is on."""
 
     # ------------------------------------------------------------------ state
     @property
@@ -78,6 +80,8 @@ class PolicyServer:
     def _set_state(self, state: ServerState) -> None:
         self._state = state
         self.metrics.set_ready(state == "ready")
+        if self.grpc is not None:
+            self.grpc.set_state(state)
         log_event(log, "state", state=state, server_id=self.server_id)
 
     @property
@@ -115,11 +119,23 @@ class PolicyServer:
     # ------------------------------------------------------------------ start / stop
     def start(self) -> None:
         st = self.settings
+        if not st.zenoh_enabled and st.grpc_port is None:
+            raise ValueError(
+                "zenoh_enabled/grpc_port: zenoh and gRPC are both off; nothing to serve"
+            )
         self._set_state("starting")
-        self._session = open_session(st.zenoh)
-        self._declared.append(
-            self._session.declare_queryable(self.keys.server_info(self.server_id), self._on_info)
-        )
+        if st.zenoh_enabled:
+            self._session = open_session(st.zenoh)
+            self._declared.append(
+                self._session.declare_queryable(
+                    self.keys.server_info(self.server_id), self._on_info
+                )
+            )
+        if st.grpc_port is not None:
+            from gendp_server.service.grpc_server import GrpcFrontend
+
+            self.grpc = GrpcFrontend(self)
+            self.grpc.start()
         if st.metrics_port is not None:
             port = self.metrics.serve_http(st.metrics_port, st.metrics_addr)
             log_event(log, "metrics_endpoint", port=port, addr=st.metrics_addr)
@@ -146,7 +162,7 @@ class PolicyServer:
         self.worker = InferenceWorker(
             self.pipeline,
             self.registry,
-            _ZenohDelivery(self),
+            self.grpc.delivery(_ZenohDelivery(self)) if self.grpc else _ZenohDelivery(self),
             self.metrics,
             self.server_id,
             st.max_batch,
@@ -155,17 +171,18 @@ class PolicyServer:
             st.debug_fields,
         )
         self.worker.start()
-        if st.streaming:
+        if st.streaming and self._session is not None:
             self._declared.append(
                 self._session.declare_subscriber(self.keys.all_obs(), self._on_obs)
             )
-        if st.request:
+        if st.request and self._session is not None:
             self._declared.append(
                 self._session.declare_queryable(self.keys.all_infer(), self._on_infer)
             )
-        self._token = self._session.liveliness().declare_token(
-            self.keys.alive_server(self.server_id)
-        )
+        if self._session is not None:
+            self._token = self._session.liveliness().declare_token(
+                self.keys.alive_server(self.server_id)
+            )
         self._set_state("ready")
         log_event(
             log,
@@ -176,6 +193,8 @@ class PolicyServer:
             zenoh_listen=st.zenoh.listen,
             zenoh_connect=st.zenoh.connect,
             metrics_port=self.metrics.http_port,
+            zenoh=st.zenoh_enabled,
+            grpc_port=self.grpc.port if self.grpc is not None else None,
         )
 
     def _warm_up(self) -> None:
@@ -200,6 +219,8 @@ class PolicyServer:
                 return
             self._stopped = True
         self._set_state("stopping")
+        if self.grpc is not None:
+            self.grpc.stop_intake()
         info_q = self._declared[:1]
         for d in self._declared[1:]:
             _undeclare(d)
@@ -217,6 +238,8 @@ class PolicyServer:
         if self._session is not None:
             self._session.close()
             self._session = None
+        if self.grpc is not None:
+            self.grpc.stop()
         self.metrics.close()
         log_event(log, "stopped", server_id=self.server_id, counters=self.metrics.counters())
 
