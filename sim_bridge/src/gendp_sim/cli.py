@@ -98,11 +98,18 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
     gif_every = getattr(args, "gif_every", 2)
     gif_eps = getattr(args, "gif_episodes", 4)
     if policy == "expert":
+        from tqdm import tqdm
+
         env = SimEnv(args.task, args.width or 320, args.height or 240)
-        return [
-            run_expert_rollout(env, s, args.split, gif_every * 4 if i < gif_eps else 0)
-            for i, s in enumerate(seeds)
-        ]
+        results, ok = [], 0
+        with tqdm(seeds, desc=f"expert {args.task} {args.split}", unit="ep") as bar:
+            for i, s in enumerate(bar):
+                results.append(
+                    run_expert_rollout(env, s, args.split, gif_every * 2 if i < gif_eps else 0)
+                )
+                ok += results[-1].success
+                bar.set_postfix(success=f"{ok}/{i + 1}")
+        return results
     from gendp_client.policy_client import PolicyClient
     from gendp_client.session import SessionConfig, open_session
 
