@@ -127,8 +127,6 @@ def main() -> int:
             sections.append(f"## {name}\n\n`bench/{script}` is not present.\n")
             continue
         extra = [a.replace("{device}", args.device) for a in (quick if args.quick else full)]
-        if "{device}" not in " ".join(quick + full) and args.device != "cpu":
-            extra = extra  # CPU-only benchmark: runs the same on a GPU box
         cmd = [sys.executable, str(ROOT / "bench" / script), *extra]
         print(f"[bench] {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.monotonic()
