@@ -162,6 +162,23 @@ class GrpcPolicyClient:
             return info
         raise NoServer(f"no ready policy server at {self.target} within {timeout_s:.1f} s ({last})")
 
+    def refresh_info(self, timeout_s: float = 2.0) -> ServerInfo:
+        """Ask the server for its current info (state, counters)."""
+        try:
+            info = info_from_pb(self._stub.GetInfo(pb.GetInfoRequest(), timeout=timeout_s))
+        except grpc.RpcError as e:
+            raise NoServer(f"no policy server at {self.target}: {e.code()}") from None
+        self._info = info
+        return info
+
+    def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.5) -> ServerInfo:
+        """Same as :meth:`connect` (which already waits for ``ready``)."""
+        return self.connect(timeout_s)
+
+    def alive_servers(self) -> set[str]:
+        sid = self.server_id or self.target
+        return {sid} if self._alive else set()
+
     # ------------------------------------------------------------------ sending
     def _check_obs(self, obs: Observation) -> None:
         if obs.robot_id != self.robot_id:
