@@ -80,8 +80,17 @@ def run_expert_episode(
     return env.success(), frames
 
 
-def _worker(args: tuple[CollectConfig, list[int], Any]) -> list[EpisodeResult]:
-    cfg, seeds, queue = args
+_progress: Any = None
+"""The worker processes' queue of finished-episode flags (set by the pool initializer)."""
+
+
+def _init_worker(queue: Any) -> None:
+    global _progress
+    _progress = queue
+
+
+def _worker(args: tuple[CollectConfig, list[int]]) -> list[EpisodeResult]:
+    cfg, seeds = args
     env = SimEnv(cfg.task, cfg.width, cfg.height, render=True)
     store = EpisodeStore(cfg.out, color_codec=cfg.color_codec)
     results = []
@@ -104,7 +113,7 @@ def _worker(args: tuple[CollectConfig, list[int], Any]) -> list[EpisodeResult]:
         else:
             writer.discard()
         results.append(EpisodeResult(seed, ok, frames, index))
-        queue.put(ok)
+        _progress.put(ok)
     return results
 
 
@@ -118,11 +127,10 @@ def collect(
     workers = max(1, min(workers, episodes))
     shards = [seeds[i::workers] for i in range(workers)]
     ctx = mp.get_context("spawn")
-    manager = ctx.Manager()
-    queue = manager.Queue()
+    queue = ctx.Queue()
     results: list[EpisodeResult] = []
-    with ctx.Pool(workers) as pool:
-        pending = pool.map_async(_worker, [(cfg, s, queue) for s in shards])
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(queue,)) as pool:
+        pending = pool.map_async(_worker, [(cfg, s) for s in shards])
         ok = 0
         with tqdm(total=episodes, desc=f"collect {cfg.task}", unit="ep") as bar:
             while bar.n < episodes:
@@ -137,5 +145,6 @@ def collect(
                 bar.set_postfix(success=f"{ok}/{bar.n}")
         for part in pending.get():
             results.extend(part)
-    manager.shutdown()
+    queue.close()
+    queue.join_thread()
     return sorted(results, key=lambda r: r.seed)
