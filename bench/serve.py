@@ -5,9 +5,9 @@ pipeline called in-process, for 1, 2 and 4 robots, in one run.
 
 In-process: ``compute_frames`` on the robots' new frames (one batch) + ``predict`` (one batch),
 as the server's worker does. Over zenoh: a ``gendp-server serve`` subprocess on loopback;
-each robot (a PolicyClient in its own thread) publishes a frame, waits for its chunk and
-publishes the next (closed loop). Latency = encode + publish -> chunk callback. Throughput
-= chunks per second over all robots. Prints a table, writes reports/bench/serve.json.
+in each round every robot (a PolicyClient) publishes a frame and waits for its chunk. Latency = encode + publish -> chunk callback. Throughput
+= chunks per second over all robots. In-process steps and zenoh rounds alternate, so both
+see the same load on a shared machine. Prints a table, writes reports/bench/serve.json.
 """
 
 from __future__ import annotations
@@ -74,99 +74,95 @@ def stats(ms: list[float], seconds: float, chunks: int) -> dict[str, float]:
     }
 
 
-def bench_in_process(ckpt: Path, robots: int, steps: int, warmup: int) -> dict[str, float]:
-    from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
-
-    pipe = CheckpointPipeline.load(ckpt)
-    frames = [Frames(f"r{i}", pipe.spec.image_size, seed=10 * i) for i in range(robots)]
-    prev = pipe.compute_frames([f.next() for f in frames])
-    lat: list[float] = []
-    t_start = None
-    for step in tqdm(range(warmup + steps), desc=f"in-process x{robots}", leave=False):
-        if step == warmup:
-            t_start = time.perf_counter()
-        t0 = time.perf_counter()
-        cur = pipe.compute_frames([f.next() for f in frames])
-        pipe.predict([[p, c] for p, c in zip(prev, cur)])
-        prev = cur
-        if step >= warmup:
-            lat += [(time.perf_counter() - t0) * 1e3] * robots
-    assert t_start is not None
-    return stats(lat, time.perf_counter() - t_start, steps * robots)
-
-
-def start_server(ckpt: Path, port: int, log: Path, max_batch: int) -> subprocess.Popen:
+def start_server(
+    ckpt: Path, port: int, log: Path, max_batch: int, torch_threads: int
+) -> subprocess.Popen:
     args = [
         sys.executable, "-m", "gendp_server.cli", "serve", "--checkpoint", str(ckpt),
         "--server-id", "bench", "--listen", f"tcp/127.0.0.1:{port}", "--no-metrics",
         "--max-batch", str(max_batch), "--log-level", "WARNING",
+        "--torch-threads", str(torch_threads),
     ]  # fmt: skip
     return subprocess.Popen(
         args, stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True
     )
 
 
-def bench_zenoh(port: int, hw: tuple[int, int], robots: int, steps: int, warmup: int) -> dict:
-    from gendp_client.policy_client import PolicyClient
-    from gendp_client.session import loopback, open_session
+class Robot:
+    """A PolicyClient that records when each chunk arrived."""
 
-    lat: list[float] = []
-    batch: list[float] = []
-    server_ms: list[float] = []
-    lock = threading.Lock()
-    barrier = threading.Barrier(robots + 1)
-    bar = tqdm(total=robots * (steps + warmup), desc=f"zenoh x{robots}", leave=False)
+    def __init__(self, session, robot_id: str, hw: tuple[int, int], seed: int) -> None:
+        from gendp_client.policy_client import PolicyClient
 
-    def robot(i: int, session) -> None:
-        got = threading.Event()
-        last: list = []
+        self.cond = threading.Condition()
+        self.arrived: dict[int, tuple[float, object]] = {}
+        self.client = PolicyClient(session, robot_id, on_chunk=self._on_chunk)
+        self.client.connect(timeout_s=60)
+        self.frames = Frames(robot_id, hw, seed)
 
-        def on_chunk(c) -> None:
-            last.append((time.perf_counter(), c))
-            got.set()
+    def _on_chunk(self, chunk) -> None:
+        with self.cond:
+            self.arrived[chunk.obs_seq] = (time.perf_counter(), chunk)
+            self.cond.notify_all()
 
-        client = PolicyClient(session, f"bench-{robots}-{i}", on_chunk=on_chunk)
-        client.connect(timeout_s=30)
-        frames = Frames(client.robot_id, hw, seed=10 * i)
-        barrier.wait()
-        for step in range(warmup + steps):
-            got.clear()
-            obs = frames.next()
-            t0 = time.perf_counter()
-            client.publish(obs)
-            while not got.wait(30):
-                raise TimeoutError(f"robot {i}: no chunk for seq {obs.seq}")
-            t1, chunk = last[-1]
-            if chunk.obs_seq != obs.seq:  # a late chunk for an older frame
-                got.clear()
-                if not got.wait(30):
-                    raise TimeoutError(f"robot {i}: no chunk for seq {obs.seq}")
-                t1, chunk = last[-1]
-            if step >= warmup:
-                with lock:
-                    lat.append((t1 - t0) * 1e3)
-                    batch.append(chunk.timings.get("batch_size", 1.0))
-                    server_ms.append(chunk.timings.get("server_total", float("nan")))
-            bar.update()
-            if step == warmup - 1:
-                barrier.wait()
-        client.close()
+    def wait(self, seq: int, timeout_s: float = 60.0) -> tuple[float, object]:
+        with self.cond:
+            if not self.cond.wait_for(lambda: seq in self.arrived, timeout_s):
+                raise TimeoutError(f"{self.client.robot_id}: no chunk for seq {seq}")
+            return self.arrived.pop(seq)
 
-    with open_session(loopback(port)) as session:
-        threads = [threading.Thread(target=robot, args=(i, session)) for i in range(robots)]
-        for t in threads:
-            t.start()
-        barrier.wait()  # all connected
-        barrier.wait()  # all warmed up
-        t_start = time.perf_counter()
-        for t in threads:
-            t.join()
-        elapsed = time.perf_counter() - t_start
-    bar.close()
-    out = stats(lat, elapsed, len(lat))
-    out["mean_batch_size"] = float(np.mean(batch))
-    out["server_median_ms"] = float(np.nanmedian(server_ms))
-    return out
+
+def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[dict]:
+    """Alternate one in-process step and one zenoh round, so both see the same machine load.
+
+    In-process step: fields of the robots' new frames (one batch) + one batched predict.
+    Zenoh round: every robot publishes a frame and waits for its chunk."""
+    hw = pipe.spec.image_size
+    local = [Frames(f"local-{i}", hw, seed=10 * i) for i in range(robots)]
+    prev = pipe.compute_frames([f.next() for f in local])
+    remote = [Robot(session, f"bench-{robots}-{i}", hw, seed=10 * i) for i in range(robots)]
+    ip_ms: list[float] = []
+    ip_time = 0.0
+    z_ms: list[float] = []
+    z_overhead: list[float] = []
+    z_batch: list[float] = []
+    z_time = 0.0
+    for step in tqdm(range(warmup + steps), desc=f"{robots} robot(s)", leave=False):
+        measured = step >= warmup
+        t0 = time.perf_counter()
+        cur = pipe.compute_frames([f.next() for f in local])
+        pipe.predict([[p, c] for p, c in zip(prev, cur)])
+        prev = cur
+        dt = time.perf_counter() - t0
+        if measured:
+            ip_ms += [dt * 1e3] * robots
+            ip_time += dt
+        t_round = time.perf_counter()
+        sent = []
+        for r in remote:
+            obs = r.frames.next()
+            t_pub = time.perf_counter()
+            r.client.publish(obs)
+            sent.append((r, obs.seq, t_pub))
+        for r, seq, t_pub in sent:
+            t_arr, chunk = r.wait(seq)
+            if measured:
+                lat = (t_arr - t_pub) * 1e3
+                z_ms.append(lat)
+                z_overhead.append(lat - chunk.timings["fields"] - chunk.timings["policy"])
+                z_batch.append(chunk.timings.get("batch_size", 1.0))
+        if measured:
+            z_time += time.perf_counter() - t_round
+    for r in remote:
+        r.client.close()
+    zen = stats(z_ms, z_time, len(z_ms))
+    zen["overhead_median_ms"] = float(np.median(z_overhead))
+    zen["overhead_p90_ms"] = float(np.percentile(z_overhead, 90))
+    zen["mean_batch_size"] = float(np.mean(z_batch))
+    return [
+        {"mode": "in-process", "robots": robots, **stats(ip_ms, ip_time, steps * robots)},
+        {"mode": "zenoh", "robots": robots, **zen},
+    ]
 
 
 def main() -> int:
@@ -176,6 +172,9 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=30, help="measured steps per robot count")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--preset", default="tiny", help="policy preset of the random checkpoint")
+    p.add_argument(
+        "--torch-threads", type=int, default=1, help="torch CPU threads, here and in the server"
+    )
     p.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "serve.json")
     args = p.parse_args()
     hw = tuple(int(v) for v in args.image.lower().split("x"))
@@ -187,23 +186,20 @@ def main() -> int:
     ckpt = create_random_checkpoint(
         tmp / "ckpt", preset=args.preset, image_size=hw, cameras=[f"camera_{i}" for i in range(4)]
     )
-    rows: list[dict] = []
-    for r in args.robots:
-        rows.append(
-            {
-                "mode": "in-process",
-                "robots": r,
-                **bench_in_process(ckpt, r, args.steps, args.warmup),
-            }
-        )
+    from gendp_client.session import loopback, open_session
+    from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
 
+    rows: list[dict] = []
     port = free_port()
-    server = start_server(ckpt, port, tmp / "server.log", max(args.robots))
+    import torch
+
+    torch.set_num_threads(args.torch_threads)
+    server = start_server(ckpt, port, tmp / "server.log", max(args.robots), args.torch_threads)
+    pipe = CheckpointPipeline.load(ckpt)
     try:
-        for r in args.robots:
-            rows.append(
-                {"mode": "zenoh", "robots": r, **bench_zenoh(port, hw, r, args.steps, args.warmup)}
-            )
+        with open_session(loopback(port)) as session:
+            for r in args.robots:
+                rows += bench_robots(pipe, session, r, args.steps, args.warmup)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
@@ -213,14 +209,15 @@ def main() -> int:
         f"\nbench/serve.py: 4 cameras {hw[0]}x{hw[1]}, preset {args.preset}, {os.cpu_count()} CPUs"
     )
     print(f"{'mode':<11} {'robots':>6} {'n':>5} {'median':>8} {'p90':>8} {'p99':>8} "
-          f"{'chunks/s':>9} {'+median':>8} {'batch':>6}")  # fmt: skip
+          f"{'chunks/s':>9} {'+median':>8} {'overhead':>8} {'batch':>6}  (ms)")  # fmt: skip
     for row in rows:
         extra = row["median_ms"] - base[row["robots"]]["median_ms"]
         row["added_median_ms"] = extra if row["mode"] == "zenoh" else 0.0
         print(
             f"{row['mode']:<11} {row['robots']:>6} {row['n']:>5} {row['median_ms']:>8.1f} "
             f"{row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f} {row['chunks_per_s']:>9.2f} "
-            f"{row['added_median_ms']:>8.1f} {row.get('mean_batch_size', row['robots']):>6.2f}"
+            f"{row['added_median_ms']:>8.1f} {row.get('overhead_median_ms', 0.0):>8.1f} "
+            f"{row.get('mean_batch_size', row['robots']):>6.2f}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     report = {
@@ -229,9 +226,15 @@ def main() -> int:
         "cameras": 4,
         "preset": args.preset,
         "steps": args.steps,
+        "torch_threads": args.torch_threads,
         "host": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "rows": rows,
         "target": "zenoh adds <= 5 ms median over in-process (1 robot); chunks/s grows with robots",
+        "columns": {
+            "added_median_ms": "median zenoh latency - median in-process step (same robots)",
+            "overhead_median_ms": "median of (latency - server fields - server policy) per chunk: "
+            "encode, transfer, decode, checks, queueing, chunk back",
+        },
     }
     args.out.write_text(json.dumps(report, indent=2))
     print(f"wrote {args.out}")

@@ -42,6 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--device", help="cuda, cuda:1, cpu or auto")
     s.add_argument("--num-inference-steps", type=int)
     s.add_argument("--max-batch", type=int)
+    s.add_argument("--torch-threads", type=int, help="torch CPU threads (default: torch's)")
     s.add_argument("--max-obs-age-s", type=float)
     s.add_argument("--max-message-bytes", type=int)
     s.add_argument("--robots", help="comma-separated robot ids allowed (default: any)")
@@ -82,6 +83,7 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "device",
             "num_inference_steps",
             "max_batch",
+            "torch_threads",
             "max_obs_age_s",
             "max_message_bytes",
             "debug_fields",

@@ -83,6 +83,9 @@ class ServerSettings(BaseSettings):
     debug_fields: bool = False
     """Publish FieldsDebug on ``.../fields`` for every chunk."""
     warmup_iterations: int = Field(default=2, ge=0)
+    torch_threads: int | None = Field(default=None, ge=1)
+    """CPU threads for torch's intra-op pool; None keeps torch's default (all cores). On a
+    crowded CPU host 1 avoids stalls of threads waiting for each other."""
 
     metrics_port: int | None = Field(default=9464, ge=0, le=65535)
     """Prometheus endpoint port; None disables it, 0 picks a free port."""

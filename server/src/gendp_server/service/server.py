@@ -139,6 +139,10 @@ class PolicyServer:
         if st.metrics_port is not None:
             port = self.metrics.serve_http(st.metrics_port, st.metrics_addr)
             log_event(log, "metrics_endpoint", port=port, addr=st.metrics_addr)
+        if st.torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(st.torch_threads)
         if self.pipeline is None:
             from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
 
