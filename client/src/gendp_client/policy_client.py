@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterable
 
 import zenoh
@@ -49,6 +49,10 @@ INCOMPATIBLE_SERVER = "incompatible_server"
 ChunkCallback = Callable[[ActionChunk], None]
 ErrorCallback = Callable[[Error], None]
 ServerCallback = Callable[[str, bool], None]
+ServerSwitchCallback = Callable[[str, str], None]
+
+SEEN_CHUNKS_KEPT = 4096
+"""How many recent (episode_id, obs_seq) keys the duplicate-chunk filter remembers."""
 
 
 class IncompatibleServer(RuntimeError):
@@ -121,6 +125,13 @@ class PolicyClient:
         compression: how observations are encoded (RAW on one host).
         on_chunk, on_error, on_server: callbacks (also settable as attributes later).
             They run on zenoh's threads: keep them short.
+        on_server_switch: ``(old_server_id, new_server_id)`` when a chunk arrives from another
+            server than the previous chunk (a replica took this robot over); also counted
+            as ``counters["server_switches"]``.
+
+    Only the first streamed chunk per ``(episode_id, obs_seq)`` is delivered (replicas that
+    briefly disagree on the owner could both answer); later ones are counted as
+    ``counters["duplicate_chunks"]`` and dropped.
     """
 
     def __init__(
@@ -135,6 +146,7 @@ class PolicyClient:
         on_chunk: ChunkCallback | None = None,
         on_error: ErrorCallback | None = None,
         on_server: ServerCallback | None = None,
+        on_server_switch: ServerSwitchCallback | None = None,
     ) -> None:
         self.session = session
         self.robot_id = robot_id
@@ -154,7 +166,10 @@ class PolicyClient:
         self.on_chunk = on_chunk
         self.on_error = on_error
         self.on_server = on_server
+        self.on_server_switch = on_server_switch
         self.counters: Counter[str] = Counter()
+        self._seen_chunks: OrderedDict[tuple[str, int], str] = OrderedDict()
+        self._chunk_server: str | None = None
 
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
@@ -204,6 +219,12 @@ class PolicyClient:
         """Ids of every server whose liveliness token is present now."""
         with self._lock:
             return set(self._alive_servers)
+
+    @property
+    def current_chunk_server(self) -> str | None:
+        """``server_id`` of the last chunk received (the replica serving this robot now)."""
+        with self._lock:
+            return self._chunk_server
 
     def latest_chunk(self) -> ActionChunk | None:
         """The received chunk that answers the newest observation (by capture time)."""
@@ -370,6 +391,7 @@ class PolicyClient:
             if isinstance(msg, Error):
                 raise ServerError(msg)
             self._record_chunk(msg)
+            self._note_chunk_server(msg)
             return msg
         self._count("infer_timeouts")
         raise TimeoutError(f"no reply on {self.keys.infer(self.robot_id)} within {timeout_s:.1f} s")
@@ -431,13 +453,48 @@ class PolicyClient:
                 )
             )
             return
+        if not self._first_chunk(chunk):
+            return
         self._record_chunk(chunk)
+        self._note_chunk_server(chunk)
         cb = self.on_chunk
         if cb is not None:
             try:
                 cb(chunk)
             except Exception:
                 log.exception("on_chunk callback raised")
+
+    def _first_chunk(self, chunk: ActionChunk) -> bool:
+        """True for the first chunk of its (episode_id, obs_seq); counts the others."""
+        key = (chunk.episode_id, chunk.obs_seq)
+        with self._lock:
+            if key in self._seen_chunks:
+                self.counters["duplicate_chunks"] += 1
+                first = self._seen_chunks[key]
+                log.warning(
+                    "duplicate chunk for %s seq %d from %s (first from %s) dropped",
+                    chunk.episode_id, chunk.obs_seq, chunk.server_id, first,
+                )  # fmt: skip
+                return False
+            self._seen_chunks[key] = chunk.server_id
+            while len(self._seen_chunks) > SEEN_CHUNKS_KEPT:
+                self._seen_chunks.popitem(last=False)
+            return True
+
+    def _note_chunk_server(self, chunk: ActionChunk) -> None:
+        with self._lock:
+            old, self._chunk_server = self._chunk_server, chunk.server_id
+            switched = old is not None and old != chunk.server_id
+            if switched:
+                self.counters["server_switches"] += 1
+        if switched:
+            log.info("chunks now come from server %s (was %s)", chunk.server_id, old)
+            cb = self.on_server_switch
+            if cb is not None:
+                try:
+                    cb(old, chunk.server_id)  # type: ignore[arg-type]
+                except Exception:
+                    log.exception("on_server_switch callback raised")
 
     def _record_chunk(self, chunk: ActionChunk) -> None:
         with self._lock:

@@ -56,6 +56,14 @@ def _parser() -> argparse.ArgumentParser:
         "--no-zenoh", dest="zenoh_enabled", action="store_false", default=None,
         help="no zenoh session (gRPC only)",
     )  # fmt: skip
+    s.add_argument(
+        "--replicas", action="store_true", default=None,
+        help="share the robots with the other servers on this zenoh network",
+    )  # fmt: skip
+    s.add_argument(
+        "--assign", action="append", metavar="ROBOT=SERVER",
+        help="static replica assignment (repeatable; implies --replicas)",
+    )  # fmt: skip
     s.add_argument("--metrics-port", type=int, help="Prometheus port (0 = any free port)")
     s.add_argument("--no-metrics", action="store_true", help="no Prometheus endpoint")
     s.add_argument("--metrics-addr")
@@ -111,6 +119,8 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
         updates["metrics_port"] = None
     if getattr(args, "no_grpc", False):
         updates["grpc_port"] = None
+    if getattr(args, "replicas", None) or getattr(args, "assign", None):
+        updates["replicas"] = _replica_flags(settings.replicas, args.assign or [])
     z = {
         k: v
         for k, v in (("mode", args.mode), ("listen", args.listen), ("connect", args.connect))
@@ -121,6 +131,21 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
 
         updates["zenoh"] = SessionConfig.model_validate({**settings.zenoh.model_dump(), **z})
     return settings.model_copy(update=updates) if updates else settings
+
+
+def _replica_flags(base: Any, assign: list[str]) -> Any:
+    """``base`` (ReplicaSettings) enabled, with ``--assign ROBOT=SERVER`` pairs added."""
+    from gendp_server.service.replicas import ReplicaSettings
+
+    assignment = dict(base.assignment)
+    for pair in assign:
+        robot, sep, server = pair.partition("=")
+        if not sep or not robot.strip() or not server.strip():
+            raise ValueError(f"--assign: {pair!r} is not ROBOT=SERVER")
+        assignment[robot.strip()] = server.strip()
+    return ReplicaSettings.model_validate(
+        {**base.model_dump(), "enabled": True, "assignment": assignment}
+    )
 
 
 def _serve(args: argparse.Namespace) -> int:

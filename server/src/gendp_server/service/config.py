@@ -13,6 +13,7 @@ from typing import Any, Literal
 from gendp_client.session import DEFAULT_PORT, SessionConfig
 from gendp_protocols.codec import DEFAULT_MAX_BYTES
 from gendp_protocols.keys import DEFAULT_PREFIX
+from gendp_server.service.replicas import ReplicaSettings
 from pydantic import Field
 from pydantic_settings import (
     BaseSettings,
@@ -72,6 +73,8 @@ class ServerSettings(BaseSettings):
     max_message_bytes: int = Field(default=DEFAULT_MAX_BYTES, gt=0)
     robots: list[str] | None = None
     """Robot ids allowed to connect; None allows any."""
+    replicas: ReplicaSettings = Field(default_factory=ReplicaSettings)
+    """Several servers sharing the robots (see :mod:`gendp_server.service.replicas`)."""
     allow_nan_depth: bool = False
     """Accept NaN in float depth (as 'no measurement'); infinite depth is always rejected."""
     action_offset_s: float | None = None

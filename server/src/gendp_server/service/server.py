@@ -40,6 +40,7 @@ from gendp_server.service.config import ServerSettings
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import Pipeline, PipelineSpec
+from gendp_server.service.replicas import OwnedInferenceWorker, ReplicaSet
 from gendp_server.service.sessions import SessionRegistry
 from gendp_server.service.validation import check_observation
 from gendp_server.service.worker import InferenceWorker, Job
@@ -71,6 +72,8 @@ class PolicyServer:
         self._allowed = set(settings.robots) if settings.robots is not None else None
         self.grpc: Any = None
         """The :class:`~gendp_server.service.grpc_server.GrpcFrontend` when gRPC is on."""
+        self.replicas: ReplicaSet | None = None
+        """Which robots this replica owns, when ``settings.replicas.enabled``."""
 
     # ------------------------------------------------------------------ state
     @property
@@ -125,7 +128,10 @@ class PolicyServer:
             )
         self._set_state("starting")
         if st.zenoh_enabled:
-            self._session = open_session(st.zenoh)
+            replicated = st.replicas.enabled
+            self._session = open_session(
+                st.replicas.session_config(st.zenoh) if replicated else st.zenoh
+            )
             self._declared.append(
                 self._session.declare_queryable(
                     self.keys.server_info(self.server_id), self._on_info
@@ -163,10 +169,20 @@ class PolicyServer:
         self.registry = SessionRegistry(spec.obs_horizon, spec.obs_interval_s, st.session_idle_s)
         offset = st.action_offset_s if st.action_offset_s is not None else spec.action_offset_s
         expiry = st.chunk_expiry_s or spec.n_action_steps * spec.dt
-        self.worker = InferenceWorker(
+        zenoh_delivery: Any = _ZenohDelivery(self)
+        worker_args: tuple[Any, ...] = ()
+        worker_cls: Any = InferenceWorker
+        if st.replicas.enabled and self._session is not None:
+            self.replicas = ReplicaSet(
+                self._session, self.keys, self.server_id, st.replicas, self.metrics
+            )
+            zenoh_delivery = self.replicas.guard_delivery(zenoh_delivery)
+            worker_cls, worker_args = OwnedInferenceWorker, (self.replicas,)
+        self.worker = worker_cls(
+            *worker_args,
             self.pipeline,
             self.registry,
-            self.grpc.delivery(_ZenohDelivery(self)) if self.grpc else _ZenohDelivery(self),
+            self.grpc.delivery(zenoh_delivery) if self.grpc else zenoh_delivery,
             self.metrics,
             self.server_id,
             st.max_batch,
@@ -233,6 +249,8 @@ class PolicyServer:
         if self._token is not None:
             _undeclare(self._token)
             self._token = None
+        if self.replicas is not None:
+            self.replicas.close()
         for d in info_q:
             _undeclare(d)
         with self._pub_lock:
@@ -315,6 +333,8 @@ class PolicyServer:
             robot_id = self.keys.robot_id_of(str(sample.key_expr))
         except ValueError:
             return
+        if self.replicas is not None and not self.replicas.accept(robot_id, "obs"):
+            return
         self.metrics.frames_received.inc()
         self.metrics.count("frames_received")
         if self._state != "ready":
@@ -352,6 +372,8 @@ class PolicyServer:
             robot_id = self.keys.robot_id_of(str(query.key_expr))
         except ValueError:
             return
+        if self.replicas is not None and not self.replicas.accept(robot_id, "infer"):
+            return  # the owner answers; dropping the query finalizes our part unanswered
         self.metrics.frames_received.inc()
         self.metrics.count("frames_received")
         obs: Observation | None = None
