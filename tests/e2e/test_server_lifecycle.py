@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import os
+import re
 import subprocess
 import sys
 import threading
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +27,14 @@ from tests.e2e.server_fixture import (
 )
 
 pytestmark = pytest.mark.timeout(240)
+
+
+def dockerfile_healthcheck() -> list[str]:
+    """The Dockerfile's ``HEALTHCHECK ... CMD [...]``, with this venv's console script."""
+    text = (Path(__file__).resolve().parents[2] / "Dockerfile").read_text().replace("\\\n", " ")
+    cmd = json.loads(re.search(r"HEALTHCHECK[^\n]*?CMD (\[.*?\])", text).group(1))
+    assert cmd[0] == "gendp-server"
+    return [str(Path(sys.executable).parent / "gendp-server"), *cmd[1:]]
 
 
 def _wait(cond, timeout_s: float) -> bool:
@@ -78,11 +90,16 @@ def test_killed_server_leaves_restarted_comes_back_sigterm_exits_zero(
 def test_full_size_frame_health_check_and_debug_fields(tmp_path, server_factory, port) -> None:
     ckpt = make_checkpoint(tmp_path / "full", image_size=FULL_IMAGE)
     server = server_factory(ckpt, port, server_id="full", extra_args=["--debug-fields"])
+    # the image's HEALTHCHECK command, configured the way a container is: by environment
+    env = {
+        **os.environ,
+        "GENDP_SERVER_SERVER_ID": "full",
+        "GENDP_SERVER_CHECKPOINT": str(ckpt),
+        "GENDP_SERVER_ZENOH__LISTEN": f'["tcp/0.0.0.0:{port}"]',
+    }
     health = subprocess.run(
-        [sys.executable, "-m", "gendp_server.cli", "health", "--server-id", "full",
-         "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "5"],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        dockerfile_healthcheck(), capture_output=True, text=True, timeout=60, env=env
+    )
     assert health.returncode == 0, health.stderr
     assert '"state": "ready"' in health.stdout
     health = subprocess.run(

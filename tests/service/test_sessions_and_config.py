@@ -98,7 +98,12 @@ def test_settings_defaults_yaml_env_flags_precedence(tmp_path, monkeypatch) -> N
         load_settings(tmp_path / "missing.yaml")
 
 
-def test_default_zenoh_is_a_peer_listening_on_7447() -> None:
+def test_default_zenoh_is_a_peer_listening_on_7447(monkeypatch) -> None:
     s = load_settings(None, checkpoint="/c")
     assert s.zenoh.mode == "peer" and s.zenoh.listen == ["tcp/0.0.0.0:7447"]
     assert s.zenoh.connect == []
+    # a partial override keeps the server defaults for the rest (no stray connect endpoint)
+    monkeypatch.setenv("GENDP_SERVER_ZENOH__LISTEN", '["tcp/127.0.0.1:7500"]')
+    s = load_settings(None, checkpoint="/c")
+    assert s.zenoh.listen == ["tcp/127.0.0.1:7500"] and s.zenoh.connect == []
+    assert s.zenoh.mode == "peer"

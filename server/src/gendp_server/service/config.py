@@ -14,7 +14,7 @@ from gendp_client.session import DEFAULT_PORT, SessionConfig
 from gendp_protocols.codec import DEFAULT_MAX_BYTES
 from gendp_protocols.keys import DEFAULT_PREFIX
 from gendp_server.service.replicas import ReplicaSettings
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -109,6 +109,15 @@ class ServerSettings(BaseSettings):
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
         return (init_settings, env_settings, YamlConfigSettingsSource(settings_cls))
+
+    @field_validator("zenoh", mode="before")
+    @classmethod
+    def _zenoh_over_defaults(cls, v: Any) -> Any:
+        # a partial override (GENDP_SERVER_ZENOH__LISTEN, a YAML "zenoh:" block) keeps the
+        # server's defaults for the rest, not SessionConfig's client-side ones
+        if isinstance(v, dict):
+            return {**default_zenoh().model_dump(), **v}
+        return v
 
     def resolved_device(self) -> str:
         if self.device != "auto":
