@@ -24,11 +24,11 @@ def grpc_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_checkpoint(tmp_path_factory.mktemp("ckpt_grpc"))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def grpc_server(
     grpc_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[ServerProcess]:
-    """One server for the module: zenoh on a free port, gRPC on ``.grpc_target``."""
+    """One server for every gRPC test module: zenoh on a free port, gRPC on ``.grpc_target``."""
     root = tmp_path_factory.mktemp("grpc_server")
     proc = ServerProcess(
         grpc_checkpoint,
