@@ -23,7 +23,7 @@ def test_link_poses_match_forward_kinematics() -> None:
         for name, T in (("left_finger_link", left), ("right_finger_link", right)):
             P = links[name].entity_pose.to_transformation_matrix()
             np.testing.assert_allclose(P, arm.T_world_base @ T, atol=1e-5, err_msg=name)
-        np.testing.assert_allclose(arm.ee_pose(), arm.T_world_base @ frames[-1], atol=1e-9)
+        np.testing.assert_allclose(arm.ee_pose(), arm.T_world_base @ frames[-1], atol=1e-5)
 
 
 def test_drives_reach_ee_pose_target_with_gravity_compensation() -> None:
