@@ -19,8 +19,11 @@ def _inspect(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="gendp-train inspect", description="print a checkpoint")
     ap.add_argument("checkpoint", type=Path)
     args = ap.parse_args(argv)
+    from gendp_server.policy.checkpoint import load_checkpoint
+
     try:
         print(describe_checkpoint(args.checkpoint))
+        load_checkpoint(args.checkpoint)
     except CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
