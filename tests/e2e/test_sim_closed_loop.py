@@ -7,12 +7,14 @@ chunk it sends is a reachable target: the arm must end up inside that box.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 from gendp_client.policy_client import PolicyClient
 from gendp_client.session import loopback, open_session
+from gendp_sim import cli
 from gendp_sim.env import SimEnv
 from gendp_sim.rollout import run_policy_rollout
 
@@ -47,3 +49,13 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
     ee = env.cell.arms[0].ee_pose()
     assert np.all(ee[:3, 3] > BOX_LO - 0.03) and np.all(ee[:3, 3] < BOX_HI + 0.03), ee[:3, 3]
     assert ee[2, 0] < -0.9  # pointing down like the policy's poses
+
+    # the command line does the same and writes the report
+    out = tmp_path / "report"
+    argv = ["run", "--task", "insert_pencil", "--connect", f"tcp/127.0.0.1:{port}"]
+    argv += ["--robot-id", "sim-cli", "--max-steps", "12", "--out", str(out)]
+    assert cli.main(argv) == 0
+    table = json.loads((out / "success.json").read_text())
+    assert table["task"] == "insert_pencil" and table["episodes"] == 1
+    assert (out / "rollouts.gif").stat().st_size > 0
+    assert "| instance |" in (out / "success.md").read_text()

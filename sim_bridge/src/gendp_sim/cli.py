@@ -36,6 +36,7 @@ def _server_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect-timeout", type=float, default=30.0)
     p.add_argument("--infer-timeout", type=float, default=30.0)
     p.add_argument("--scheduler", default="latest", choices=["latest", "ensemble"])
+    p.add_argument("--max-steps", type=int, default=None, help="cut episodes (default: task's)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,6 +133,7 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                     scheduler_mode=args.scheduler,
                     infer_timeout_s=args.infer_timeout,
                     record_every=gif_every if i < gif_eps else 0,
+                    max_steps=args.max_steps,
                 )
                 print(json.dumps({"seed": s, "success": r.success, "steps": r.steps}), flush=True)
                 results.append(r)
