@@ -32,11 +32,11 @@ class CameraSpec:
     target: tuple[float, float, float]
 
 
-def default_rig(center: tuple[float, float, float] = (-0.08, 0.0, 0.06)) -> list[CameraSpec]:
-    """4 cameras around the workspace, 0.6 m out and 0.5 m high, looking at its centre:
+def default_rig(center: tuple[float, float, float] = (-0.08, 0.0, 0.1)) -> list[CameraSpec]:
+    """4 cameras around the workspace, 0.55 m out and 0.45 m high, looking at its centre:
     two facing the robot (azimuth +-40 deg from +x) and two from its sides (+-110 deg)."""
     cx, cy, cz = center
-    r, h = 0.6, 0.5
+    r, h = 0.55, 0.45
     specs = []
     for i, az in enumerate((40.0, -40.0, 110.0, -110.0)):
         a = np.deg2rad(az)
