@@ -75,13 +75,13 @@ def stats(ms: list[float], seconds: float, chunks: int) -> dict[str, float]:
 
 
 def start_server(
-    ckpt: Path, port: int, log: Path, max_batch: int, torch_threads: int
+    ckpt: Path, port: int, log: Path, max_batch: int, torch_threads: int, window_s: float
 ) -> subprocess.Popen:
     args = [
         sys.executable, "-m", "gendp_server.cli", "serve", "--checkpoint", str(ckpt),
         "--server-id", "bench", "--listen", f"tcp/127.0.0.1:{port}", "--no-metrics",
         "--max-batch", str(max_batch), "--log-level", "WARNING",
-        "--torch-threads", str(torch_threads),
+        "--torch-threads", str(torch_threads), "--batch-window-s", str(window_s),
     ]  # fmt: skip
     return subprocess.Popen(
         args, stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True
@@ -125,6 +125,8 @@ def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[di
     ip_time = 0.0
     z_ms: list[float] = []
     z_overhead: list[float] = []
+    z_in_server: list[float] = []
+    z_wire: list[float] = []
     z_batch: list[float] = []
     z_time = 0.0
     for step in tqdm(range(warmup + steps), desc=f"{robots} robot(s)", leave=False):
@@ -149,7 +151,10 @@ def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[di
             if measured:
                 lat = (t_arr - t_pub) * 1e3
                 z_ms.append(lat)
-                z_overhead.append(lat - chunk.timings["fields"] - chunk.timings["policy"])
+                compute = chunk.timings["fields"] + chunk.timings["policy"]
+                z_overhead.append(lat - compute)
+                z_in_server.append(chunk.timings["server_total"] - compute)
+                z_wire.append(lat - chunk.timings["server_total"])
                 z_batch.append(chunk.timings.get("batch_size", 1.0))
         if measured:
             z_time += time.perf_counter() - t_round
@@ -158,6 +163,8 @@ def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[di
     zen = stats(z_ms, z_time, len(z_ms))
     zen["overhead_median_ms"] = float(np.median(z_overhead))
     zen["overhead_p90_ms"] = float(np.percentile(z_overhead, 90))
+    zen["server_side_overhead_median_ms"] = float(np.median(z_in_server))
+    zen["client_and_wire_median_ms"] = float(np.median(z_wire))
     zen["mean_batch_size"] = float(np.mean(z_batch))
     return [
         {"mode": "in-process", "robots": robots, **stats(ip_ms, ip_time, steps * robots)},
@@ -172,6 +179,10 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=30, help="measured steps per robot count")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--preset", default="tiny", help="policy preset of the random checkpoint")
+    p.add_argument("--batch-window-s", type=float, default=0.02, help="the server's batch window")
+    p.add_argument(
+        "--pixel-stride", type=int, default=1, help="fields: back-project every n-th pixel"
+    )
     p.add_argument(
         "--torch-threads", type=int, default=1, help="torch CPU threads, here and in the server"
     )
@@ -183,8 +194,18 @@ def main() -> int:
     from gendp_server.policy import create_random_checkpoint
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_serve_"))
+    from gendp_server.fields import FieldsConfig
+    from gendp_server.policy import preset_config
+
+    fields = FieldsConfig(
+        num_points=preset_config(args.preset).num_points, pixel_stride=args.pixel_stride
+    )
     ckpt = create_random_checkpoint(
-        tmp / "ckpt", preset=args.preset, image_size=hw, cameras=[f"camera_{i}" for i in range(4)]
+        tmp / "ckpt",
+        preset=args.preset,
+        image_size=hw,
+        cameras=[f"camera_{i}" for i in range(4)],
+        fields=fields,
     )
     from gendp_client.session import loopback, open_session
     from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
@@ -194,7 +215,9 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(args.torch_threads)
-    server = start_server(ckpt, port, tmp / "server.log", max(args.robots), args.torch_threads)
+    server = start_server(
+        ckpt, port, tmp / "server.log", max(args.robots), args.torch_threads, args.batch_window_s
+    )
     pipe = CheckpointPipeline.load(ckpt)
     try:
         with open_session(loopback(port)) as session:
@@ -206,7 +229,8 @@ def main() -> int:
 
     base = {r["robots"]: r for r in rows if r["mode"] == "in-process"}
     print(
-        f"\nbench/serve.py: 4 cameras {hw[0]}x{hw[1]}, preset {args.preset}, {os.cpu_count()} CPUs"
+        f"\nbench/serve.py: 4 cameras {hw[0]}x{hw[1]}, preset {args.preset}, pixel stride "
+        f"{args.pixel_stride}, torch threads {args.torch_threads}, {os.cpu_count()} CPUs"
     )
     print(f"{'mode':<11} {'robots':>6} {'n':>5} {'median':>8} {'p90':>8} {'p99':>8} "
           f"{'chunks/s':>9} {'+median':>8} {'overhead':>8} {'batch':>6}  (ms)")  # fmt: skip
@@ -227,6 +251,8 @@ def main() -> int:
         "preset": args.preset,
         "steps": args.steps,
         "torch_threads": args.torch_threads,
+        "pixel_stride": args.pixel_stride,
+        "batch_window_s": args.batch_window_s,
         "host": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "rows": rows,
         "target": "zenoh adds <= 5 ms median over in-process (1 robot); chunks/s grows with robots",
@@ -234,6 +260,10 @@ def main() -> int:
             "added_median_ms": "median zenoh latency - median in-process step (same robots)",
             "overhead_median_ms": "median of (latency - server fields - server policy) per chunk: "
             "encode, transfer, decode, checks, queueing, chunk back",
+            "server_side_overhead_median_ms": "server receipt -> chunk ready, minus fields and "
+            "policy (decode, checks, queue wait, history)",
+            "client_and_wire_median_ms": "latency - server receipt-to-chunk (client encode, "
+            "obs transfer, chunk publish, transfer, client decode and wake-up)",
         },
     }
     args.out.write_text(json.dumps(report, indent=2))

@@ -122,3 +122,27 @@ def test_one_robots_failure_does_not_cost_the_others_their_chunks(pipeline) -> N
     assert "EmptyPointCloud" in err.message
     # the batch of three failed, then each robot was retried alone
     assert pipe.fields_batches[0] == 3 and sorted(pipe.fields_batches[1:]) == [1, 1, 1]
+
+
+@pytest.mark.parametrize("window_s, batches", [(0.0, [1, 1]), (1.0, [2])])
+def test_batch_window_waits_for_robots_about_to_send(pipeline, window_s, batches) -> None:
+    pipe = Counting(pipeline)
+    reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
+    rec = Recorder()
+    a, b = FrameSource("a"), FrameSource("b", seed=3)
+    worker = InferenceWorker(
+        pipe, reg, rec, ServiceMetrics("t"), "t", 8, 0.0, 0.8, False, batch_window_s=window_s
+    )
+    worker.start()
+    try:
+        reg.receive(a.next(), time.time_ns(), 1.0)  # both robots stream...
+        reg.receive(b.next(), time.time_ns(), 1.0)
+        rec.wait(2)
+        pipe.policy_batches.clear()
+        reg.receive(a.next(), time.time_ns(), 1.0)  # ...a's next frame is first,
+        time.sleep(0.2)
+        reg.receive(b.next(), time.time_ns(), 1.0)  # b's follows 200 ms later
+        rec.wait(4)
+    finally:
+        worker.stop()
+    assert pipe.policy_batches == batches

@@ -42,6 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--device", help="cuda, cuda:1, cpu or auto")
     s.add_argument("--num-inference-steps", type=int)
     s.add_argument("--max-batch", type=int)
+    s.add_argument("--batch-window-s", type=float, help="wait this long to batch robots")
     s.add_argument("--torch-threads", type=int, help="torch CPU threads (default: torch's)")
     s.add_argument("--max-obs-age-s", type=float)
     s.add_argument("--max-message-bytes", type=int)
@@ -92,6 +93,7 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "num_inference_steps",
             "max_batch",
             "torch_threads",
+            "batch_window_s",
             "max_obs_age_s",
             "max_message_bytes",
             "debug_fields",

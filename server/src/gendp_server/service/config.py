@@ -68,6 +68,9 @@ class ServerSettings(BaseSettings):
     """Serve the ``.../infer`` queryable."""
     max_batch: int = Field(default=8, ge=1)
     """Most robots served by one batched forward."""
+    batch_window_s: float = Field(default=0.0, ge=0, le=1.0)
+    """When a frame waits and other streaming robots are about to send theirs, wait up to
+    this long so that one batched forward serves them (0: serve at once)."""
     max_obs_age_s: float = Field(default=0.5, gt=0)
     """Observations whose capture time is older than this on arrival are dropped."""
     max_message_bytes: int = Field(default=DEFAULT_MAX_BYTES, gt=0)

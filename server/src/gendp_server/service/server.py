@@ -189,6 +189,7 @@ class PolicyServer:
             offset,
             expiry,
             st.debug_fields,
+            batch_window_s=st.batch_window_s,
         )
         self.worker.start()
         if st.streaming and self._session is not None:

@@ -59,8 +59,10 @@ class InferenceWorker:
         action_offset_s: float,
         chunk_expiry_s: float,
         debug_fields: bool,
+        batch_window_s: float = 0.0,
     ) -> None:
         self.pipeline = pipeline
+        self.batch_window_s = batch_window_s
         self.spec: PipelineSpec = pipeline.spec
         self.registry = registry
         self.delivery = delivery
@@ -117,12 +119,30 @@ class InferenceWorker:
             jobs.append(Job(session, frame, "stream"))
         return jobs
 
+    def _wait_for_batch(self) -> None:
+        """With a batch window: when a frame is waiting and other robots that stream are
+        about to send theirs, wait up to ``batch_window_s`` so that one forward serves them
+        all. Call with ``registry.cond`` held."""
+        if self.batch_window_s <= 0:
+            return
+        deadline = time.monotonic() + self.batch_window_s
+        recent_ns = time.time_ns() - int(2 * self.spec.obs_interval_s * 1e9)
+        while not self._stop:
+            sessions = [s for s in self.registry.sessions.values() if not s.busy]
+            waiting = sum(1 for s in sessions if s.pending is not None) + len(self.requests)
+            coming = sum(1 for s in sessions if s.pending is None and s.last_seen_ns >= recent_ns)
+            left = deadline - time.monotonic()
+            if waiting == 0 or coming == 0 or waiting >= self.max_batch or left <= 0:
+                return
+            self.registry.cond.wait(left)
+
     def _run(self) -> None:
         last_expire = time.monotonic()
         while True:
             with self.registry.cond:
                 jobs: list[Job] = []
                 while not self._stop:
+                    self._wait_for_batch()
                     jobs = self._take_jobs()
                     if jobs:
                         break
