@@ -135,14 +135,16 @@ def test_batch_window_waits_for_robots_about_to_send(pipeline, window_s, batches
     )
     worker.start()
     try:
-        reg.receive(a.next(), time.time_ns(), 1.0)  # both robots stream...
-        reg.receive(b.next(), time.time_ns(), 1.0)
-        rec.wait(2)
+        for i in range(3):  # both robots stream at a steady period...
+            reg.receive(a.next(), time.time_ns(), 1.0)
+            reg.receive(b.next(), time.time_ns(), 1.0)
+            rec.wait(2 * (i + 1))
+            time.sleep(0.1)
         pipe.policy_batches.clear()
         reg.receive(a.next(), time.time_ns(), 1.0)  # ...a's next frame is first,
         time.sleep(0.2)
         reg.receive(b.next(), time.time_ns(), 1.0)  # b's follows 200 ms later
-        rec.wait(4)
+        rec.wait(8)
     finally:
         worker.stop()
     assert pipe.policy_batches == batches

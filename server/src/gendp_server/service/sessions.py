@@ -41,7 +41,14 @@ class RobotSession:
     busy: bool = False
     """A step of this robot is being computed."""
     episodes: int = 1
+    period_ns: float = 0.0
+    """Smoothed time between this robot's observations (0 until the second one)."""
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def expected_soon(self, now_ns: int, slack_ns: float) -> bool:
+        """Whether this robot's next observation is due within ``slack_ns`` (it streams at a
+        steady period and its last frame was less than about a period ago)."""
+        return self.period_ns > 0 and now_ns - self.last_seen_ns < 1.5 * self.period_ns + slack_ns
 
     def history_for(self, current: Frame, obs_horizon: int, interval_s: float) -> list[Frame]:
         """``obs_horizon`` frames, oldest first, ending with ``current``.
@@ -129,6 +136,11 @@ class SessionRegistry:
             session.episode_id = obs.episode_id
             session.episodes += 1
             new_episode = True
+        if not new_episode:
+            gap = now_ns - session.last_seen_ns
+            session.period_ns = (
+                gap if session.period_ns == 0 else 0.8 * session.period_ns + 0.2 * gap
+            )
         session.last_seen_ns = now_ns
         return session, new_episode
 

@@ -126,11 +126,14 @@ class InferenceWorker:
         if self.batch_window_s <= 0:
             return
         deadline = time.monotonic() + self.batch_window_s
-        recent_ns = time.time_ns() - int(2 * self.spec.obs_interval_s * 1e9)
+        slack_ns = self.batch_window_s * 1e9
         while not self._stop:
+            now_ns = time.time_ns()
             sessions = [s for s in self.registry.sessions.values() if not s.busy]
             waiting = sum(1 for s in sessions if s.pending is not None) + len(self.requests)
-            coming = sum(1 for s in sessions if s.pending is None and s.last_seen_ns >= recent_ns)
+            coming = sum(
+                1 for s in sessions if s.pending is None and s.expected_soon(now_ns, slack_ns)
+            )
             left = deadline - time.monotonic()
             if waiting == 0 or coming == 0 or waiting >= self.max_batch or left <= 0:
                 return
