@@ -71,8 +71,9 @@ class HangMug(Task):
         R_grasp = np.stack([down, d, np.cross(down, d)], axis=1)
         grasp = pose(R_grasp, [rim[0], rim[1], mug.height - PAD_BELOW_RIM])
         motion = WaypointMotion(arm, 1.0)
-        yield from motion.move(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.08]), 30, 1.0)
-        yield from motion.move_linear(grasp, 15)
+        # high pre-grasp, then straight down: the joint-space move never sweeps the mug
+        yield from motion.move(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.15]), 30, 1.0)
+        yield from motion.move_linear(grasp, 20)
         yield from motion.hold(10, 0.0)
         yield from motion.hold(4)
         yield from motion.move_linear(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.12]), 15)
