@@ -40,3 +40,14 @@ def test_unknown_task_and_split_are_named() -> None:
         make_task("fold_towel")
     with pytest.raises(ValueError, match="split"):
         make_task("insert_pencil").instances("validation")
+
+
+@pytest.mark.parametrize("offset", [(0.01, 0.0), (0.0, -0.01)])
+def test_sharpener_funnel_forgives_a_centimetre(offset: tuple[float, float]) -> None:
+    """Releasing the pencil 1 cm off the hole still ends upright in it (learnability)."""
+    from gendp_sim.tasks.insert_pencil import InsertPencil
+
+    task = InsertPencil()
+    task.place_offset = offset
+    env = SimEnv(task, render=False)
+    assert run_expert_rollout(env, 1, "train").success

@@ -115,31 +115,51 @@ class SharpenerSpec:
         )
 
 
+FUNNEL_M = 0.01
+"""The hole's top edge is chamfered 45 degrees this deep and wide: a tip released up to
+~1 cm off the hole slides in."""
+
+
 def build_sharpener(
     scene: sapien.Scene, spec: SharpenerSpec, name: str = "sharpener"
 ) -> sapien.Entity:
-    """Static holder: origin at the hole centre on the table, z up."""
+    """Static holder: origin at the hole centre on the table, z up.
+
+    Per side: the wall below the funnel, the rim outside it, and a 45-degree plate (the
+    funnel) from the hole's edge ``FUNNEL_M`` below the top to ``FUNNEL_M`` outwards.
+    """
     b = scene.create_actor_builder()
-    phys = scene.create_physical_material(0.8, 0.8, 0.0)
-    wall = (spec.outer_half - spec.hole_half) / 2
-    mid = spec.hole_half + wall
-    hz = spec.height / 2
+    phys = scene.create_physical_material(0.3, 0.3, 0.0)  # low friction: tips slide in
     mat = _mat(spec.color)
+    hole, outer, height, c = spec.hole_half, spec.outer_half, spec.height, FUNNEL_M
+    plate = 0.002
+    normal = np.array([np.sqrt(0.5), 0.0, -np.sqrt(0.5)])  # into the wall
     for ang in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2):
         R = rot_z(ang)
-        T = pose(R, R @ np.array([mid, 0, hz]))
-        half = [wall, spec.outer_half, hz]
-        b.add_box_collision(_spose(T), half, material=phys)
-        if not spec.round_outer:
+        parts = [
+            (
+                R,
+                [(hole + outer) / 2, 0, (height - c) / 2],
+                [(outer - hole) / 2, outer, (height - c) / 2],
+            ),
+            (
+                R,
+                [(hole + c + outer) / 2, 0, height - c / 2],
+                [(outer - hole - c) / 2, outer, c / 2],
+            ),
+            (
+                R @ rot_y(np.pi / 4),
+                np.array([hole + c / 2, 0, height - c / 2]) + plate * normal,
+                [plate, hole + c, c * np.sqrt(0.5)],
+            ),
+        ]
+        for R_part, centre, half in parts:
+            T = pose(R_part, R @ np.asarray(centre, dtype=np.float64))
+            b.add_box_collision(_spose(T), half, material=phys)
             b.add_box_visual(_spose(T), half, mat)
-    if spec.round_outer:  # visually rounded corners: walls plus corner posts
-        for ang in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2):
-            R = rot_z(ang)
-            b.add_box_visual(
-                _spose(pose(R, R @ np.array([mid, 0, hz]))), [wall, spec.outer_half - wall, hz], mat
-            )
-            c = R @ np.array([spec.outer_half - wall, spec.outer_half - wall, hz])
-            b.add_cylinder_visual(_spose(pose(rot_y(np.pi / 2), c)), wall, hz, mat)
+        if spec.round_outer:  # a visual flourish: posts on the corners
+            corner = R @ np.array([outer, outer, height / 2])
+            b.add_cylinder_visual(_spose(pose(rot_y(np.pi / 2), corner)), 0.006, height / 2, mat)
     b.set_name(name)
     return b.build_static(name=name)
 

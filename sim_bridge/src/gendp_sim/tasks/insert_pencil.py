@@ -37,6 +37,8 @@ class InsertPencil(Task):
     max_steps = 200
     n_train_instances = 3
     n_test_instances = 2
+    place_offset: tuple[float, float] = (0.0, 0.0)
+    """xy error (m) the expert adds where it lowers the tip (to test how forgiving it is)."""
 
     def make_instance(self, instance_seed: int) -> PencilInstance:
         rng = np.random.default_rng([instance_seed, 7])
@@ -102,7 +104,7 @@ class InsertPencil(Task):
         lower_end_in_ee = T_ee_pencil[:3, :3] @ [spec.length / 2, 0, 0] + T_ee_pencil[:3, 3]
 
         def ee_for_tip(z: float) -> np.ndarray:
-            target = np.array([hole[0], hole[1], z])
+            target = np.array([hole[0] + self.place_offset[0], hole[1] + self.place_offset[1], z])
             return pose(R_place, target - R_place @ lower_end_in_ee)
 
         above = self.instance.sharpener.height + 0.03
