@@ -394,8 +394,15 @@ def load_checkpoint(
     device: str | torch.device = "cpu",
     num_inference_steps: int | None = None,
     seed: int = 0,
+    backend: Literal["torch", "onnx"] = "torch",
+    onnx_dir: str | os.PathLike[str] | None = None,
 ) -> LoadedPolicy:
-    """Load a checkpoint directory for inference (EMA weights, eval mode, on ``device``)."""
+    """Load a checkpoint directory for inference (EMA weights, eval mode, on ``device``).
+
+    ``backend="onnx"`` (CPU only) runs the denoiser (and the DP3 encoder) in ONNX Runtime,
+    exported on first use into ``onnx_dir`` (default ``DIR/onnx``, or a per-user cache
+    directory when the checkpoint is read-only) and reused while ``model_sha256`` matches.
+    """
     d = Path(path)
     cfg = read_checkpoint_config(d)
     state, meta = _read_safetensors(d / MODEL_FILE, cfg.model_sha256)
@@ -444,6 +451,19 @@ def load_checkpoint(
         raise CheckpointError(d / CONFIG_FILE, str(e)) from e
     dev = torch.device(device)
     model.to(dev).eval()
+    if backend == "onnx":
+        if dev.type != "cpu":
+            raise ValueError(f"backend='onnx' runs on the CPU only, device={dev}")
+        from gendp_server.policy.onnx_runtime import export_onnx, onnx_export_matches, use_onnx
+
+        target = Path(onnx_dir) if onnx_dir is not None else d / "onnx"
+        if onnx_dir is None and not os.access(d, os.W_OK):
+            target = Path.home() / ".cache" / "gendp" / "onnx" / cfg.model_sha256[:16]
+        if not onnx_export_matches(target, cfg.model_sha256):
+            export_onnx(model, target, cfg.model_sha256)
+        use_onnx(model, target, threads=torch.get_num_threads())
+    elif backend != "torch":
+        raise ValueError(f"backend: {backend!r} is not 'torch' or 'onnx'")
     if num_inference_steps is not None:
         try:
             model.set_num_inference_steps(num_inference_steps)
