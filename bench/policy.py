@@ -3,7 +3,7 @@
     .venv/bin/python bench/policy.py [--device cpu|cuda] [--presets tiny small gendp]
         [--steps 8 16] [--runs N] [--compile] [--threads N]
 
-Inference = encoder on (1, obs_horizon, K, 3+2) + N DDIM denoiser steps + unnormalize,
+``--backends torch onnx`` also times the ONNX Runtime backend (CPU). Inference = encoder on (1, obs_horizon, K, 3+2) + N DDIM denoiser steps + unnormalize,
 batch 1, as the server runs it. Training = one AdamW step (forward, backward, EMA-free)
 on a batch of random windows. On CUDA ``--compile`` wraps the denoiser in
 ``torch.compile(mode="reduce-overhead")`` (CUDA graphs). Prints a table (median, p90 in
@@ -16,12 +16,14 @@ import argparse
 import json
 import os
 import platform
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from gendp_server.policy import DiffusionPolicy, preset_config
+from gendp_server.policy.onnx_runtime import export_onnx, use_onnx
 from tqdm import tqdm
 
 NUM_FIELDS = 2
@@ -50,11 +52,16 @@ def _stats(ms: list[float]) -> dict[str, float]:
 
 
 def bench_inference(
-    preset: str, steps: int, runs: int, device: torch.device, compile_: bool
+    preset: str, steps: int, runs: int, device: torch.device, compile_: bool, backend: str
 ) -> dict[str, object]:
     cfg = preset_config(preset, num_fields=NUM_FIELDS, action_space="joint_pos", action_dim=14)
     model = DiffusionPolicy(cfg).to(device).eval()
     model.set_num_inference_steps(steps)
+    params_m = sum(p.numel() for p in model.parameters()) / 1e6
+    if backend == "onnx":
+        onnx_dir = Path(tempfile.mkdtemp(prefix=f"bench_onnx_{preset}_"))
+        export_onnx(model, onnx_dir, model_sha256="bench")
+        use_onnx(model, onnx_dir, threads=torch.get_num_threads())
     if compile_:
         model.denoiser = torch.compile(model.denoiser, mode="reduce-overhead", fullgraph=True)
     x = torch.rand(1, cfg.obs_horizon, cfg.num_points, cfg.in_channels, device=device) * 0.3
@@ -76,9 +83,10 @@ def bench_inference(
             enc.append((t1 - t0) * 1e3)
     return {
         "preset": preset,
+        "backend": backend,
         "ddim_steps": steps,
         "num_points": cfg.num_points,
-        "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+        "params_m": params_m,
         "chunk": _stats(total),
         "encoder": _stats(enc),
     }
@@ -119,6 +127,9 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=None)
     ap.add_argument("--no-train", action="store_true")
     ap.add_argument("--compile", action="store_true", help="torch.compile the denoiser (CUDA)")
+    ap.add_argument(
+        "--backends", nargs="+", default=["torch"], help="torch and/or onnx (CPU) for inference"
+    )
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
@@ -129,9 +140,10 @@ def main() -> None:
     torch.manual_seed(0)
     infer, train = [], []
     for preset in args.presets:
-        for steps in args.steps:
-            runs = args.runs or RUNS[kind][preset]
-            infer.append(bench_inference(preset, steps, runs, device, args.compile))
+        for backend in args.backends:
+            for steps in args.steps:
+                runs = args.runs or RUNS[kind][preset]
+                infer.append(bench_inference(preset, steps, runs, device, args.compile, backend))
         if not args.no_train:
             n = args.train_steps or TRAIN_STEPS[kind][preset]
             train.append(bench_training(preset, TRAIN_BATCH[kind][preset], n, device))
@@ -142,11 +154,11 @@ def main() -> None:
         f"{torch.get_num_threads()} threads, load {os.getloadavg()[0]:.1f}"
     )
     print(
-        f"{'preset':8s} {'params':>8s} {'K':>5s} {'steps':>5s} {'median ms':>10s} {'p90 ms':>8s} {'encoder ms':>10s}"
+        f"{'preset':8s} {'backend':7s} {'params':>8s} {'K':>5s} {'steps':>5s} {'median ms':>10s} {'p90 ms':>8s} {'encoder ms':>10s}"
     )
     for r in infer:
         print(
-            f"{r['preset']:8s} {r['params_m']:7.1f}M {r['num_points']:5d} {r['ddim_steps']:5d} "
+            f"{r['preset']:8s} {r['backend']:7s} {r['params_m']:7.1f}M {r['num_points']:5d} {r['ddim_steps']:5d} "
             f"{r['chunk']['median_ms']:10.1f} {r['chunk']['p90_ms']:8.1f} {r['encoder']['median_ms']:10.1f}"
         )
     if train:

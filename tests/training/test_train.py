@@ -117,3 +117,15 @@ def test_config_presets_and_files(tmp_path: Path) -> None:
     f.write_text("num_stepz: 7\n")
     with pytest.raises(ValueError, match="num_stepz"):
         load_train_config(f)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_mixed_precision_training_and_inference(tmp_path: Path) -> None:
+    cfg = load_train_config(
+        "tiny", num_steps=5, batch_size=8, val_fraction=0.34, device="cuda", val_every=5
+    )
+    res = train(cfg, _data(3), tmp_path / "run", progress=False)
+    assert all(np.isfinite(res.train_losses)) and res.val_losses
+    pol = load_checkpoint(res.checkpoint, device="cuda", num_inference_steps=4)
+    out = pol.predict(torch.from_numpy(_data(1).episodes[0].points[:2])[None])
+    assert out.shape == (1, 16, 14) and np.isfinite(out).all()
