@@ -101,3 +101,11 @@ def test_robot_options_need_the_base_pose(scene_obs) -> None:
     bad = Proprio(joint_pos=np.zeros(5), T_world_base=np.stack([np.eye(4)]))
     with pytest.raises(ValueError, match="joint_pos"):
         robot_points.arm_states(bad)
+
+
+def test_fpsample_path_on_clouds_smaller_than_its_buckets() -> None:
+    # fpsample's kd-line buckets assert 2**h <= N; 60 points with the default h = 7 used to crash.
+    pts = np.random.default_rng(1).normal(size=(60, 3)).astype(np.float32)
+    idx = geometry.farthest_point_sample(pts, 20)
+    assert idx.shape == (20,) and len(set(idx.tolist())) == 20
+    assert idx.max() < 60

@@ -132,8 +132,10 @@ def farthest_point_sample(
         raise ValueError("farthest_point_sample: no points to sample from")
     if N <= n:
         return np.resize(np.arange(N), n)
+    # the kd-line buckets need 2**h <= N: small clouds get a shallower tree.
+    h = max(1, min(bucket_height, int(np.log2(N))))
     idx = fpsample.bucket_fps_kdline_sampling(
-        np.ascontiguousarray(points, dtype=np.float32), n, h=bucket_height, start_idx=start_idx
+        np.ascontiguousarray(points, dtype=np.float32), n, h=h, start_idx=start_idx
     )
     return np.asarray(idx, dtype=np.int64)
 
