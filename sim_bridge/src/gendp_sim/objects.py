@@ -108,7 +108,7 @@ class SharpenerSpec:
     def sample(rng: np.random.Generator) -> SharpenerSpec:
         return SharpenerSpec(
             outer_half=float(rng.uniform(0.03, 0.04)),
-            height=float(rng.uniform(0.05, 0.06)),
+            height=float(rng.uniform(0.06, 0.07)),
             hole_half=float(rng.uniform(0.0135, 0.015)),
             color=random_color(rng),
             round_outer=bool(rng.random() < 0.5),

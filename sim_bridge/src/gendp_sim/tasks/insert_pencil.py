@@ -5,8 +5,8 @@ Success (GenDP's check, in this scene's frames): the pencil is upright (its axis
 the sharpener's hole. The expert grasps the pencil top-down with the pencil along the
 gripper's z axis, lifts it, turns the gripper to point horizontally (which stands the
 pencil up, tip down), moves it over the hole from ground-truth poses, lowers and lets go.
-The hole is generous (13.5-15 mm half-width for 5-6.5 mm pencils, walls 50-60 mm high so
-a pencil standing in it leans at most ~31 degrees) and the pads grip firmly.
+The hole is generous (13.5-15 mm half-width for 5-6.5 mm pencils, walls 60-70 mm high, a
+45-degree funnel 10 mm deep on top, so a pencil standing in it leans at most ~31 degrees) and the pads grip firmly.
 """
 
 from __future__ import annotations
