@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from gendp_server.training.dataset import EpisodeArrays
 
@@ -34,3 +36,28 @@ def make_episodes(
             frames.append(np.concatenate([base + shift, sims], axis=1))
         out.append(EpisodeArrays(np.stack(frames).astype(np.float32), actions))
     return out
+
+
+def write_store(path: Path, episodes: int = 3, frames: int = 10) -> Path:
+    """A real episode store of ``episodes`` x ``frames`` synthetic 2-camera observations
+    (48 x 64) with 14-D joint actions, 10 Hz capture times."""
+    from gendp_protocols.episodes import EpisodeStore
+    from gendp_protocols.synthetic import synthetic_observation
+
+    store = EpisodeStore(path)
+    for e in range(episodes):
+        w = store.begin_episode({"action_space": "joint_pos", "task": "synthetic"})
+        for t in range(frames):
+            action = np.sin(0.3 * t + e + np.arange(14)).astype(np.float32)
+            obs = synthetic_observation(
+                n_cameras=2,
+                height=48,
+                width=64,
+                seq=t,
+                seed=100 * e + t,
+                episode_id=f"ep{e}",
+                capture_time_ns=1_700_000_000_000_000_000 + t * 100_000_000,
+            )
+            w.append(obs, action)
+        w.finish(success=True)
+    return path

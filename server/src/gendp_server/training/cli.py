@@ -2,6 +2,9 @@
 
 gendp-train --dataset STORE --config tiny|small|gendp|FILE --out DIR [--resume]
 gendp-train inspect DIR
+
+Several GPUs or machines: the same command under ``torchrun``, e.g.
+torchrun --nproc-per-node 4 -m gendp_server.training.cli --dataset ... (docs/training.md).
 """
 
 from __future__ import annotations
@@ -41,12 +44,20 @@ def _train(argv: list[str]) -> int:
     )
     ap.add_argument("--device", default=None, help="auto, cpu, cuda, cuda:1 ...")
     ap.add_argument("--steps", type=int, default=None, help="override num_steps")
+    ap.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="wall-clock budget: stop after the step that passes it, save, resumable",
+    )
+    ap.add_argument("--grad-accum-steps", type=int, default=None, help="override grad_accum_steps")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
 
     from gendp_protocols.episodes import EpisodeStore
 
     from gendp_server.training.config import load_train_config
+    from gendp_server.training.distributed import init_from_env, shutdown
     from gendp_server.training.from_store import default_cache_dir, load_store_data
     from gendp_server.training.trainer import train
 
@@ -55,20 +66,47 @@ def _train(argv: list[str]) -> int:
         overrides["device"] = args.device
     if args.steps:
         overrides["num_steps"] = args.steps
+    if args.max_minutes is not None:
+        overrides["max_minutes"] = args.max_minutes
+    if args.grad_accum_steps is not None:
+        overrides["grad_accum_steps"] = args.grad_accum_steps
     cfg = load_train_config(args.config, **overrides)
     if not args.dataset.exists():
         print(f"error: --dataset {args.dataset} does not exist", file=sys.stderr)
         return 2
-    store = EpisodeStore(args.dataset, mode="r")
-    cache_dir = args.cache_dir or default_cache_dir(args.dataset)
-    data, stats = load_store_data(store, cfg, cache_dir, progress=not args.no_progress)
-    print(
-        f"dataset {args.dataset}: {len(data.episodes)} episodes, "
-        f"{sum(e.length for e in data.episodes)} frames; field cache {cache_dir} "
-        f"({stats['hits']} cached, {stats['computed']} computed)"
-    )
-    result = train(cfg, data, args.out, resume=args.resume, progress=not args.no_progress)
-    print(f"checkpoint: {result.checkpoint} (step {result.step})")
+    ctx = init_from_env(cfg.device)
+    try:
+        store = EpisodeStore(args.dataset, mode="r")
+        cache_dir = args.cache_dir or default_cache_dir(args.dataset)
+        # the field cache is filled by rank 0 alone; the others read it once it is complete
+        if not ctx.is_main:
+            ctx.barrier()
+        data, stats = load_store_data(
+            store, cfg, cache_dir, progress=not args.no_progress and ctx.is_main
+        )
+        if ctx.is_main:
+            ctx.barrier()
+            print(
+                f"dataset {args.dataset}: {len(data.episodes)} episodes, "
+                f"{sum(e.length for e in data.episodes)} frames; field cache {cache_dir} "
+                f"({stats['hits']} cached, {stats['computed']} computed)"
+                + (f"; {ctx.world_size} processes" if ctx.distributed else "")
+            )
+        result = train(
+            cfg,
+            data,
+            args.out,
+            resume=args.resume,
+            progress=not args.no_progress,
+            dist_ctx=ctx,
+        )
+    finally:
+        shutdown(ctx)
+    if ctx.is_main:
+        stop = (
+            " (stopped by --max-minutes; continue with --resume)" if result.stopped_by_time else ""
+        )
+        print(f"checkpoint: {result.checkpoint} (step {result.step}){stop}")
     return 0
 
 

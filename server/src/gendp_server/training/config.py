@@ -65,6 +65,13 @@ class TrainConfig(_Strict):
     mixed_precision: Literal["auto", "no", "bf16"] = "auto"
     """``auto``: bfloat16 autocast on CUDA, none on CPU."""
     fields_batch_size: int = Field(8, gt=0)
+    grad_accum_steps: int = Field(1, gt=0)
+    """Micro-batches per optimizer step: each process runs ``batch_size / (world_size x
+    grad_accum_steps)`` windows at a time and the gradients add up to the global batch's."""
+    max_minutes: float | None = Field(None, gt=0)
+    """Wall-clock budget of the training loop (from the start of `train`): the run stops at
+    the first step boundary after it and saves the checkpoint and resumable state as at a
+    normal end; ``--resume`` continues it."""
     optim: OptimConfig = Field(default_factory=OptimConfig)
     ema: EmaConfig = Field(default_factory=EmaConfig)
 
@@ -77,6 +84,8 @@ class TrainConfig(_Strict):
             "log_every",
             "device",
             "keep_step_checkpoints",
+            "grad_accum_steps",
+            "max_minutes",
         }
     )
 

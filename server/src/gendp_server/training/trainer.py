@@ -3,6 +3,10 @@
 Randomness is keyed by (seed, step): each step reseeds torch and draws its batch from
 seeded epoch permutations, so a resumed run repeats an uninterrupted one bit for bit
 (on the same device and thread count).
+
+Under ``torchrun`` (see `gendp_server.training.distributed`) every rank runs this loop on
+its share of each global batch inside `DistributedDataParallel`; EMA, validation, logging
+and every file in the run directory are rank 0's alone.
 """
 
 from __future__ import annotations
@@ -33,6 +37,13 @@ from gendp_server.training.dataset import (
     batch_indices,
     split_episodes,
 )
+from gendp_server.training.distributed import (
+    SINGLE,
+    DiffusionLoss,
+    DistContext,
+    draw_noise,
+    micro_batch_rows,
+)
 from gendp_server.training.ema import EMA
 from gendp_server.training.plots import plot_loss_curve
 from gendp_server.training.state import load_train_state, restore_optimizer, save_train_state
@@ -62,6 +73,8 @@ class TrainResult:
     step: int
     train_losses: list[float] = field(default_factory=list)
     val_losses: list[tuple[int, float]] = field(default_factory=list)
+    stopped_by_time: bool = False
+    """True when ``max_minutes`` ended the run before ``num_steps``."""
 
 
 def resolve_device(spec: str) -> torch.device:
@@ -134,6 +147,7 @@ def train(
     stop_after: int | None = None,
     progress: bool = True,
     on_step: Callable[[int, float], None] | None = None,
+    dist_ctx: DistContext | None = None,
 ) -> TrainResult:
     """Train (or resume) into ``out_dir``; returns the latest checkpoint.
 
@@ -141,11 +155,20 @@ def train(
     ``out_dir/checkpoints/step_N`` the periodic ones, ``out_dir/train_state`` what
     ``resume`` needs, ``out_dir/loss_curve.png`` and ``out_dir/metrics.json`` the curves.
     ``stop_after`` ends this call after that many total steps (an interruption), saving
-    the state so that a resumed run can finish.
+    the state so that a resumed run can finish. ``dist_ctx`` is this process's place in a
+    ``torchrun`` job (`distributed.init_from_env`); only its rank 0 writes files, every
+    rank returns the same losses.
     """
+    t_start = time.perf_counter()
+    ctx = dist_ctx or SINGLE
+    main = ctx.is_main
+    progress = progress and main
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(cfg.device)
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+    device = ctx.device if ctx.device is not None else resolve_device(cfg.device)
+    rows = micro_batch_rows(cfg.batch_size, ctx.world_size, ctx.rank, cfg.grad_accum_steps)
+    split_batch = ctx.distributed or cfg.grad_accum_steps > 1
     pcfg = build_policy_config(cfg, data)
     train_eps, val_eps = split_episodes(len(data.episodes), cfg.val_fraction, cfg.seed)
     train_ds = WindowDataset(
@@ -195,7 +218,7 @@ def train(
         if meta["split"] != {"train": train_eps, "val": val_eps}:
             raise ValueError("resume: the dataset has other episodes than the saved run")
         model.load_state_dict(tensors["model"])
-        ema.averaged.load_state_dict(tensors["ema"])
+        ema.averaged.load_state_dict(tensors["ema"])  # (only rank 0's EMA is ever used)
         ema.step_count = int(meta["ema_step"])
         restore_optimizer(opt, tensors["optimizer"], meta["optimizer"])
         sched.load_state_dict(meta["scheduler"])
@@ -207,6 +230,14 @@ def train(
         raise FileExistsError(
             f"out: {out} already holds a run ({state_dir}); pass --resume or use another --out"
         )
+
+    loss_module: torch.nn.Module | None = None
+    if split_batch:
+        loss_module = DiffusionLoss(model)
+        if ctx.distributed:
+            loss_module = torch.nn.parallel.DistributedDataParallel(
+                loss_module, device_ids=[device.index] if device.type == "cuda" else None
+            )
 
     def save_everything() -> Path:
         meta = {
@@ -249,34 +280,59 @@ def train(
 
     end = cfg.num_steps if stop_after is None else min(cfg.num_steps, stop_after)
     bar = tqdm(total=cfg.num_steps, initial=step, desc="train", unit="step", disable=not progress)
-    t_start = time.perf_counter()
+    t_loop = time.perf_counter()
     steps_this_run = 0
+    stopped_by_time = False
     while step < end:
         seed = _step_seed(cfg.seed, step)
         torch.manual_seed(seed)
         gen = torch.Generator(device=device).manual_seed(seed)
-        pts, act = train_ds.batch(
-            batch_indices(len(train_ds), cfg.batch_size, step, cfg.seed), device
-        )
+        indices = batch_indices(len(train_ds), cfg.batch_size, step, cfg.seed)
         model.train()
-        with _autocast(cfg, device):
-            loss = model.compute_loss(pts, act, generator=gen)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        if loss_module is None:
+            pts, act = train_ds.batch(indices, device)
+            with _autocast(cfg, device):
+                loss = model.compute_loss(pts, act, generator=gen)
+            loss.backward()
+        else:
+            loss = _split_batch_backward(
+                loss_module,
+                train_ds,
+                indices,
+                rows,
+                draw_noise(model, len(indices), gen, device),
+                cfg,
+                device,
+            )
+        over_time = (
+            main
+            and cfg.max_minutes is not None
+            and (time.perf_counter() - t_start >= cfg.max_minutes * 60)
+        )
+        if ctx.distributed:
+            # one collective: the global mean loss (for logging) and rank 0's stop decision
+            shared = torch.stack(
+                [loss.detach().float(), torch.tensor(float(over_time), device=device)]
+            )
+            torch.distributed.all_reduce(shared)
+            loss, over_time = shared[0] / ctx.world_size, bool(shared[1] > 0)
         if cfg.optim.max_grad_norm is not None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.max_grad_norm)
         opt.step()
         sched.step()
-        ema.update(model)
+        if main:
+            ema.update(model)
         step += 1
         steps_this_run += 1
         value = float(loss.detach())
         if not math.isfinite(value):
             raise FloatingPointError(f"train: loss is {value} at step {step}")
         train_losses.append(value)
-        if on_step is not None:
+        if on_step is not None and main:
             on_step(step, value)
-        if val_ds is not None and (step % cfg.val_every == 0 or step == cfg.num_steps):
+        stopped_by_time = over_time and step < end
+        if main and val_ds is not None and (step % cfg.val_every == 0 or step == cfg.num_steps):
             val_losses.append((step, validation_loss(ema.averaged, val_ds, cfg, device)))
         if step % cfg.log_every == 0 or step == end:
             post = {"loss": f"{np.mean(train_losses[-cfg.log_every :]):.4f}"}
@@ -285,11 +341,42 @@ def train(
                 post["val"] = f"{val_losses[-1][1]:.4f}"
             bar.set_postfix(post)
         bar.update(1)
-        if step % cfg.checkpoint_every == 0 and step != end:
+        if stopped_by_time:
+            break
+        if main and step % cfg.checkpoint_every == 0 and step != end:
             save_everything()
     bar.close()
-    elapsed = time.perf_counter() - t_start
-    latest = save_everything()
+    elapsed = time.perf_counter() - t_loop
+    latest = save_everything() if main else out / CHECKPOINT_DIR
+    ctx.barrier()  # every rank returns once the checkpoint exists
     if progress and steps_this_run:
-        print(f"trained {steps_this_run} steps in {elapsed:.1f}s; checkpoint {latest}")
-    return TrainResult(latest, step, train_losses, val_losses)
+        why = f" (max_minutes={cfg.max_minutes} reached)" if stopped_by_time else ""
+        print(f"trained {steps_this_run} steps in {elapsed:.1f}s{why}; checkpoint {latest}")
+    return TrainResult(latest, step, train_losses, val_losses, stopped_by_time)
+
+
+def _split_batch_backward(
+    loss_module: torch.nn.Module,
+    ds: WindowDataset,
+    indices: np.ndarray,
+    rows: list[slice],
+    noise_t: tuple[torch.Tensor, torch.Tensor],
+    cfg: TrainConfig,
+    device: torch.device,
+) -> torch.Tensor:
+    """Backward of this rank's micro-batches of the global batch ``indices (B,)``; returns
+    this rank's mean loss. Gradients are summed locally (``no_sync``) and all-reduced
+    (averaged over ranks by DDP) on the last micro-batch only."""
+    noise, t = noise_t
+    total = torch.zeros((), device=device)
+    for m, sl in enumerate(rows):
+        pts, act = ds.batch(indices[sl], device)
+        last = m == len(rows) - 1
+        no_sync = getattr(loss_module, "no_sync", None)
+        sync = contextlib.nullcontext() if last or no_sync is None else no_sync()
+        with sync:
+            with _autocast(cfg, device):
+                loss = loss_module(pts, act, noise[sl], t[sl])
+            (loss / len(rows)).backward()
+        total = total + loss.detach().float() / len(rows)
+    return total
