@@ -16,9 +16,12 @@ import yaml
 from gendp_protocols.episodes import EpisodeStore
 from gendp_server.fields import ReferenceDescriptors
 from gendp_server.policy import load_checkpoint
+from gendp_server.policy.config import preset_config
+from gendp_server.policy.diffusion import DiffusionPolicy
+from gendp_server.policy.normalizer import LinearNormalizer
 from gendp_server.training.cli import main
 from gendp_server.training.config import load_train_config
-from gendp_server.training.distributed import micro_batch_rows
+from gendp_server.training.distributed import DiffusionLoss, draw_noise, micro_batch_rows
 from gendp_server.training.from_store import load_store_data
 from gendp_server.training.trainer import TrainData, train
 from safetensors.torch import load_file
@@ -44,6 +47,27 @@ def test_micro_batch_rows_rule() -> None:
     assert micro_batch_rows(8, 1, 0, 1) == [slice(0, 8)]
     with pytest.raises(ValueError, match=r"batch_size: 10 .* 2 x 2"):
         micro_batch_rows(10, 2, 0, 2)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample"])
+def test_split_loss_is_compute_loss(prediction_type: str) -> None:
+    """`DiffusionLoss` + `draw_noise` reproduce `DiffusionPolicy.compute_loss` exactly."""
+    eps = make_episodes(1, length=20)
+    cfg = preset_config(
+        "tiny",
+        action_dim=14,
+        num_points=32,
+        num_fields=2,
+        action_space="joint_pos",
+        noise={"prediction_type": prediction_type},
+    )
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(cfg, LinearNormalizer.fit(eps[0].actions))
+    pts = torch.from_numpy(np.stack([eps[0].points[i : i + 2] for i in range(6)]))
+    act = torch.from_numpy(np.stack([eps[0].actions[i : i + 16] for i in range(4)] * 2)[:6])
+    expected = policy.compute_loss(pts, act, generator=torch.Generator().manual_seed(5))
+    noise, t = draw_noise(policy, 6, torch.Generator().manual_seed(5), torch.device("cpu"))
+    assert torch.equal(DiffusionLoss(policy)(pts, act, noise, t), expected)
 
 
 def test_grad_accumulation_matches_one_batch(tmp_path: Path) -> None:
