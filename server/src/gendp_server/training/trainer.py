@@ -156,8 +156,8 @@ def train(
     ``resume`` needs, ``out_dir/loss_curve.png`` and ``out_dir/metrics.json`` the curves.
     ``stop_after`` ends this call after that many total steps (an interruption), saving
     the state so that a resumed run can finish. ``dist_ctx`` is this process's place in a
-    ``torchrun`` job (`distributed.init_from_env`); only its rank 0 writes files, every
-    rank returns the same losses.
+    ``torchrun`` job (`distributed.init_from_env`); only its rank 0 writes files and validates;
+    every rank returns the same train losses.
     """
     t_start = time.perf_counter()
     ctx = dist_ctx or SINGLE
