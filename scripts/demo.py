@@ -1,0 +1,402 @@
+"""The main job, end to end on one machine: demos -> training -> server -> closed-loop eval.
+
+    make demo                      # defaults sized for 2 CPU cores and ~30 minutes
+    make demo DEMO_ARGS="--help"
+
+1. collect scripted-expert demonstrations in SAPIEN (``gendp-sim collect``),
+2. make reference descriptors from the first demo frame (``gendp-fields make-references``),
+3. train a small policy on semantic fields (``gendp-train``),
+4. start the policy server (``gendp-server serve``) on a loopback zenoh endpoint,
+5. evaluate closed loop through the sim bridge on seen and unseen instances
+   (``gendp-sim eval``), over zenoh, exactly as a robot would talk to the server,
+6. write a report directory: success table, rollout GIFs, semantic-field pictures, loss
+   curve, latency breakdown (``REPORT.md`` links them all).
+
+The backbone is DINOv2 when its weights are available (a hub id in the local cache or a
+local directory); otherwise the demo says so and runs the ``rgb`` backbone (pixel colour
+as the descriptor), which needs no download and is *not* the full method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def log(msg: str) -> None:
+    print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def run(cmd: list[str], step: str, timings: dict[str, float], env: dict | None = None) -> None:
+    """Run a command with its output streaming through; fail loudly on error."""
+    log(f"{step}: {' '.join(cmd)}")
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, check=False)
+    timings[step] = time.monotonic() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"[demo] step '{step}' failed with exit code {proc.returncode}")
+    log(f"{step}: done in {timings[step]:.0f} s")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ----------------------------------------------------------------------------- backbone
+def choose_backbone(requested: str, model: str) -> tuple[str, str, str]:
+    """(backbone, model id, sentence for the report)."""
+    if requested == "rgb":
+        return "rgb", "", "rgb backbone (pixel colour as the descriptor), as requested"
+    try:
+        from transformers import Dinov2Model
+
+        local = Path(model).is_dir()
+        Dinov2Model.from_pretrained(model, local_files_only=not local)
+        return "dinov2", model, f"DINOv2 weights `{model}`"
+    except Exception as e:  # missing weights: say so, do not pretend
+        if requested == "dinov2":
+            raise SystemExit(
+                f"[demo] DINOv2 weights {model!r} are not available ({type(e).__name__}). "
+                "Download them with `huggingface-cli download facebook/dinov2-small` on a "
+                "machine with internet, or pass --backbone-id /path/to/local/dir."
+            ) from None
+        msg = (
+            f"DINOv2 weights `{model}` are not available on this machine (no download here), "
+            "so this run uses the **rgb** backbone: pixel colour as the 3-D descriptor. "
+            "That is a stated no-download stand-in, not the full GenDP method."
+        )
+        log(msg.replace("**", ""))
+        return "rgb", "", msg
+
+
+# ----------------------------------------------------------------------------- references
+def reference_picks(task: str, width: int, height: int, out: Path) -> dict[str, Any]:
+    """Render seed 0 of the task, save the camera images and project known object points.
+
+    Returns the picks JSON of ``gendp-fields make-references``: {name: {image: [[x, y]]}}.
+    """
+    import simplejpeg  # noqa: F401  (same JPEG stack as the protocol)
+    from gendp_sim.env import SimEnv
+    from gendp_sim.tasks.base import entity_pose
+
+    env = SimEnv(task, width, height)
+    obs = env.reset(seed=0, split="train")
+    if obs is None:
+        obs = env.observe()
+    points: dict[str, np.ndarray] = {}
+    t = env.task
+    if task == "insert_pencil":
+        points["pencil"] = entity_pose(t.pencil)[:3, 3]
+        s = t.instance.sharpener
+        mid = s.hole_half + (s.outer_half - s.hole_half) / 2
+        points["sharpener"] = (entity_pose(t.sharpener) @ np.array([mid, 0.0, s.height, 1.0]))[:3]
+    else:
+        for name in ("mug", "tree"):
+            if hasattr(t, name):
+                points[name] = entity_pose(getattr(t, name))[:3, 3]
+    import cv2
+
+    picks: dict[str, dict[str, list[list[float]]]] = {n: {} for n in points}
+    out.mkdir(parents=True, exist_ok=True)
+    for cam in obs.cameras:
+        img = out / f"{cam.name}.png"
+        cv2.imwrite(str(img), cv2.cvtColor(cam.color, cv2.COLOR_RGB2BGR))
+        T_cw = np.linalg.inv(cam.T_world_camera)
+        depth = cam.depth_m()
+        for name, p in points.items():
+            pc = T_cw[:3, :3] @ p + T_cw[:3, 3]
+            if pc[2] <= 0:
+                continue
+            uv = cam.K @ (pc / pc[2])
+            u, v = int(round(uv[0])), int(round(uv[1]))
+            if not (0 <= u < cam.color.shape[1] and 0 <= v < cam.color.shape[0]):
+                continue
+            if abs(depth[v, u] - pc[2]) > 0.02:  # occluded in this view
+                continue
+            picks[name][str(img)] = [[float(u), float(v)]]
+    missing = [n for n, v in picks.items() if not v]
+    if missing:
+        raise SystemExit(f"[demo] reference points {missing} are visible in no camera")
+    return picks
+
+
+# ----------------------------------------------------------------------------- server
+def wait_ready(proc: subprocess.Popen, log_path: Path, timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"[demo] the server exited ({proc.returncode}); see {log_path}")
+        for line in log_path.read_text(errors="replace").splitlines():
+            if '"event": "ready"' in line:
+                try:
+                    return json.loads(line)
+                except json.JSONDecodeError:
+                    return {}
+        time.sleep(0.5)
+    raise SystemExit(f"[demo] the server was not ready within {timeout_s:.0f} s; see {log_path}")
+
+
+def scrape_latency(metrics_port: int | None) -> dict[str, dict[str, float]]:
+    """Mean and count per stage from the server's Prometheus histograms."""
+    if not metrics_port:
+        return {}
+    try:
+        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read()
+    except OSError:
+        return {}
+    sums: dict[str, float] = {}
+    counts: dict[str, float] = {}
+    pat = re.compile(r"^(\w+?)_(sum|count)\{([^}]*)\}\s+([0-9.eE+-]+)$")
+    for line in text.decode().splitlines():
+        m = pat.match(line)
+        if not m or "latency" not in m.group(1) and "seconds" not in m.group(1):
+            continue
+        labels = dict(re.findall(r'(\w+)="([^"]*)"', m.group(3)))
+        key = labels.get("stage") or m.group(1)
+        (sums if m.group(2) == "sum" else counts)[key] = float(m.group(4))
+    return {
+        k: {"mean_ms": 1000 * sums[k] / counts[k], "count": counts[k]}
+        for k in sums
+        if counts.get(k)
+    }
+
+
+def plot_latency(latency: dict[str, dict[str, float]], path: Path) -> bool:
+    if not latency:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = sorted(latency, key=lambda k: -latency[k]["mean_ms"])
+    fig, ax = plt.subplots(figsize=(7, 0.4 * len(names) + 1.2))
+    ax.barh(names, [latency[n]["mean_ms"] for n in names], color="#2a9d8f")
+    ax.invert_yaxis()
+    ax.set_xlabel("mean ms per chunk (server side)")
+    ax.set_title("latency breakdown")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+# ----------------------------------------------------------------------------- main
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--task", default="insert_pencil", choices=["insert_pencil", "hang_mug"])
+    ap.add_argument("--episodes", type=int, default=30, help="demonstrations to collect")
+    ap.add_argument("--eval-episodes", type=int, default=8, help="per split (seen, unseen)")
+    ap.add_argument("--train-steps", type=int, default=20000, help="upper bound on steps")
+    ap.add_argument("--train-minutes", type=float, default=10.0, help="training time budget")
+    ap.add_argument(
+        "--preset",
+        default="demo",
+        help="demo (a CPU-sized U-Net [64, 128, 256], sample prediction) or a training "
+        "preset: tiny, small, gendp",
+    )
+    ap.add_argument("--record-every", type=int, default=2, help="keep every k-th sim step")
+    ap.add_argument("--pixel-stride", type=int, default=2, help="back-project every k-th pixel")
+    ap.add_argument("--backbone", default="auto", choices=["auto", "dinov2", "rgb"])
+    ap.add_argument("--backbone-id", default="facebook/dinov2-small")
+    ap.add_argument("--num-points", type=int, default=512)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=ROOT / "reports" / "demo")
+    ap.add_argument("--fresh", action="store_true", help="recollect and retrain")
+    args = ap.parse_args()
+
+    t_start = time.monotonic()
+    out: Path = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    backbone, model, backbone_note = choose_backbone(args.backbone, args.backbone_id)
+
+    # 1. demonstrations
+    store = out / "demos.zarr"
+    if args.fresh or not store.exists():
+        if store.exists():
+            import shutil
+
+            shutil.rmtree(store)
+        run(
+            [str(BIN / "gendp-sim"), "collect", "--task", args.task, "--episodes", str(args.episodes),
+             "--out", str(store), "--workers", str(args.workers), "--split", "train",
+             "--width", str(args.width), "--height", str(args.height),
+             "--record-every", str(args.record_every)],
+            "collect", timings, env,
+        )  # fmt: skip
+    else:
+        log(f"collect: reusing {store} (--fresh to recollect)")
+
+    # 2. reference descriptors
+    refs = out / "references"
+    picks = reference_picks(args.task, args.width, args.height, out / "reference_images")
+    (out / "reference_picks.json").write_text(json.dumps(picks, indent=2))
+    cmd = [str(BIN / "gendp-fields"), "make-references", "--backbone", backbone,
+           "--images", *sorted({i for p in picks.values() for i in p}),
+           "--points", str(out / "reference_picks.json"), "--out", str(refs)]  # fmt: skip
+    if model:
+        cmd += ["--model", model]
+    run(cmd, "references", timings, env)
+
+    # 3. training
+    train_dir = out / "train"
+    cfg: dict[str, Any] = {
+        "base": "small" if args.preset == "demo" else args.preset,
+        "num_steps": args.train_steps,
+        "references": str(refs),
+        "fields": {"backbone": {"kind": backbone, **({"model": model} if model else {})},
+                   "num_points": args.num_points, "pixel_stride": args.pixel_stride},
+        "policy": {"num_points": args.num_points},
+    }  # fmt: skip
+    if args.preset == "demo":
+        cfg["policy"].update(
+            encoder={"kind": "dp3", "hidden_dims": [64, 128, 256], "out_dim": 64},
+            denoiser={"down_dims": [64, 128, 256], "step_embed_dim": 64},
+            noise={"prediction_type": "sample", "num_inference_steps": 8},
+        )
+        cfg.update(batch_size=64, val_every=250, checkpoint_every=1000,
+                   optim={"lr": 1.0e-3, "warmup_steps": 200})  # fmt: skip
+    (out / "train_config.yaml").write_text(json.dumps(cfg, indent=2))
+    help_text = subprocess.run(
+        [str(BIN / "gendp-train"), "--help"], capture_output=True, text=True, check=False
+    ).stdout
+    budget = ["--max-minutes", str(args.train_minutes)] if "--max-minutes" in help_text else []
+    if args.fresh or not (train_dir / "checkpoint" / "model.safetensors").exists():
+        run(
+            [str(BIN / "gendp-train"), "--dataset", str(store), "--config",
+             str(out / "train_config.yaml"), "--out", str(train_dir), *budget],
+            "train", timings, env,
+        )  # fmt: skip
+    else:
+        log(f"train: reusing {train_dir / 'checkpoint'} (--fresh to retrain)")
+    ckpt = train_dir / "checkpoint"
+
+    # 4. server
+    port, metrics_port = free_port(), free_port()
+    server_log = out / "server.log"
+    log(f"serve: gendp-server on tcp/127.0.0.1:{port} (log {server_log})")
+    with server_log.open("w") as fh:
+        server = subprocess.Popen(
+            [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
+             "--listen", f"tcp/127.0.0.1:{port}", "--metrics-port", str(metrics_port),
+             "--no-grpc", "--debug-fields", "--log-format", "json"],
+            cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
+        )  # fmt: skip
+    try:
+        t0 = time.monotonic()
+        wait_ready(server, server_log, 300)
+        timings["server start-up"] = time.monotonic() - t0
+        # 5. evaluation on seen and unseen instances
+        tables = {}
+        for split in ("seen", "unseen"):
+            run(
+                [str(BIN / "gendp-sim"), "eval", "--task", args.task, "--split", split,
+                 "--episodes", str(args.eval_episodes), "--seed-start", "1000",
+                 "--connect", f"tcp/127.0.0.1:{port}", "--out", str(out / f"eval-{split}")],
+                f"eval {split}", timings, env,
+            )  # fmt: skip
+            tables[split] = json.loads((out / f"eval-{split}" / "success.json").read_text())
+        latency = scrape_latency(metrics_port)
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+    # 6. pictures and report
+    run(
+        [str(BIN / "gendp-fields"), "pictures", "--episodes", str(store), "--episode", "0",
+         "--t", "0", "--references", str(refs), "--num-points", str(args.num_points),
+         "--backbone", backbone, *(["--model", model] if model else []),
+         "--out", str(out / "fields")],
+        "fields pictures", timings, env,
+    )  # fmt: skip
+    has_latency = plot_latency(latency, out / "latency.png")
+    total = time.monotonic() - t_start
+    write_report(out, args, backbone_note, tables, latency, has_latency, timings, total)
+    log(f"report: {out / 'REPORT.md'} (total {total / 60:.1f} min)")
+    for split, t in tables.items():
+        log(f"success {split}: {100 * t['success_rate']:.0f}% of {t['episodes']}")
+    return 0
+
+
+def write_report(
+    out: Path,
+    args: argparse.Namespace,
+    backbone_note: str,
+    tables: dict[str, Any],
+    latency: dict[str, dict[str, float]],
+    has_latency: bool,
+    timings: dict[str, float],
+    total: float,
+) -> None:
+    rel = lambda p: os.path.relpath(p, out)  # noqa: E731
+    lines = [
+        f"# GenDP demo: {args.task}",
+        "",
+        f"- backbone: {backbone_note}",
+        f"- demonstrations: {args.episodes} (train instances), images {args.width}x{args.height}, "
+        f"K = {args.num_points} points, preset `{args.preset}`",
+        f"- total wall time: {total / 60:.1f} min on {os.cpu_count()} CPU cores",
+        "",
+        "## Success",
+        "",
+        "| split | episodes | success |",
+        "| --- | ---: | ---: |",
+    ]
+    for split, t in tables.items():
+        lines.append(f"| {split} | {t['episodes']} | {100 * t['success_rate']:.0f}% |")
+    lines += ["", "Targets (issue 9): at least 80% seen and 60% unseen on insert_pencil.", ""]
+    for split in tables:
+        gif = out / f"eval-{split}" / "rollouts.gif"
+        if gif.exists():
+            lines += [f"### Rollouts, {split}", "", f"![{split}]({rel(gif)})", ""]
+    pics = sorted((out / "fields").glob("*.png")) if (out / "fields").exists() else []
+    if pics:
+        lines += ["## Semantic fields (episode 0, frame 0)", ""]
+        lines += [f"![{p.stem}]({rel(p)})" for p in pics[:6]] + [""]
+    if (out / "train" / "loss_curve.png").exists():
+        lines += ["## Training", "", f"![loss]({rel(out / 'train' / 'loss_curve.png')})", ""]
+    if latency:
+        lines += ["## Latency (server side, mean per chunk)", "", "| stage | mean ms | count |",
+                  "| --- | ---: | ---: |"]  # fmt: skip
+        for k, v in sorted(latency.items(), key=lambda kv: -kv[1]["mean_ms"]):
+            lines.append(f"| {k} | {v['mean_ms']:.1f} | {v['count']:.0f} |")
+        if has_latency:
+            lines += ["", "![latency](latency.png)"]
+        lines.append("")
+    lines += ["## Wall time per step", "", "| step | seconds |", "| --- | ---: |"]
+    lines += [f"| {k} | {v:.0f} |" for k, v in timings.items()]
+    (out / "REPORT.md").write_text("\n".join(lines) + "\n")
+    (out / "summary.json").write_text(
+        json.dumps(
+            {"tables": tables, "latency": latency, "timings": timings, "total_s": total}, indent=2
+        )
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
