@@ -203,9 +203,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--task", default="insert_pencil", choices=["insert_pencil", "hang_mug"])
     ap.add_argument("--episodes", type=int, default=30, help="demonstrations to collect")
-    ap.add_argument("--eval-episodes", type=int, default=8, help="per split (seen, unseen)")
-    ap.add_argument("--train-steps", type=int, default=20000, help="upper bound on steps")
-    ap.add_argument("--train-minutes", type=float, default=10.0, help="training time budget")
+    ap.add_argument("--eval-episodes", type=int, default=10, help="per split (seen, unseen)")
+    # The cosine schedule spans --train-steps; the default is about what 2 CPU cores do in
+    # the default budget, so the learning rate has decayed when the budget ends.
+    ap.add_argument("--train-steps", type=int, default=1400, help="steps (cosine schedule length)")
+    ap.add_argument("--train-minutes", type=float, default=18.0, help="training time budget")
     ap.add_argument(
         "--preset",
         default="demo",
