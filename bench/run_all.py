@@ -50,7 +50,7 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "serve_grpc": ("serve_grpc.py", ["--steps", "15", "--warmup", "3"], []),
     "sim": ("sim.py", ["--repeats", "5"], []),
     "client_roundtrip": ("client_roundtrip.py", ["--runs", "15"], []),
-    "tls": ("tls.py", ["--runs", "40"], []),
+    "tls": ("tls.py", ["--runs", "100"], []),
     "robot_control_loop": ("robot_control_loop.py", ["--runs", "2", "--seconds", "2"], []),
     "viewer_throughput": ("viewer_throughput.py", ["--runs", "10"], []),
     "failover": ("failover.py", ["--kills", "5"], []),
