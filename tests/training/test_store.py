@@ -10,7 +10,6 @@ import pytest
 import torch
 import yaml
 from gendp_protocols.episodes import EpisodeStore
-from gendp_protocols.synthetic import synthetic_observation
 from gendp_server.fields import FieldsConfig, FieldsPipeline, ReferenceDescriptors
 from gendp_server.policy import load_checkpoint
 from gendp_server.training.cli import main
@@ -18,30 +17,15 @@ from gendp_server.training.config import load_train_config
 from gendp_server.training.field_cache import field_cache_key
 from gendp_server.training.from_store import load_store_data
 
+from tests.training.synthetic import write_store
+
 FIELDS = {"num_points": 32, "fps": "torch"}
 EPISODES, FRAMES = 3, 10
 
 
 @pytest.fixture(scope="module")
 def store_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("data") / "store.zarr"
-    store = EpisodeStore(path)
-    for e in range(EPISODES):
-        w = store.begin_episode({"action_space": "joint_pos", "task": "synthetic"})
-        for t in range(FRAMES):
-            action = np.sin(0.3 * t + e + np.arange(14)).astype(np.float32)
-            obs = synthetic_observation(
-                n_cameras=2,
-                height=48,
-                width=64,
-                seq=t,
-                seed=100 * e + t,
-                episode_id=f"ep{e}",
-                capture_time_ns=1_700_000_000_000_000_000 + t * 100_000_000,
-            )
-            w.append(obs, action)
-        w.finish(success=True)
-    return path
+    return write_store(tmp_path_factory.mktemp("data") / "store.zarr", EPISODES, FRAMES)
 
 
 @pytest.fixture(scope="module")
