@@ -115,7 +115,8 @@ def test_two_robots_each_get_their_own_chunks(server: ServerProcess) -> None:
     batch_sizes = []
     for robot, col in cols.items():
         assert not col.errors, col.errors
-        assert len(col.chunks) >= 15, f"{robot}: {len(col.chunks)} chunks"
+        # 3 s at 30 Hz: a loaded 2-core box serves a batch of two every ~0.3 s or faster.
+        assert len(col.chunks) >= 5, f"{robot}: {len(col.chunks)} chunks"
         assert all(c.robot_id == robot and c.episode_id == f"ep-{robot}" for c in col.chunks)
         seqs = [c.obs_seq for c in col.chunks]
         assert seqs == sorted(set(seqs)) and set(seqs) <= set(sent[robot])

@@ -22,6 +22,9 @@ from gendp_protocols.messages import ActionChunk, Error, FieldsDebug, Observatio
 
 from gendp_view.view_logger import ViewLogger
 
+ERROR_WAIT_NS = 1_000_000_000
+"""How long an Error may wait for the observation it names (it arrives on another stream)."""
+
 STREAMS = ("obs", "fields", "actions", "errors")
 """Kinds the live view subscribes to, in the order a viewer pass handles them."""
 
@@ -93,6 +96,7 @@ class LiveView:
             "actions": self.keys.actions(robot_id),
             "errors": self.keys.errors(robot_id),
         }
+        self._deferred: list[tuple[Error, int]] = []
         self._thread = threading.Thread(target=self._run, name="gendp-view", daemon=True)
         self._thread.start()
         self._subscribers = [
@@ -114,8 +118,23 @@ class LiveView:
             batch = self.slots.take_all(timeout_s=0.05)
             for stream, item in batch:
                 self._handle(stream, item)
+            self._log_deferred_errors(force=stopping)
             if stopping and not batch:
                 return
+
+    def _log_deferred_errors(self, force: bool) -> None:
+        """Errors wait (up to ERROR_WAIT_NS) for the observation they name to arrive on its
+        own stream, so they land at its capture time rather than at their arrival."""
+        now = time.time_ns()
+        keep: list[tuple[Error, int]] = []
+        for err, t in self._deferred:
+            known = self.logger.capture_time_of(err.seq) is not None
+            if known or force or now - t >= ERROR_WAIT_NS:
+                self.logger.log_error(err, received_time_ns=t)
+                self.logged["errors"] += 1
+            else:
+                keep.append((err, t))
+        self._deferred = keep
 
     def _handle(self, stream: str, item: Received) -> None:
         try:
@@ -132,6 +151,9 @@ class LiveView:
                 self.logger.log_fields(msg)
             elif stream == "actions":
                 self.logger.log_chunk(msg, received_time_ns=t)
+            elif msg.seq is not None and self.logger.capture_time_of(msg.seq) is None:
+                self._deferred.append((msg, t))
+                return
             else:
                 self.logger.log_error(msg, received_time_ns=t)
         except (ValueError, ImportError) as e:  # one bad message must not stop the view

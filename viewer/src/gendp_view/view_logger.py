@@ -146,6 +146,7 @@ class ViewLogger:
 
     def log_chunk(self, chunk: ActionChunk, received_time_ns: int | None = None) -> None:
         """Predicted trajectory per arm, the first (executed) action, stage latencies."""
+        self._capture_time_of_seq.setdefault(chunk.obs_seq, chunk.obs_capture_time_ns)
         self.set_time(chunk.obs_capture_time_ns, chunk.obs_seq)
         xyz = chunk_ee_positions(chunk, self._base_poses_for(chunk.action_space, chunk.actions))
         for a, name in enumerate(arm_names(len(xyz))):  # xyz: (A, H, 3)
@@ -220,6 +221,10 @@ class ViewLogger:
             )
 
     # Errors ------------------------------------------------------------------------
+
+    def capture_time_of(self, seq: int | None) -> int | None:
+        """Capture time of observation ``seq`` if an observation or chunk named it."""
+        return None if seq is None else self._capture_time_of_seq.get(seq)
 
     def log_error(self, error: Error, received_time_ns: int | None = None) -> None:
         """A text event at the capture time of the observation it names (else arrival)."""
