@@ -87,6 +87,26 @@ class FrameSource:
         return obs
 
 
+def stream_frames(clients: list[tuple[Any, FrameSource]], seconds: float, hz: float = 30.0):
+    """Publish a frame per (client, source) every 1/hz s for ``seconds``.
+
+    Works with any client that has ``robot_id`` and ``publish`` (zenoh or gRPC); returns
+    the seqs sent per robot.
+    """
+    sent: dict[str, list[int]] = {c.robot_id: [] for c, _ in clients}
+    period = 1.0 / hz
+    t_next = time.monotonic()
+    end = t_next + seconds
+    while time.monotonic() < end:
+        for client, source in clients:
+            obs = source.next()
+            client.publish(obs)
+            sent[client.robot_id].append(obs.seq)
+        t_next += period
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    return sent
+
+
 class ServerProcess:
     """``python -m gendp_server.cli serve`` listening on ``tcp/127.0.0.1:PORT``.
 

@@ -12,7 +12,7 @@ from gendp_client.session import loopback, open_session
 from gendp_protocols.messages import ActionChunk
 
 from tests.conftest import free_port
-from tests.e2e.server_fixture import FrameSource, ServerProcess, make_checkpoint
+from tests.e2e.server_fixture import FrameSource, ServerProcess, make_checkpoint, stream_frames
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -48,22 +48,6 @@ class Collector:
             self.errors.append(err)
 
 
-def stream(clients: list[tuple[PolicyClient, FrameSource]], seconds: float, hz: float = 30.0):
-    """Publish a frame per client every 1/hz s for ``seconds``; returns seqs sent per robot."""
-    sent: dict[str, list[int]] = {c.robot_id: [] for c, _ in clients}
-    period = 1.0 / hz
-    t_next = time.monotonic()
-    end = t_next + seconds
-    while time.monotonic() < end:
-        for client, source in clients:
-            obs = source.next()
-            client.publish(obs)
-            sent[client.robot_id].append(obs.seq)
-        t_next += period
-        time.sleep(max(0.0, t_next - time.monotonic()))
-    return sent
-
-
 def test_stream_at_30hz_gets_chunks_with_increasing_times(server: ServerProcess) -> None:
     col = Collector()
     with open_session(loopback(server.port)) as session:
@@ -73,7 +57,7 @@ def test_stream_at_30hz_gets_chunks_with_increasing_times(server: ServerProcess)
         assert info.cameras == [f"camera_{i}" for i in range(4)]
         assert tuple(info.image_size) == (120, 160)
         source = FrameSource("arm-a")
-        sent = stream([(client, source)], seconds=4.0)
+        sent = stream_frames([(client, source)], seconds=4.0)
         time.sleep(1.0)  # the last chunks
         client.close()
     assert not col.errors, col.errors
@@ -108,7 +92,7 @@ def test_two_robots_each_get_their_own_chunks(server: ServerProcess) -> None:
         for c in clients:
             c.connect(timeout_s=15)
         sources = [FrameSource(r, episode_id=f"ep-{r}", seed=7) for r in cols]
-        sent = stream(list(zip(clients, sources)), seconds=3.0)
+        sent = stream_frames(list(zip(clients, sources)), seconds=3.0)
         time.sleep(1.0)
         for c in clients:
             c.close()

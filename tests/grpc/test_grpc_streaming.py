@@ -17,26 +17,10 @@ from gendp_protocols.rpc import gendp_v1_pb2_grpc as pb_grpc
 from gendp_protocols.rpc.convert import info_from_pb, observation_to_pb
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from tests.e2e.server_fixture import FrameSource
+from tests.e2e.server_fixture import FrameSource, stream_frames
 from tests.grpc.conftest import Collector, wait_for
 
 pytestmark = pytest.mark.timeout(120)
-
-
-def _stream(clients, seconds: float, hz: float = 30.0) -> dict[str, list[int]]:
-    """Publish a frame per client every 1/hz s for ``seconds``; returns seqs sent per robot."""
-    sent: dict[str, list[int]] = {c.robot_id: [] for c, _ in clients}
-    period = 1.0 / hz
-    t_next = time.monotonic()
-    end = t_next + seconds
-    while time.monotonic() < end:
-        for client, source in clients:
-            obs = source.next()
-            client.publish(obs)
-            sent[client.robot_id].append(obs.seq)
-        t_next += period
-        time.sleep(max(0.0, t_next - time.monotonic()))
-    return sent
 
 
 def _check_stream(col: Collector, sent: list[int], robot: str, seconds: float) -> None:
@@ -63,7 +47,7 @@ def test_streaming_30hz_two_robots_over_grpc(grpc_server) -> None:
         assert info.server_id == "grpc-server" and info.state == "ready"
         clients.append((client, FrameSource(robot, seed=len(clients) * 7)))
     seconds = 3.0
-    sent = _stream(clients, seconds)
+    sent = stream_frames(clients, seconds)
     for robot in cols:
         assert wait_for(lambda r=robot: cols[r].chunks[-1:] and
                         cols[r].chunks[-1].obs_seq == sent[r][-1], 10), robot  # fmt: skip
@@ -90,7 +74,7 @@ def test_zenoh_and_grpc_robots_at_once_each_answered_on_its_own_transport(grpc_s
         assert isinstance(gclient, GrpcPolicyClient)
         gclient.connect(timeout_s=15)
         clients = [(zclient, FrameSource("arm-z")), (gclient, FrameSource("arm-g1", seed=3))]
-        sent = _stream(clients, 2.0)
+        sent = stream_frames(clients, 2.0)
         assert wait_for(lambda: zcol.chunks and zcol.chunks[-1].obs_seq == sent["arm-z"][-1], 10)
         assert wait_for(lambda: gcol.chunks and gcol.chunks[-1].obs_seq == sent["arm-g1"][-1], 10)
         # unary over both transports for the same robot session state
