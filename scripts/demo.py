@@ -8,7 +8,8 @@
 3. train a small policy on semantic fields (``gendp-train``),
 4. start the policy server (``gendp-server serve``) on a loopback zenoh endpoint,
 5. evaluate closed loop through the sim bridge on seen and unseen instances
-   (``gendp-sim eval``), over zenoh, exactly as a robot would talk to the server,
+   (``gendp-sim eval``), over zenoh, exactly as a robot would talk to the server (the two
+   splits run at once, as two robots of the same server),
 6. write a report directory: success table, rollout GIFs, semantic-field pictures, loss
    curve, latency breakdown (``REPORT.md`` links them all).
 
@@ -53,6 +54,42 @@ def run(cmd: list[str], step: str, timings: dict[str, float], env: dict | None =
     log(f"{step}: done in {timings[step]:.0f} s")
 
 
+def run_concurrently(
+    cmds: dict[str, list[str]], out: Path, step: str, timings: dict[str, float], env: dict
+) -> None:
+    """Run several commands at once, each logging to ``out/<step>-<name>.log``; show the
+    per-episode lines as they come and fail loudly if any command fails."""
+    t0 = time.monotonic()
+    procs, logs = {}, {}
+    for name, cmd in cmds.items():
+        logs[name] = out / f"{step}-{name}.log"
+        log(f"{step} {name}: {' '.join(cmd)} (log {logs[name]})")
+        fh = logs[name].open("w")
+        procs[name] = (
+            subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT),
+            fh,
+        )
+    shown = {name: 0 for name in cmds}
+    while True:
+        done = all(p.poll() is not None for p, _ in procs.values())
+        for name in cmds:
+            lines = logs[name].read_text(errors="replace").splitlines()
+            for line in lines[shown[name] :]:
+                if line.startswith('{"seed"'):
+                    log(f"{step} {name}: {line}")
+            shown[name] = len(lines)
+        if done:
+            break
+        time.sleep(1.0)
+    timings[f"{step} ({' + '.join(cmds)}, concurrent)"] = time.monotonic() - t0
+    for name, (p, fh) in procs.items():
+        fh.close()
+        if p.returncode != 0:
+            tail = "\n".join(logs[name].read_text(errors="replace").splitlines()[-20:])
+            raise SystemExit(f"[demo] {step} {name} failed ({p.returncode}):\n{tail}")
+    log(f"{step}: done in {time.monotonic() - t0:.0f} s")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -84,6 +121,15 @@ def choose_backbone(requested: str, model: str) -> tuple[str, str, str]:
         )
         log(msg.replace("**", ""))
         return "rgb", "", msg
+
+
+def _cpu_has_bf16() -> bool:
+    """Whether this CPU has native bf16 arithmetic (AVX512-BF16 or AMX), from /proc/cpuinfo."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 # ----------------------------------------------------------------------------- references
@@ -202,23 +248,27 @@ def plot_latency(latency: dict[str, dict[str, float]], path: Path) -> bool:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--task", default="insert_pencil", choices=["insert_pencil", "hang_mug"])
-    ap.add_argument("--episodes", type=int, default=30, help="demonstrations to collect")
-    ap.add_argument("--eval-episodes", type=int, default=10, help="per split (seen, unseen)")
+    ap.add_argument("--episodes", type=int, default=50, help="demonstrations to collect")
+    ap.add_argument("--eval-episodes", type=int, default=20, help="per split (seen, unseen)")
     # The cosine schedule spans --train-steps; the default is about what 2 CPU cores do in
     # the default budget, so the learning rate has decayed when the budget ends.
-    ap.add_argument("--train-steps", type=int, default=1400, help="steps (cosine schedule length)")
-    ap.add_argument("--train-minutes", type=float, default=18.0, help="training time budget")
+    ap.add_argument("--train-steps", type=int, default=3000, help="steps (cosine schedule length)")
+    ap.add_argument("--train-minutes", type=float, default=14.0, help="training time budget")
     ap.add_argument(
         "--preset",
         default="demo",
-        help="demo (a CPU-sized U-Net [64, 128, 256], sample prediction) or a training "
-        "preset: tiny, small, gendp",
+        help="demo (DP3 encoder [32, 64, 128], U-Net [64, 128, 256], sample prediction, "
+        "table dropped, arm removed, gripper points added) or a training preset: tiny, small, "
+        "gendp",
     )
     ap.add_argument("--record-every", type=int, default=2, help="keep every k-th sim step")
     ap.add_argument("--pixel-stride", type=int, default=2, help="back-project every k-th pixel")
     ap.add_argument("--backbone", default="auto", choices=["auto", "dinov2", "rgb"])
     ap.add_argument("--backbone-id", default="facebook/dinov2-small")
     ap.add_argument("--num-points", type=int, default=512)
+    ap.add_argument(
+        "--gripper-points", type=int, default=48, help="gripper model points per arm (demo preset)"
+    )
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--workers", type=int, default=2)
@@ -273,12 +323,22 @@ def main() -> int:
         "policy": {"num_points": args.num_points},
     }  # fmt: skip
     if args.preset == "demo":
+        # GenDP's scene handling: drop the table (keep the 1 cm-thick pencil: z from 3 mm),
+        # remove the arm's own points and append points sampled on the gripper model at
+        # its measured pose, so the K points go to the objects and the hand.
+        cfg["fields"].update(
+            workspace={"z": [0.003, 0.5]},
+            remove_robot_radius_m=0.02,
+            gripper_points_per_arm=args.gripper_points,
+        )
         cfg["policy"].update(
-            encoder={"kind": "dp3", "hidden_dims": [64, 128, 256], "out_dim": 64},
+            encoder={"kind": "dp3", "hidden_dims": [32, 64, 128], "out_dim": 64},
             denoiser={"down_dims": [64, 128, 256], "step_embed_dim": 64},
             noise={"prediction_type": "sample", "num_inference_steps": 8},
         )
-        cfg.update(batch_size=64, val_every=250, checkpoint_every=1000,
+        # bf16 autocast: about 1.5x faster steps on AVX512-BF16 CPUs (weights stay fp32)
+        cfg.update(batch_size=64, val_every=400, checkpoint_every=1000,
+                   mixed_precision="bf16" if _cpu_has_bf16() else "auto",
                    optim={"lr": 1.0e-3, "warmup_steps": 200})  # fmt: skip
     (out / "train_config.yaml").write_text(json.dumps(cfg, indent=2))
     help_text = subprocess.run(
@@ -310,16 +370,20 @@ def main() -> int:
         t0 = time.monotonic()
         wait_ready(server, server_log, 300)
         timings["server start-up"] = time.monotonic() - t0
-        # 5. evaluation on seen and unseen instances
-        tables = {}
-        for split in ("seen", "unseen"):
-            run(
-                [str(BIN / "gendp-sim"), "eval", "--task", args.task, "--split", split,
-                 "--episodes", str(args.eval_episodes), "--seed-start", "1000",
-                 "--connect", f"tcp/127.0.0.1:{port}", "--out", str(out / f"eval-{split}")],
-                f"eval {split}", timings, env,
-            )  # fmt: skip
-            tables[split] = json.loads((out / f"eval-{split}" / "success.json").read_text())
+        # 5. evaluation on seen and unseen instances: two sim bridges at once, as two
+        # robots of one server (it batches their observations), each with its own log
+        cmds = {
+            split: [str(BIN / "gendp-sim"), "eval", "--task", args.task, "--split", split,
+                    "--episodes", str(args.eval_episodes), "--seed-start", "1000",
+                    "--robot-id", f"sim-{split}", "--connect", f"tcp/127.0.0.1:{port}",
+                    "--out", str(out / f"eval-{split}")]
+            for split in ("seen", "unseen")
+        }  # fmt: skip
+        run_concurrently(cmds, out, "eval", timings, env)
+        tables = {
+            split: json.loads((out / f"eval-{split}" / "success.json").read_text())
+            for split in cmds
+        }
         latency = scrape_latency(metrics_port)
     finally:
         server.send_signal(signal.SIGTERM)
@@ -372,6 +436,18 @@ def write_report(
     for split, t in tables.items():
         lines.append(f"| {split} | {t['episodes']} | {100 * t['success_rate']:.0f}% |")
     lines += ["", "Targets (issue 9): at least 80% seen and 60% unseen on insert_pencil.", ""]
+    names = [m for t in tables.values() for m in t.get("milestones", {})]
+    names = list(dict.fromkeys(names))
+    if names:
+        lines += ["Where episodes stop: the share of episodes that reached each milestone "
+                  "on the way to success.", "",
+                  "| split | " + " | ".join(names) + " |",
+                  "| --- |" + " ---: |" * len(names)]  # fmt: skip
+        for split, t in tables.items():
+            ms = t.get("milestones", {})
+            cells = [f"{100 * ms[m]:.0f}%" if m in ms else "" for m in names]
+            lines.append(f"| {split} | " + " | ".join(cells) + " |")
+        lines.append("")
     for split in tables:
         gif = out / f"eval-{split}" / "rollouts.gif"
         if gif.exists():

@@ -24,6 +24,8 @@ def test_expert_succeeds(task: str, split: str, seed: int) -> None:
     result = run_expert_rollout(env, seed, split)
     assert result.instance_index == seed  # seed i of a split is instance i
     assert result.success, f"{task} {split} seed {seed} failed"
+    # a successful expert passes every milestone on the way, in the task's order
+    assert result.milestones == list(env.task.milestones)
 
 
 def test_train_and_test_instances_differ() -> None:
@@ -51,3 +53,25 @@ def test_sharpener_funnel_forgives_a_centimetre(offset: tuple[float, float]) -> 
     task.place_offset = offset
     env = SimEnv(task, render=False)
     assert run_expert_rollout(env, 1, "train").success
+
+
+def test_milestones_tell_where_a_failure_stops() -> None:
+    """An expert that lowers the pencil 6 cm beside the hole lifts it and stands it up,
+    but never gets it in: the rollout and the evaluation table say so."""
+    from gendp_sim.evaluate import markdown_table, success_table
+    from gendp_sim.tasks.insert_pencil import InsertPencil
+
+    task = InsertPencil()
+    task.place_offset = (0.06, 0.0)
+    env = SimEnv(task, render=False)
+    missed = run_expert_rollout(env, 1, "train")
+    assert not missed.success
+    assert missed.milestones == ["lifted", "upright"]
+    good = run_expert_rollout(SimEnv("insert_pencil", render=False), 1, "train")
+    table = success_table("insert_pencil", "train", [missed, good])
+    assert table["milestones"] == {"lifted": 1.0, "upright": 1.0, "in_hole": 0.5}
+    assert [e["milestones"] for e in table["per_episode"]] == [
+        ["lifted", "upright"],
+        ["lifted", "upright", "in_hole"],
+    ]
+    assert "in_hole 50%" in markdown_table(table)

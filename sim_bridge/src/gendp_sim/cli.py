@@ -135,7 +135,8 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                     record_every=gif_every if i < gif_eps else 0,
                     max_steps=args.max_steps,
                 )
-                print(json.dumps({"seed": s, "success": r.success, "steps": r.steps}), flush=True)
+                row = {"seed": s, "success": r.success, "steps": r.steps}
+                print(json.dumps({**row, "milestones": r.milestones}), flush=True)
                 results.append(r)
         finally:
             client.close()

@@ -14,10 +14,19 @@ from gendp_sim.rollout import RolloutResult
 
 
 def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[str, Any]:
-    """{task, split, episodes, success_rate, per_instance: {index: {episodes, successes, rate}}}."""
+    """{task, split, episodes, success_rate, per_instance: {index: {episodes, successes,
+    rate}}, seeds_failed, milestones: {name: rate}, per_episode: [{seed, instance, success,
+    steps, chunks, holds, milestones}]}. Milestones tell where failures stop."""
+    from gendp_sim.tasks import TASKS
+
     per: dict[int, list[bool]] = defaultdict(list)
     for r in results:
         per[r.instance_index].append(r.success)
+    names = (
+        TASKS[task].milestones
+        if task in TASKS
+        else sorted({m for r in results for m in r.milestones})
+    )
     return {
         "task": task,
         "split": split,
@@ -28,6 +37,22 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
             for i, v in sorted(per.items())
         },
         "seeds_failed": [r.seed for r in results if not r.success],
+        "milestones": {
+            m: float(np.mean([m in r.milestones for r in results])) if results else 0.0
+            for m in names
+        },
+        "per_episode": [
+            {
+                "seed": r.seed,
+                "instance": r.instance_index,
+                "success": r.success,
+                "steps": r.steps,
+                "chunks": r.chunks,
+                "holds": r.holds,
+                "milestones": list(r.milestones),
+            }
+            for r in results
+        ],
     }
 
 
@@ -41,6 +66,9 @@ def markdown_table(table: dict[str, Any]) -> str:
     ]
     for i, row in table["per_instance"].items():
         lines.append(f"| {i} | {row['episodes']} | {row['successes']} | {100 * row['rate']:.1f}% |")
+    if table.get("milestones"):
+        reached = ", ".join(f"{k} {100 * v:.0f}%" for k, v in table["milestones"].items())
+        lines += ["", f"Milestones reached (on the way to success): {reached}"]
     return "\n".join(lines) + "\n"
 
 

@@ -33,6 +33,23 @@ class RolloutResult:
     """Camera mosaics (H, W*cams, 3) uint8 for the GIF, when recorded."""
     holds: int = 0
     chunks: int = 0
+    milestones: list[str] = field(default_factory=list)
+    """The task's milestones reached at any control step (in the task's order)."""
+
+
+class _Milestones:
+    """Union of ``task.reached()`` over an episode's control steps."""
+
+    def __init__(self, env: SimEnv) -> None:
+        self.task = env.task
+        self.seen: set[str] = set()
+
+    def update(self) -> None:
+        if len(self.seen) < len(self.task.milestones):
+            self.seen |= self.task.reached()
+
+    def ordered(self) -> list[str]:
+        return [m for m in self.task.milestones if m in self.seen]
 
 
 def mosaic(obs) -> np.ndarray:
@@ -46,6 +63,7 @@ def run_expert_rollout(env: SimEnv, seed: int, split: str, record_every: int = 0
     expert = env.task.expert()
     frames = []
     steps = 0
+    reached = _Milestones(env)
     for t in range(env.task.max_steps):
         try:
             action = next(expert)
@@ -54,10 +72,15 @@ def run_expert_rollout(env: SimEnv, seed: int, split: str, record_every: int = 0
         if record_every and t % record_every == 0:
             frames.append(mosaic(env.observe()))
         env.step(action, "ee_pose")
+        reached.update()
         steps += 1
     for _ in range(SETTLE_STEPS):
         env.cell.settle(10)
-    return RolloutResult(seed, env.split, env.instance_index, env.success(), steps, frames)
+    reached.update()
+    return RolloutResult(
+        seed, env.split, env.instance_index, env.success(), steps, frames,
+        milestones=reached.ordered(),
+    )  # fmt: skip
 
 
 def run_policy_rollout(
@@ -89,6 +112,7 @@ def run_policy_rollout(
     limit = max_steps or env.task.max_steps
     frames: list[np.ndarray] = []
     holds = chunks = steps = 0
+    reached = _Milestones(env)
     while steps < limit:
         if info.obs_horizon > 1 and steps == 0:
             client.publish(env.observe(capture_time_ns=time.time_ns()))
@@ -111,6 +135,7 @@ def run_policy_rollout(
                 _hold_step(env)
             else:
                 env.step(action, info.action_space)
+            reached.update()
             steps += 1
             if info.obs_horizon > 1 and k == replan_steps - history_steps:
                 client.publish(env.observe(capture_time_ns=time.time_ns()))
@@ -118,9 +143,11 @@ def run_policy_rollout(
             break
     for _ in range(SETTLE_STEPS):
         env.cell.settle(10)
+    reached.update()
     return RolloutResult(
-        seed, env.split, env.instance_index, env.success(), steps, frames, holds, chunks
-    )
+        seed, env.split, env.instance_index, env.success(), steps, frames, holds, chunks,
+        reached.ordered(),
+    )  # fmt: skip
 
 
 def _hold_step(env: SimEnv) -> None:

@@ -3,7 +3,8 @@
 A new task copies :class:`~gendp_sim.tasks.insert_pencil.InsertPencil`: give it a
 ``name``, an instance dataclass with ``sample(rng)``, ``build`` (add the objects at
 randomized poses), ``success`` and ``expert`` (a generator of ee-pose actions, written
-with :class:`WaypointMotion` from ground-truth poses).
+with :class:`WaypointMotion` from ground-truth poses), and optionally ``milestones``
+with ``reached`` (the stages on the way to success, for failure analysis).
 """
 
 from __future__ import annotations
@@ -85,6 +86,17 @@ class Task(ABC):
     @abstractmethod
     def success(self) -> bool:
         """Whether the task is achieved in the current state."""
+
+    milestones: ClassVar[tuple[str, ...]] = ()
+    """Names of the stages an episode passes on its way to success, in order."""
+
+    def reached(self) -> set[str]:
+        """The milestones the current state shows (a subset of ``milestones``).
+
+        Rollouts collect them over every control step, so an evaluation can tell where
+        its failures stop (for example grasped but not inserted).
+        """
+        return set()
 
     @abstractmethod
     def expert(self) -> Iterator[np.ndarray]:

@@ -59,6 +59,17 @@ class HangMug(Task):
         pole = entity_pose(self.tree)[:3, 3]
         return bool(np.linalg.norm(c[:2] - pole[:2]) < 0.1 and 0.1 < c[2] < 0.3)
 
+    milestones = ("lifted", "at_tree")
+
+    def reached(self) -> set[str]:
+        """lifted: 3 cm off the table; at_tree: the success condition holds (maybe in hand)."""
+        out = set()
+        if entity_pose(self.mug)[2, 3] > 0.03:
+            out.add("lifted")
+        if self.success():
+            out.add("at_tree")
+        return out
+
     def expert(self) -> Iterator[np.ndarray]:
         arm = self.cell.arms[0]
         mug, tree = self.instance.mug, self.instance.tree

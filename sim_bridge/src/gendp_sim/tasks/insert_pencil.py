@@ -59,20 +59,39 @@ class InsertPencil(Task):
         )
 
     # --------------------------------------------------------------- checks
+    milestones = ("lifted", "upright", "in_hole")
+
     def pencil_axis(self) -> np.ndarray:
         """Unit vector (3,) from the pencil's back end to its tip (world)."""
         return entity_pose(self.pencil)[:3, 0]
 
-    def success(self) -> bool:
+    def _checks(self) -> tuple[bool, bool, bool, bool]:
+        """(lifted, upright, high, lower end over the hole) of the pencil now."""
         T = entity_pose(self.pencil)
         axis = T[:3, 0]
+        lifted = T[2, 3] > self.instance.pencil.radius + 0.02
         upright = abs(axis[2]) > 0.8
         high = T[2, 3] > 0.05
         lower_end = T[:3, 3] - np.sign(axis[2]) * axis * self.instance.pencil.length / 2
         hole = entity_pose(self.sharpener)
         local = np.linalg.inv(hole) @ np.append(lower_end, 1.0)
         inside = bool(np.all(np.abs(local[:2]) < self.instance.sharpener.hole_half + 0.004))
-        return bool(upright and high and inside)
+        return bool(lifted), bool(upright), bool(high), inside
+
+    def success(self) -> bool:
+        _, upright, high, inside = self._checks()
+        return upright and high and inside
+
+    def reached(self) -> set[str]:
+        """lifted: 2 cm off the table; upright: lifted and standing; in_hole: the success
+        condition holds (perhaps still in the hand: an episode can lose it afterwards)."""
+        lifted, upright, high, inside = self._checks()
+        out = {"lifted"} if lifted else set()
+        if lifted and upright:
+            out.add("upright")
+        if upright and high and inside:
+            out.add("in_hole")
+        return out
 
     # --------------------------------------------------------------- expert
     def expert(self) -> Iterator[np.ndarray]:

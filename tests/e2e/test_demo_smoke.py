@@ -1,0 +1,40 @@
+"""The main job (`make demo` = scripts/demo.py) end to end at toy size: every step runs
+as a subprocess exactly as in the full demo (collect, references, train, serve over
+zenoh, evaluate seen and unseen, pictures, report), only smaller."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    cmd = [
+        sys.executable, str(ROOT / "scripts" / "demo.py"),
+        "--episodes", "2", "--eval-episodes", "1", "--train-steps", "6",
+        "--train-minutes", "2", "--width", "160", "--height", "120",
+        "--num-points", "128", "--gripper-points", "16", "--workers", "1",
+        "--out", str(out),
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "rgb backbone" in proc.stdout or "DINOv2 weights" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["tables"]) == {"seen", "unseen"}
+    for table in summary["tables"].values():
+        assert table["episodes"] == 1
+        assert set(table["milestones"]) == {"lifted", "upright", "in_hole"}
+        assert len(table["per_episode"]) == 1
+    assert summary["latency"]["policy"]["count"] >= 2  # chunks really came from the server
+    report = (out / "REPORT.md").read_text()
+    for needle in ("## Success", "| seen | 1 |", "| unseen | 1 |", "Where episodes stop",
+                   "loss_curve.png", "## Latency", "## Wall time per step"):  # fmt: skip
+        assert needle in report, needle
+    assert (out / "eval-seen" / "rollouts.gif").stat().st_size > 0
+    assert list((out / "fields").glob("*.png"))
+    assert (out / "train" / "checkpoint" / "model.safetensors").exists()
