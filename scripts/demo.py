@@ -395,7 +395,8 @@ def main() -> int:
     # 6. pictures and report
     run(
         [str(BIN / "gendp-fields"), "pictures", "--episodes", str(store), "--episode", "0",
-         "--t", "0", "--references", str(refs), "--num-points", str(args.num_points),
+         "--t", "0", "--references", str(refs), "--config", str(out / "train_config.yaml"),
+         "--num-points", str(args.num_points),
          "--backbone", backbone, *(["--model", model] if model else []),
          "--out", str(out / "fields")],
         "fields pictures", timings, env,

@@ -109,3 +109,22 @@ def test_fpsample_path_on_clouds_smaller_than_its_buckets() -> None:
     idx = geometry.farthest_point_sample(pts, 20)
     assert idx.shape == (20,) and len(set(idx.tolist())) == 20
     assert idx.max() < 60
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_robot_mask_equals_brute_force(seed: int) -> None:
+    """The per-cell grouping is exact: same mask as comparing every pair of points."""
+    rng = np.random.default_rng(seed)
+    q = np.concatenate([rng.uniform(-0.8, 0.8, 6), [rng.uniform(0, 1)]])
+    proprio = Proprio(joint_pos=q, T_world_base=np.eye(4)[None])
+    robot = robot_points.robot_surface_points_world(proprio)
+    cloud = np.concatenate(
+        [
+            rng.uniform(-0.6, 0.6, (20000, 3)),
+            robot + rng.normal(0, 0.015, robot.shape),  # many points right at the threshold
+        ]
+    ).astype(np.float32)
+    brute = torch.cdist(torch.from_numpy(cloud), torch.from_numpy(robot)).min(1).values <= 0.02
+    for cell in (0.03, 0.12, 10.0):
+        got = robot_points.robot_points_mask(cloud, robot, 0.02, cell_m=cell)
+        assert np.array_equal(got, brute.numpy()), cell
