@@ -60,7 +60,7 @@ def run_concurrently(
     """Run several commands at once, each logging to ``out/<step>-<name>.log``; show the
     per-episode lines as they come and fail loudly if any command fails."""
     t0 = time.monotonic()
-    procs, logs = {}, {}
+    procs, logs, readers = {}, {}, {}
     for name, cmd in cmds.items():
         logs[name] = out / f"{step}-{name}.log"
         log(f"{step} {name}: {' '.join(cmd)} (log {logs[name]})")
@@ -69,18 +69,20 @@ def run_concurrently(
             subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT),
             fh,
         )
-    shown = {name: 0 for name in cmds}
+        readers[name] = logs[name].open(errors="replace")
+    partial = {name: "" for name in cmds}
     while True:
         done = all(p.poll() is not None for p, _ in procs.values())
-        for name in cmds:
-            lines = logs[name].read_text(errors="replace").splitlines()
-            for line in lines[shown[name] :]:
+        for name, reader in readers.items():  # only what was written since the last pass
+            *lines, partial[name] = (partial[name] + reader.read()).split("\n")
+            for line in lines:
                 if line.startswith('{"seed"'):
                     log(f"{step} {name}: {line}")
-            shown[name] = len(lines)
         if done:
             break
         time.sleep(1.0)
+    for reader in readers.values():
+        reader.close()
     timings[f"{step} ({' + '.join(cmds)}, concurrent)"] = time.monotonic() - t0
     for name, (p, fh) in procs.items():
         fh.close()

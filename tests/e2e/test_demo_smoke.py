@@ -23,7 +23,6 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "rgb backbone" in proc.stdout or "DINOv2 weights" in proc.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["tables"]) == {"seen", "unseen"}
     for table in summary["tables"].values():
@@ -32,6 +31,11 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         assert len(table["per_episode"]) == 1
     assert summary["latency"]["policy"]["count"] >= 2  # chunks really came from the server
     report = (out / "REPORT.md").read_text()
+    backbone = next(line for line in report.splitlines() if line.startswith("- backbone:"))
+    if "**rgb** backbone" in backbone:  # no weights here: said plainly, never the full method
+        assert "not available" in backbone and "not the full GenDP method" in backbone
+    else:
+        assert backbone.startswith("- backbone: DINOv2 weights `"), backbone
     for needle in ("## Success", "| seen | 1 |", "| unseen | 1 |", "Where episodes stop",
                    "loss_curve.png", "## Latency", "## Wall time per step"):  # fmt: skip
         assert needle in report, needle

@@ -17,16 +17,12 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
     """{task, split, episodes, success_rate, per_instance: {index: {episodes, successes,
     rate}}, seeds_failed, milestones: {name: rate}, per_episode: [{seed, instance, success,
     steps, chunks, holds, milestones}]}. Milestones tell where failures stop."""
-    from gendp_sim.tasks import TASKS
+    from gendp_sim.tasks import make_task
 
     per: dict[int, list[bool]] = defaultdict(list)
     for r in results:
         per[r.instance_index].append(r.success)
-    names = (
-        TASKS[task].milestones
-        if task in TASKS
-        else sorted({m for r in results for m in r.milestones})
-    )
+    names = make_task(task).milestones
     return {
         "task": task,
         "split": split,
