@@ -44,7 +44,7 @@ ENV GENDP_SERVER_CHECKPOINT=/checkpoint \
     HF_HOME=/home/gendp/.cache/huggingface
 
 # zenoh (peer listening on every interface) and the Prometheus endpoint.
-EXPOSE 7447 9464
+EXPOSE 7447 9464 50051
 
 # Queries this server's info over zenoh (same settings as `serve`); healthy when "ready".
 HEALTHCHECK --interval=15s --timeout=10s --start-period=180s --retries=3 \

@@ -113,7 +113,7 @@ def choose_backbone(requested: str, model: str) -> tuple[str, str, str]:
         if requested == "dinov2":
             raise SystemExit(
                 f"[demo] DINOv2 weights {model!r} are not available ({type(e).__name__}). "
-                "Download them with `huggingface-cli download facebook/dinov2-small` on a "
+                "Download them with `hf download facebook/dinov2-small` on a "
                 "machine with internet, or pass --backbone-id /path/to/local/dir."
             ) from None
         msg = (

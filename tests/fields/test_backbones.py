@@ -47,9 +47,9 @@ def test_dinov2_loads_from_a_local_directory_and_gives_a_patch_map(tiny_dinov2_d
 
 
 def test_missing_weights_say_how_to_get_them(tmp_path) -> None:
-    with pytest.raises(BackboneUnavailable, match="huggingface-cli download"):
+    with pytest.raises(BackboneUnavailable, match="hf download"):
         load_backbone(BackboneConfig(kind="dinov2", model=str(tmp_path / "nope")))
-    with pytest.raises(BackboneUnavailable, match="huggingface-cli download"):
+    with pytest.raises(BackboneUnavailable, match="hf download"):
         load_backbone(BackboneConfig(kind="dinov2", model=str(tmp_path)))  # empty directory
     with pytest.raises(BackboneUnavailable, match="export-onnx"):
         load_backbone(BackboneConfig(kind="onnx", model=str(tmp_path / "x.onnx")))

@@ -131,7 +131,7 @@ def _resolve_local_dir(model: str) -> Path:
     if p.suffix or p.is_absolute() or model.startswith("."):
         raise BackboneUnavailable(
             f"backbone.model: directory {model!r} does not exist. Get DINOv2 weights with "
-            f"`huggingface-cli download facebook/dinov2-small --local-dir {model}` "
+            f"`hf download facebook/dinov2-small --local-dir {model}` "
             "(or -base/-large/-giant) and point backbone.model at that directory"
         )
     from huggingface_hub import snapshot_download
@@ -146,7 +146,7 @@ def _resolve_local_dir(model: str) -> Path:
     except Exception as e:
         raise BackboneUnavailable(
             f"backbone.model: cannot get the weights of {model!r} ({type(e).__name__}). "
-            f"Download them where there is internet with `huggingface-cli download {model} "
+            f"Download them where there is internet with `hf download {model} "
             "--local-dir DIR` and set backbone.model to DIR (or copy the Hugging Face cache)"
         ) from None
 
@@ -156,7 +156,7 @@ def _weight_files(local_dir: Path) -> list[Path]:
     if not files:
         raise BackboneUnavailable(
             f"backbone.model: no *.safetensors weights in {local_dir}; download them with "
-            "`huggingface-cli download facebook/dinov2-small --local-dir DIR`"
+            "`hf download facebook/dinov2-small --local-dir DIR`"
         )
     return files
 

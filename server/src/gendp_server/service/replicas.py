@@ -216,11 +216,6 @@ class ReplicaSet:
         with self._lock:
             return robot_id in self._zenoh_robots
 
-    def owned_robots(self) -> list[str]:
-        """The robots seen so far that this replica owns now."""
-        with self._lock:
-            return sorted(r for r in self._seen_robots if self._owns_locked(r))
-
     def close(self) -> None:
         try:
             self._sub.undeclare()
