@@ -6,7 +6,10 @@ with codec ``raw`` (C-order little-endian bytes), ``jpeg`` (uint8 (H, W, 3) colo
 lossy), ``zstd`` or ``lz4`` (lossless, any dtype). Raw arrays decode with
 ``np.frombuffer`` on the bytes msgpack produced, so they are read-only views and no
 further copy is made; compressed arrays decompress straight into one buffer whose size
-is fixed by dtype and shape before any work is done (no decompression bombs).
+is fixed by dtype and shape before any work is done. The decoded sizes of all arrays of a
+message together may not exceed ``max_bytes`` and a message holds at most
+:data:`MAX_ARRAYS` arrays, both checked before an array is decompressed (no decompression
+bombs, one array or many).
 
 Decoding is schema-guided: fields the receiver does not know are dropped unread (the
 minor-version rule), so a newer sender's extra arrays never cost a decode.
@@ -45,6 +48,8 @@ DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 
 _ALLOWED_DTYPES = {"uint8", "uint16", "int32", "int64", "float16", "float32", "float64", "bool"}
 ARRAY_CODECS = ("raw", "jpeg", "zstd", "lz4")
+MAX_ARRAYS = 128
+"""Most arrays one message may carry (an observation has 4 per camera and 4 of proprio)."""
 
 M = TypeVar("M", bound=_Message)
 
@@ -125,8 +130,32 @@ def _declared_size(codec: str, data: bytes) -> int | None:
     return int.from_bytes(data[:4], "little")
 
 
-def _decode_array(d: dict[str, Any], path: str, max_bytes: int) -> np.ndarray:
-    """A wire map back to an array; every failure is a ProtocolError naming ``path``."""
+class DecodeBudget:
+    """What is left of one message's decode allowance: bytes and number of arrays."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.limit = max_bytes
+        self.bytes = max_bytes
+        self.arrays = MAX_ARRAYS
+
+    def take(self, path: str, nbytes: int) -> None:
+        self.arrays -= 1
+        if self.arrays < 0:
+            raise ProtocolError(path, f"more than {MAX_ARRAYS} arrays in one message", TOO_LARGE)
+        self.bytes -= nbytes
+        if self.bytes < 0:
+            raise ProtocolError(
+                path,
+                f"arrays of the message decode to more than the limit of {self.limit} bytes",
+                TOO_LARGE,
+            )
+
+
+def _decode_array(
+    d: dict[str, Any], path: str, max_bytes: int, budget: DecodeBudget | None = None
+) -> np.ndarray:
+    """A wire map back to an array; every failure is a ProtocolError naming ``path``.
+    ``budget`` (the message's allowance) is charged before anything is decompressed."""
     try:
         codec, dtype, shape, data = d["__nd__"], d["dtype"], d["shape"], d["data"]
     except KeyError as e:
@@ -146,6 +175,8 @@ def _decode_array(d: dict[str, Any], path: str, max_bytes: int) -> np.ndarray:
         raise ProtocolError(
             path, f"array of {nbytes} bytes exceeds the limit {max_bytes}", TOO_LARGE
         )
+    if budget is not None:
+        budget.take(path, nbytes)
     if codec == "raw":
         if len(data) != nbytes:
             raise ProtocolError(
@@ -235,12 +266,18 @@ def _nested_model(annotation: Any) -> tuple[type[pydantic.BaseModel] | None, boo
 
 
 def _from_wire(
-    value: Any, path: str, max_bytes: int, model: type[pydantic.BaseModel] | None = None
+    value: Any,
+    path: str,
+    max_bytes: int,
+    model: type[pydantic.BaseModel] | None = None,
+    budget: DecodeBudget | None = None,
 ) -> Any:
     """Wire values to python; arrays decoded; with ``model``, unknown keys dropped."""
+    if budget is None:
+        budget = DecodeBudget(max_bytes)
     if isinstance(value, dict):
         if "__nd__" in value:
-            return _decode_array(value, path, max_bytes)
+            return _decode_array(value, path, max_bytes, budget)
         if model is not None:
             out = {}
             for name, info in model.model_fields.items():
@@ -250,16 +287,18 @@ def _from_wire(
                     v = value[name]
                     if is_list and isinstance(v, list):
                         out[name] = [
-                            _from_wire(x, f"{p}[{i}]", max_bytes, sub) for i, x in enumerate(v)
+                            _from_wire(x, f"{p}[{i}]", max_bytes, sub, budget)
+                            for i, x in enumerate(v)
                         ]
                     else:
-                        out[name] = _from_wire(v, p, max_bytes, sub)
+                        out[name] = _from_wire(v, p, max_bytes, sub, budget)
             return out
         return {
-            k: _from_wire(v, f"{path}.{k}" if path else str(k), max_bytes) for k, v in value.items()
+            k: _from_wire(v, f"{path}.{k}" if path else str(k), max_bytes, None, budget)
+            for k, v in value.items()
         }
     if isinstance(value, list):
-        return [_from_wire(v, f"{path}[{i}]", max_bytes) for i, v in enumerate(value)]
+        return [_from_wire(v, f"{path}[{i}]", max_bytes, None, budget) for i, v in enumerate(value)]
     return value
 
 
@@ -302,8 +341,9 @@ def decode(
 ) -> Any:
     """Decode and validate a message. Raises :class:`ProtocolError` naming the field.
 
-    ``expect`` restricts the accepted type(s); ``max_bytes`` bounds the payload and
-    every decoded (decompressed) array.
+    ``expect`` restricts the accepted type(s); ``max_bytes`` bounds the payload and the
+    decoded (decompressed) arrays of the message together. A ProtocolError raised once the
+    message's map is read carries its ``seq`` and ``episode_id`` when those are readable.
     """
     size = memoryview(buf).nbytes
     if size > max_bytes:
@@ -320,7 +360,7 @@ def decode(
     if not isinstance(version, str):
         raise ProtocolError("v", "protocol version is missing or not a string", MALFORMED)
     try:
-        major = int(version.split(".", 1)[0])
+        major, _minor = (int(p) for p in version.split("."))
     except ValueError:
         raise ProtocolError(
             "v", f"protocol version {version!r} is not 'MAJOR.MINOR'", MALFORMED
@@ -329,6 +369,21 @@ def decode(
         raise ProtocolError(
             "v", f"protocol version {version} is not compatible with {PROTOCOL_VERSION}", VERSION
         )
+    try:
+        return _decode_map(raw, version, expect, max_bytes)
+    except ProtocolError as e:
+        seq, episode = raw.get("seq"), raw.get("episode_id")
+        e.seq = seq if type(seq) is int and seq >= 0 else None
+        e.episode_id = episode if isinstance(episode, str) else None
+        raise
+
+
+def _decode_map(
+    raw: dict[Any, Any],
+    version: str,
+    expect: type[_Message] | tuple[type[_Message], ...] | None,
+    max_bytes: int,
+) -> Any:
     type_name = raw.pop("type", None)
     cls = MESSAGE_TYPES.get(type_name) if isinstance(type_name, str) else None
     if cls is None:

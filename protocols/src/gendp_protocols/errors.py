@@ -15,6 +15,9 @@ class ProtocolError(ValueError):
         self.field = field
         self.code = code
         self.detail = message
+        self.seq: int | None = None
+        """The message's ``seq`` when it could be read before the failure (else None)."""
+        self.episode_id: str | None = None
         super().__init__(f"{field}: {message}" if field else message)
 
 
@@ -29,3 +32,6 @@ UNKNOWN_ROBOT = "unknown_robot"
 STALE = "stale"  # observation older than the server's maximum age
 INFERENCE_FAILED = "inference_failed"
 NOT_READY = "not_ready"
+RESOURCE_EXHAUSTED = "resource_exhausted"  # the server tracks as many robots as it may
+PERMISSION_DENIED = "permission_denied"  # the caller's identity may not act for this robot
+CONFLICT = "conflict"  # the robot id is being served over another transport right now

@@ -6,12 +6,27 @@ from dataclasses import dataclass
 
 DEFAULT_PREFIX = "gendp"
 _FORBIDDEN = set("/*$?#")
+MAX_ID_LENGTH = 128
+"""Longest robot or server id: one chunk of a key expression."""
 
 
 def _check_id(kind: str, value: str) -> str:
-    if not value or any(c in _FORBIDDEN for c in value):
-        raise ValueError(f"{kind} {value!r} must be non-empty and free of '/', '*', '$', '?', '#'")
+    """The one id rule: what fits in a single zenoh key chunk, no wildcards, printable,
+    1 to :data:`MAX_ID_LENGTH` characters. Raises ValueError saying why."""
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{kind} must be a non-empty string")
+    if len(value) > MAX_ID_LENGTH:
+        raise ValueError(f"{kind} has {len(value)} characters, more than {MAX_ID_LENGTH}")
+    if any(c in _FORBIDDEN for c in value) or not value.isprintable():
+        raise ValueError(
+            f"{kind} {value[:40]!r} must be printable and free of '/', '*', '$', '?', '#'"
+        )
     return value
+
+
+def check_robot_id(robot_id: str) -> str:
+    """``robot_id`` if it is a valid robot id (one key chunk); ValueError otherwise."""
+    return _check_id("robot id", robot_id)
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from gendp_protocols.codec import (
     DEFAULT_MAX_BYTES,
     RAW,
     Compression,
+    DecodeBudget,
     _decode_array,
     _encode_array,
     validation_error,
@@ -32,18 +33,27 @@ def array_to_pb(a: np.ndarray, codec: str = "raw", opts: Compression = RAW) -> p
     return pb.NdArray(dtype=d["dtype"], shape=d["shape"], data=bytes(d["data"]), codec=codec)
 
 
-def array_from_pb(m: pb.NdArray, path: str, max_bytes: int = DEFAULT_MAX_BYTES) -> np.ndarray:
+def array_from_pb(
+    m: pb.NdArray,
+    path: str,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    budget: DecodeBudget | None = None,
+) -> np.ndarray:
     d = {"__nd__": m.codec or "raw", "dtype": m.dtype, "shape": list(m.shape), "data": m.data}
-    return _decode_array(d, path, max_bytes)
+    return _decode_array(d, path, max_bytes, budget)
 
 
-def _opt(parent: Any, name: str, path: str, max_bytes: int) -> np.ndarray | None:
-    return array_from_pb(getattr(parent, name), path, max_bytes) if parent.HasField(name) else None
+def _opt(
+    parent: Any, name: str, path: str, max_bytes: int, budget: DecodeBudget | None = None
+) -> np.ndarray | None:
+    if not parent.HasField(name):
+        return None
+    return array_from_pb(getattr(parent, name), path, max_bytes, budget)
 
 
 def _check_version(version: str) -> None:
     try:
-        major = int(version.split(".", 1)[0])
+        major, _minor = (int(p) for p in version.split("."))
     except ValueError:
         raise ProtocolError("protocol_version", f"{version!r} is not 'MAJOR.MINOR'") from None
     if major != PROTOCOL_MAJOR:
@@ -90,7 +100,20 @@ def observation_to_pb(obs: Observation, compression: Compression = RAW) -> pb.Ob
 
 
 def observation_from_pb(m: pb.Observation, max_bytes: int = DEFAULT_MAX_BYTES) -> Observation:
+    """The Observation of ``m``; a ProtocolError carries ``m``'s seq and episode id. The
+    arrays' decoded sizes together are bounded by ``max_bytes`` (checked before any
+    decompression)."""
+    try:
+        return _observation_from_pb(m, max_bytes)
+    except ProtocolError as e:
+        e.seq = m.seq if m.seq >= 0 else None
+        e.episode_id = m.episode_id or None
+        raise
+
+
+def _observation_from_pb(m: pb.Observation, max_bytes: int) -> Observation:
     _check_version(m.protocol_version)
+    budget = DecodeBudget(max_bytes)
     cameras = []
     for i, c in enumerate(m.cameras):
         path = f"cameras[{i}]"
@@ -98,12 +121,12 @@ def observation_from_pb(m: pb.Observation, max_bytes: int = DEFAULT_MAX_BYTES) -
         for name in ("color", "depth", "K", "T_world_camera"):
             if not c.HasField(name):
                 raise ProtocolError(f"{path}.{name}", "Field required")
-            cam[name] = array_from_pb(getattr(c, name), f"{path}.{name}", max_bytes)
+            cam[name] = array_from_pb(getattr(c, name), f"{path}.{name}", max_bytes, budget)
         cameras.append(cam)
     if not m.HasField("proprio") or not m.proprio.HasField("joint_pos"):
         raise ProtocolError("proprio.joint_pos", "Field required")
     proprio = {
-        name: _opt(m.proprio, name, f"proprio.{name}", max_bytes)
+        name: _opt(m.proprio, name, f"proprio.{name}", max_bytes, budget)
         for name in ("joint_pos", "ee_pose", "gripper", "T_world_base")
     }
     body = {
@@ -113,7 +136,7 @@ def observation_from_pb(m: pb.Observation, max_bytes: int = DEFAULT_MAX_BYTES) -
         "capture_time_ns": m.capture_time_ns,
         "cameras": cameras,
         "proprio": proprio,
-        "demo_action": _opt(m, "demo_action", "demo_action", max_bytes),
+        "demo_action": _opt(m, "demo_action", "demo_action", max_bytes, budget),
         "demo_action_space": m.demo_action_space or None,
     }
     return _validate(Observation, body)

@@ -23,10 +23,13 @@ STATUS_OF_CODE: dict[str, grpc.StatusCode] = {
     errors.CAMERA_MISMATCH: grpc.StatusCode.INVALID_ARGUMENT,
     errors.VERSION: grpc.StatusCode.FAILED_PRECONDITION,
     errors.TOO_LARGE: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    errors.RESOURCE_EXHAUSTED: grpc.StatusCode.RESOURCE_EXHAUSTED,
     errors.UNKNOWN_ROBOT: grpc.StatusCode.NOT_FOUND,
     errors.STALE: grpc.StatusCode.DEADLINE_EXCEEDED,
     errors.NOT_READY: grpc.StatusCode.UNAVAILABLE,
     errors.INFERENCE_FAILED: grpc.StatusCode.INTERNAL,
+    errors.PERMISSION_DENIED: grpc.StatusCode.PERMISSION_DENIED,
+    errors.CONFLICT: grpc.StatusCode.ABORTED,
 }
 
 CODE_OF_STATUS: dict[grpc.StatusCode, str] = {
@@ -37,6 +40,8 @@ CODE_OF_STATUS: dict[grpc.StatusCode, str] = {
     grpc.StatusCode.DEADLINE_EXCEEDED: "deadline_exceeded",
     grpc.StatusCode.UNAVAILABLE: "unavailable",
     grpc.StatusCode.INTERNAL: errors.INFERENCE_FAILED,
+    grpc.StatusCode.PERMISSION_DENIED: errors.PERMISSION_DENIED,
+    grpc.StatusCode.ABORTED: errors.CONFLICT,
 }
 
 
