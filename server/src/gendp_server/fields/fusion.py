@@ -173,3 +173,151 @@ def fuse_descriptors(
         raise ValueError(f"normalization: unknown {normalization!r} (count or weight_sum)")
     out = summed / denom.clamp(min=_EPS)[..., None]
     return torch.where((proj.n_valid > 0)[..., None], out, torch.zeros_like(out)).float()
+
+
+# ---- the fast path: one weighted gather-sum over the stacked feature table ----------------
+
+
+@dataclass
+class Taps:
+    """Bilinear taps of every (observation, point) into the stacked (B*V*h*w, C) table.
+
+    index: (B*K, V*4) int64 rows of the table; weight: (B*K, V*4) float32, the bilinear
+    weight times the view's fusion weight divided by the normalization (0 for taps outside
+    the map and for views that are not valid). The fused descriptor of row ``r`` is
+    ``sum_j weight[r, j] * table[index[r, j]]``.
+    """
+
+    index: torch.Tensor
+    weight: torch.Tensor
+
+
+def bilinear_taps(
+    uv: torch.Tensor,
+    image_hw: tuple[int, int],
+    feature_hw: tuple[int, int],
+    prescale: float,
+    mode: Literal["gendp", "geometric"],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The four taps ``grid_sample(mode="bilinear", padding_mode="zeros")`` reads.
+
+    uv: (..., 2) full-image pixels. Returns flat indices into an (h*w) map (..., 4) int64
+    (0 for taps outside, whose weight is 0) and weights (..., 4) float32.
+    """
+    h, w = feature_hw
+    grid, align = normalized_grid(uv.float(), image_hw, prescale, mode)
+    grid = torch.nan_to_num(grid, nan=-2.0, posinf=-2.0, neginf=-2.0)
+    # grid_sample's unnormalization; elementwise work on contiguous float planes only
+    # (int64 and broadcasting kernels are many times slower on the CPU)
+    if align:
+        x = (grid[..., 0] + 1) * (0.5 * (w - 1))
+        y = (grid[..., 1] + 1) * (0.5 * (h - 1))
+    else:
+        x = ((grid[..., 0] + 1) * w - 1) * 0.5
+        y = ((grid[..., 1] + 1) * h - 1) * 0.5
+    # far-off points (next to a camera's plane) must not overflow the integer cast
+    x = x.clamp_(-2.0, w + 1.0)
+    y = y.clamp_(-2.0, h + 1.0)
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    x1, y1 = x0 + 1, y0 + 1
+    in_x0 = ((x0 >= 0) & (x0 <= w - 1)).float()
+    in_x1 = ((x1 >= 0) & (x1 <= w - 1)).float()
+    in_y0 = ((y0 >= 0) & (y0 <= h - 1)).float()
+    in_y1 = ((y1 >= 0) & (y1 <= h - 1)).float()
+    wx0, wx1 = (1 - fx) * in_x0, fx * in_x1
+    wy0, wy1 = (1 - fy) * in_y0, fy * in_y1
+    # taps in the order (x0, y0), (x1, y0), (x0, y1), (x1, y1); a tap outside reads row 0
+    # with weight 0 (row numbers are exact in float32 up to 2**24)
+    xc0, xc1 = x0 * in_x0, x1 * in_x1
+    r0, r1 = y0 * in_y0 * w, y1 * in_y1 * w
+    weight = torch.stack([wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1], dim=-1)
+    index = torch.stack([r0 + xc0, r0 + xc1, r1 + xc0, r1 + xc1], dim=-1)
+    index = torch.where(weight > 0, index, torch.zeros_like(index)).long()
+    return index, weight
+
+
+def view_weights(
+    proj: Projection, normalization: Literal["count", "weight_sum"] = "count"
+) -> torch.Tensor:
+    """(B, V, K) float32 ``valid * weight / denominator``; zero for a point with no valid view."""
+    w = proj.weight.float()
+    if normalization == "count":
+        denom = proj.n_valid.float()
+    elif normalization == "weight_sum":
+        denom = w.sum(dim=1)
+    else:
+        raise ValueError(f"normalization: unknown {normalization!r} (count or weight_sum)")
+    scale = torch.where(
+        proj.n_valid > 0, 1.0 / denom.clamp(min=_EPS), torch.zeros_like(denom)
+    )  # (B, K)
+    return w * scale[:, None, :]
+
+
+def fusion_taps(
+    proj: Projection,
+    image_hw: tuple[int, int],
+    feature_hw: tuple[int, int],
+    prescale: float = 1.0,
+    mode: Literal["gendp", "geometric"] = "gendp",
+    normalization: Literal["count", "weight_sum"] = "count",
+) -> Taps:
+    """Per point, the V*4 table rows and weights whose weighted sum is its fused descriptor."""
+    B, V, K = proj.weight.shape
+    h, w = feature_hw
+    index, bil = bilinear_taps(proj.uv, image_hw, feature_hw, prescale, mode)  # (B, V, K, 4)
+    weight = bil * view_weights(proj, normalization)[..., None]
+    base = torch.arange(B * V, device=index.device).reshape(B, V, 1, 1) * (h * w)
+    index = (index + base).permute(0, 2, 1, 3).reshape(B * K, V * 4)
+    weight = weight.permute(0, 2, 1, 3).reshape(B * K, V * 4)
+    return Taps(index=index, weight=weight)
+
+
+def gather_sum(table: torch.Tensor, taps: Taps) -> torch.Tensor:
+    """(R, C) rows ``sum_j taps.weight[r, j] * table[taps.index[r, j]]`` as float32.
+
+    table: (N, C) float (one ``embedding_bag`` call, nothing of size (R, V*4, C) is built)
+    or any dtype with a few channels (uint8 colours: gathered, then weighed in float32).
+    """
+    if table.is_floating_point():
+        w = taps.weight.to(table.dtype)
+        return F.embedding_bag(taps.index, table, per_sample_weights=w, mode="sum").float()
+    rows = table[taps.index].float()  # (R, V*4, C), C tiny
+    return torch.einsum("rj,rjc->rc", taps.weight, rows)
+
+
+def fuse_features(
+    proj: Projection,
+    features: torch.Tensor,
+    image_hw: tuple[int, int],
+    prescale: float = 1.0,
+    mode: Literal["gendp", "geometric"] = "gendp",
+    normalization: Literal["count", "weight_sum"] = "count",
+) -> torch.Tensor:
+    """``fuse_descriptors(proj, sample_features(features, proj.uv, ...))`` in one gather-sum.
+
+    features: (B, V, C, h, w); channels-last memory (what the ViT and the rgb backbone
+    produce) makes the (B*V*h*w, C) table a free view. Returns (B, K, C) float32.
+    """
+    B, V, C, h, w = features.shape
+    K = proj.weight.shape[2]
+    table = features.permute(0, 1, 3, 4, 2).reshape(B * V * h * w, C)
+    taps = fusion_taps(proj, image_hw, (h, w), prescale, mode, normalization)
+    return gather_sum(table, taps).reshape(B, K, C)
+
+
+def fuse_colors(
+    proj: Projection,
+    images: torch.Tensor,
+    normalization: Literal["count", "weight_sum"] = "count",
+) -> torch.Tensor:
+    """Fused pixel colour in [0, 1] (GenDP sampling at full resolution).
+
+    images: (B, V, H, W, 3) uint8, read where the taps fall (no float copy of the images).
+    Returns (B, K, 3) float32; equals ``fuse_descriptors`` of ``sample_features`` of the
+    images divided by 255.
+    """
+    B, V, H, W, _ = images.shape
+    K = proj.weight.shape[2]
+    taps = fusion_taps(proj, (H, W), (H, W), 1.0, "gendp", normalization)
+    return (gather_sum(images.reshape(B * V * H * W, 3), taps) / 255.0).reshape(B, K, 3)

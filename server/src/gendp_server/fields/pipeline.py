@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -19,7 +20,9 @@ from gendp_server.fields import geometry, robot_points
 from gendp_server.fields.backbones import Backbone, load_backbone
 from gendp_server.fields.config import FieldsConfig
 from gendp_server.fields.fusion import (
+    fuse_colors,
     fuse_descriptors,
+    fuse_features,
     fused_depth_difference,
     project_and_weigh,
     sample_features,
@@ -75,6 +78,10 @@ class FieldsPipeline:
     ``backbone`` lets a caller pass an already built backbone (benchmarks, tests with
     random weights); by default it is loaded from ``config.backbone``. ``self.config`` is
     the resolved config (weights hash filled in): save it, not the one passed in.
+    ``fusion``: ``gather`` (default) fuses descriptors and colours in one weighted
+    gather-sum over the stacked feature table (:func:`fusion.fuse_features`);
+    ``reference`` samples every view then sums (``sample_features`` +
+    ``fuse_descriptors``), the oracle it is tested against (equal within 1e-5).
     """
 
     def __init__(
@@ -83,7 +90,11 @@ class FieldsPipeline:
         references: ReferenceDescriptors | None = None,
         device: str | torch.device = "cpu",
         backbone: Backbone | None = None,
+        fusion: Literal["gather", "reference"] = "gather",
     ) -> None:
+        if fusion not in ("gather", "reference"):
+            raise ValueError(f"fusion: unknown {fusion!r} (gather or reference)")
+        self.fusion = fusion
         self.device = torch.device(device)
         self.backbone = backbone if backbone is not None else load_backbone(config.backbone, device)
         if backbone is not None and backbone.kind != config.backbone.kind:
@@ -276,10 +287,14 @@ class FieldsPipeline:
         proj = project_and_weigh(points, intr, T_cf, depth, cfg.mu_m)
         image_hw = tuple(depth.shape[-2:])
         feats = feats.reshape(B, V, *feats.shape[1:])
-        per_view = sample_features(
-            feats, proj.uv, image_hw, self.backbone.sampling_prescale, cfg.feature_sampling
-        )
-        descriptors = fuse_descriptors(proj, per_view, cfg.normalization)
+        prescale = self.backbone.sampling_prescale
+        if self.fusion == "gather":
+            descriptors = fuse_features(
+                proj, feats, image_hw, prescale, cfg.feature_sampling, cfg.normalization
+            )
+        else:
+            per_view = sample_features(feats, proj.uv, image_hw, prescale, cfg.feature_sampling)
+            descriptors = fuse_descriptors(proj, per_view, cfg.normalization)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         timings["fusion"] = _ms(t0)
@@ -294,10 +309,13 @@ class FieldsPipeline:
         colors = None
         if with_colors:
             rgb = torch.from_numpy(np.stack([v.images for v in views])).to(self.device)
-            rgb = rgb.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, V, 3, H, W)
-            c = fuse_descriptors(
-                proj, sample_features(rgb, proj.uv, image_hw, 1.0, "gendp"), cfg.normalization
-            )
+            if self.fusion == "gather":
+                c = fuse_colors(proj, rgb, cfg.normalization)
+            else:
+                rgb = rgb.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, V, 3, H, W)
+                c = fuse_descriptors(
+                    proj, sample_features(rgb, proj.uv, image_hw, 1.0, "gendp"), cfg.normalization
+                )
             colors = (c.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
         timings["total"] = _ms(t_all)
         timings["batch_size"] = float(B)
