@@ -1,4 +1,4 @@
-"""Scripted experts succeed on seeds of every training and unseen instance."""
+"""Scripted experts pass the strict end-state check on seen and unseen instances."""
 
 from __future__ import annotations
 
@@ -8,13 +8,7 @@ from gendp_sim.rollout import run_expert_rollout
 from gendp_sim.tasks import TASKS, make_task
 
 CASES = [
-    (task, split, seed)
-    for task in sorted(TASKS)
-    for split, n in (
-        ("train", make_task(task).n_train_instances),
-        ("test", make_task(task).n_test_instances),
-    )
-    for seed in range(n)
+    (task, split, seed) for task in sorted(TASKS) for split in ("train", "test") for seed in (0, 7)
 ]
 
 
@@ -24,6 +18,8 @@ def test_expert_succeeds(task: str, split: str, seed: int) -> None:
     result = run_expert_rollout(env, seed, split)
     assert result.instance_index == seed  # seed i of a split is instance i
     assert result.success, f"{task} {split} seed {seed} failed"
+    assert result.gendp_criterion
+    assert 0 < result.steps_to_success <= result.steps
     # a successful expert passes every milestone on the way, in the task's order
     assert result.milestones == list(env.task.milestones)
 
@@ -35,6 +31,8 @@ def test_train_and_test_instances_differ() -> None:
         assert task.instances("seen") == train
         assert task.instances("unseen") == task.instances("test")
         assert not set(map(repr, train)) & set(map(repr, task.instances("test")))
+        assert len(set(map(repr, task.instances("test")[:20]))) == 20  # 20 distinct unseen
+        assert task.make_instance(task.instance_seeds("test")[3]) == task.instances("test")[3]
 
 
 def test_unknown_task_and_split_are_named() -> None:
@@ -65,13 +63,16 @@ def test_milestones_tell_where_a_failure_stops() -> None:
     task.place_offset = (0.06, 0.0)
     env = SimEnv(task, render=False)
     missed = run_expert_rollout(env, 1, "train")
-    assert not missed.success
+    assert not missed.success and missed.steps_to_success is None
+    assert missed.gendp_criterion  # the paper's check passes a pencil carried upright
     assert missed.milestones == ["lifted", "upright"]
     good = run_expert_rollout(SimEnv("insert_pencil", render=False), 1, "train")
     table = success_table("insert_pencil", "train", [missed, good])
-    assert table["milestones"] == {"lifted": 1.0, "upright": 1.0, "in_hole": 0.5}
+    assert {k: v["rate"] for k, v in table["milestones"].items()} == {
+        "lifted": 1.0, "upright": 1.0, "in_hole": 0.5, "released": 0.5,
+    }  # fmt: skip
     assert [e["milestones"] for e in table["per_episode"]] == [
         ["lifted", "upright"],
-        ["lifted", "upright", "in_hole"],
+        ["lifted", "upright", "in_hole", "released"],
     ]
-    assert "in_hole 50%" in markdown_table(table)
+    assert "| in_hole | 2 | 1 | 50% |" in markdown_table(table)

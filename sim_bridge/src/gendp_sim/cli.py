@@ -67,6 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default=None, help="report directory (default reports/sim/TASK-SPLIT)")
     e.add_argument("--gif-episodes", type=int, default=4)
     e.add_argument("--gif-every", type=int, default=2, help="GIF frame every k replans/steps")
+    e.add_argument(
+        "--no-render",
+        action="store_true",
+        help="expert only: physics without cameras (no GIF), for measuring success cheaply",
+    )
+    e.add_argument("--workers", type=int, default=1, help="expert only: parallel processes")
     return parser
 
 
@@ -93,24 +99,13 @@ def _collect(args: argparse.Namespace) -> int:
 
 def _rollouts(args: argparse.Namespace, policy: str) -> list:
     from gendp_sim.env import SimEnv
-    from gendp_sim.rollout import run_expert_rollout, run_policy_rollout
+    from gendp_sim.rollout import run_policy_rollout
 
     seeds = range(args.seed_start, args.seed_start + args.episodes)
     gif_every = getattr(args, "gif_every", 2)
     gif_eps = getattr(args, "gif_episodes", 4)
     if policy == "expert":
-        from tqdm import tqdm
-
-        env = SimEnv(args.task, args.width or 320, args.height or 240)
-        results, ok = [], 0
-        with tqdm(seeds, desc=f"expert {args.task} {args.split}", unit="ep") as bar:
-            for i, s in enumerate(bar):
-                results.append(
-                    run_expert_rollout(env, s, args.split, gif_every * 2 if i < gif_eps else 0)
-                )
-                ok += results[-1].success
-                bar.set_postfix(success=f"{ok}/{i + 1}")
-        return results
+        return _expert_rollouts(args, list(seeds), gif_every, gif_eps)
     from gendp_client.policy_client import PolicyClient
     from gendp_client.session import SessionConfig, open_session
 
@@ -135,11 +130,60 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                     record_every=gif_every if i < gif_eps else 0,
                     max_steps=args.max_steps,
                 )
-                row = {"seed": s, "success": r.success, "steps": r.steps}
-                print(json.dumps({**row, "milestones": r.milestones}), flush=True)
+                print(json.dumps(_episode_line(r)), flush=True)
                 results.append(r)
         finally:
             client.close()
+    return results
+
+
+def _episode_line(r) -> dict:
+    """The per-episode log line: it names the check its ``success`` is."""
+    return {
+        "seed": r.seed,
+        "check": "strict",
+        "success": r.success,
+        "gendp_criterion": r.gendp_criterion,
+        "steps": r.steps,
+        "steps_to_success": r.steps_to_success,
+        "milestones": r.milestones,
+    }
+
+
+def _expert_worker(job: tuple) -> list:
+    from gendp_sim.env import SimEnv
+    from gendp_sim.rollout import run_expert_rollout
+
+    task, split, seeds, render, width, height = job
+    env = SimEnv(task, width, height, render=render)
+    out = []
+    for s in seeds:
+        r = run_expert_rollout(env, s, split)
+        print(json.dumps(_episode_line(r)), flush=True)
+        out.append(r)
+    return out
+
+
+def _expert_rollouts(args: argparse.Namespace, seeds: list[int], gif_every: int, gif_eps: int):
+    from gendp_sim.env import SimEnv
+    from gendp_sim.rollout import run_expert_rollout
+
+    render = not args.no_render
+    width, height = args.width or 320, args.height or 240
+    if args.workers > 1:
+        import multiprocessing as mp
+
+        k = args.workers
+        jobs = [(args.task, args.split, seeds[i::k], render, width, height) for i in range(k)]
+        with mp.get_context("spawn").Pool(k) as pool:
+            parts = pool.map(_expert_worker, jobs)
+        return sorted((r for part in parts for r in part), key=lambda r: r.seed)
+    env = SimEnv(args.task, width, height, render=render)
+    results = []
+    for i, s in enumerate(seeds):
+        every = gif_every * 2 if (render and i < gif_eps) else 0
+        results.append(run_expert_rollout(env, s, args.split, every))
+        print(json.dumps(_episode_line(results[-1])), flush=True)
     return results
 
 

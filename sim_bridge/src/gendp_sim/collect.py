@@ -22,9 +22,6 @@ from tqdm import tqdm
 from gendp_sim.env import SimEnv
 from gendp_sim.scene import CONTROL_DT
 
-SETTLE_STEPS = 5
-"""Control steps after the expert ends before success is checked (objects come to rest)."""
-
 
 @dataclass(frozen=True)
 class CollectConfig:
@@ -57,7 +54,7 @@ def run_expert_episode(
 ) -> tuple[bool, int]:
     """Run the task's expert on one seed, appending frames to ``writer`` if given.
 
-    Returns (success, frames recorded). The expert's ee-pose action is executed; the
+    Returns (strict success of the settled end state, frames recorded). The expert's ee-pose action is executed; the
     recorded action is that ee pose or, for ``joint_pos``, the joint target it resolves
     to (6 joints + gripper per arm).
     """
@@ -75,9 +72,7 @@ def run_expert_episode(
             writer.append(obs, recorded.astype(np.float32))
             frames += 1
         env.step(action, "ee_pose")
-    for _ in range(SETTLE_STEPS):
-        env.cell.settle(10)
-    return env.success(), frames
+    return env.task.judge_end_state(), frames
 
 
 _progress: Any = None

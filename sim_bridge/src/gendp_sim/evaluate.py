@@ -1,4 +1,6 @@
-"""Evaluation: success rates per instance as JSON and Markdown, and a GIF of rollouts."""
+"""Evaluation: success tables (strict, GenDP criterion, milestones; n, rate, Wilson 95%
+interval) as JSON and Markdown, and a GIF of rollouts. :func:`wilson_interval` is the
+one interval every report uses."""
 
 from __future__ import annotations
 
@@ -12,37 +14,81 @@ import numpy as np
 
 from gendp_sim.rollout import RolloutResult
 
+WILSON_Z = 1.96
+"""z for a two-sided 95% interval."""
+
+
+def wilson_interval(k: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """Wilson score interval (lo, hi) for ``k`` successes in ``n`` trials (0..1).
+
+    n = 0 gives (0, 1): nothing is known.
+    """
+    if n <= 0:
+        return 0.0, 1.0
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def rate_row(flags: list[bool]) -> dict[str, Any]:
+    """{n, successes, rate, ci95: [lo, hi]} of a list of per-episode outcomes."""
+    n, k = len(flags), int(sum(flags))
+    return {
+        "n": n,
+        "successes": k,
+        "rate": k / n if n else 0.0,
+        "ci95": list(wilson_interval(k, n)),
+    }
+
 
 def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[str, Any]:
-    """{task, split, episodes, success_rate, per_instance: {index: {episodes, successes,
-    rate}}, seeds_failed, milestones: {name: rate}, per_episode: [{seed, instance, success,
-    steps, chunks, holds, milestones}]}. Milestones tell where failures stop."""
+    """The evaluation table of one task and split.
+
+    {task, split, check, episodes, success_rate, success, gendp_criterion, milestones:
+    {name: row}, steps_to_success: {median, max, n}, per_instance: {index: {episodes,
+    successes, rate}}, seeds_failed, per_episode: [...]}; every row is :func:`rate_row`
+    (n, successes, rate, Wilson 95% interval). ``success`` is the strict end-state check
+    (``check`` names it), ``gendp_criterion`` the paper's check at any step; milestones
+    tell where failures stop.
+    """
     from gendp_sim.tasks import make_task
 
     per: dict[int, list[bool]] = defaultdict(list)
     for r in results:
         per[r.instance_index].append(r.success)
-    names = make_task(task).milestones
+    t = make_task(task)
+    steps = [r.steps_to_success for r in results if r.success and r.steps_to_success is not None]
     return {
         "task": task,
         "split": split,
+        "check": STRICT_CHECK,
         "episodes": len(results),
+        "instances": len(per),
         "success_rate": float(np.mean([r.success for r in results])) if results else 0.0,
+        "success": rate_row([r.success for r in results]),
+        "gendp_criterion": rate_row([r.gendp_criterion for r in results]),
+        "milestones": {m: rate_row([m in r.milestones for r in results]) for m in t.milestones},
+        "steps_to_success": {
+            "n": len(steps),
+            "median": float(np.median(steps)) if steps else None,
+            "max": int(max(steps)) if steps else None,
+        },
         "per_instance": {
             str(i): {"episodes": len(v), "successes": int(sum(v)), "rate": float(np.mean(v))}
             for i, v in sorted(per.items())
         },
         "seeds_failed": [r.seed for r in results if not r.success],
-        "milestones": {
-            m: float(np.mean([m in r.milestones for r in results])) if results else 0.0
-            for m in names
-        },
         "per_episode": [
             {
                 "seed": r.seed,
                 "instance": r.instance_index,
                 "success": r.success,
+                "gendp_criterion": r.gendp_criterion,
                 "steps": r.steps,
+                "steps_to_success": r.steps_to_success,
+                "ended_early": r.ended_early,
                 "chunks": r.chunks,
                 "holds": r.holds,
                 "milestones": list(r.milestones),
@@ -52,19 +98,39 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
     }
 
 
+STRICT_CHECK = "strict: end state after release and settling (Task.success, judged twice)"
+GENDP_CHECK = "gendp_criterion: GenDP's get_reward thresholds, held at any step"
+
+
+def format_rate(row: dict[str, Any]) -> str:
+    """``| n | successes | rate | lo-hi% |`` cells of a :func:`rate_row`."""
+    lo, hi = row["ci95"]
+    return (
+        f"| {row['n']} | {row['successes']} | {100 * row['rate']:.0f}% | "
+        f"{100 * lo:.0f}-{100 * hi:.0f}% |"
+    )
+
+
 def markdown_table(table: dict[str, Any]) -> str:
+    s = table["success"]
+    lo, hi = s["ci95"]
     lines = [
-        f"### {table['task']} ({table['split']}): "
-        f"{100 * table['success_rate']:.1f}% of {table['episodes']}",
+        f"### {table['task']} ({table['split']}): strict {100 * s['rate']:.1f}% of "
+        f"{s['n']} (95% CI {100 * lo:.0f}-{100 * hi:.0f}%), {table['instances']} instances",
         "",
-        "| instance | episodes | successes | rate |",
-        "| --- | ---: | ---: | ---: |",
+        f"Check: {table['check']}. {GENDP_CHECK}. Milestones: reached at any step.",
+        "",
+        "| check | n | successes | rate | Wilson 95% |",
+        "| --- | ---: | ---: | ---: | ---: |",
+        "| strict " + format_rate(s),
+        "| gendp_criterion " + format_rate(table["gendp_criterion"]),
     ]
-    for i, row in table["per_instance"].items():
-        lines.append(f"| {i} | {row['episodes']} | {row['successes']} | {100 * row['rate']:.1f}% |")
-    if table.get("milestones"):
-        reached = ", ".join(f"{k} {100 * v:.0f}%" for k, v in table["milestones"].items())
-        lines += ["", f"Milestones reached (on the way to success): {reached}"]
+    for name, row in table["milestones"].items():
+        lines.append(f"| {name} " + format_rate(row))
+    st = table["steps_to_success"]
+    if st["n"]:
+        lines += ["", f"Steps to success (strict, control steps of 40 ms): median "
+                  f"{st['median']:.0f}, max {st['max']} over {st['n']} successes."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

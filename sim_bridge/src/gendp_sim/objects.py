@@ -44,14 +44,23 @@ class PencilSpec:
     eraser_color: tuple[float, ...] = (0.9, 0.55, 0.6, 1.0)
 
     @staticmethod
-    def sample(rng: np.random.Generator) -> PencilSpec:
+    def sample(rng: np.random.Generator, split: str = "train") -> PencilSpec:
+        r = PENCIL_RANGES[split]
         return PencilSpec(
-            length=float(rng.uniform(0.13, 0.17)),
-            radius=float(rng.uniform(0.005, 0.0065)),
-            tip_length=float(rng.uniform(0.015, 0.028)),
+            length=float(rng.uniform(*r["length"])),
+            radius=float(rng.uniform(*r["radius"])),
+            tip_length=float(rng.uniform(*r["tip_length"])),
             color=random_color(rng),
             eraser=bool(rng.random() < 0.5),
         )
+
+
+PENCIL_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "train": {"length": (0.13, 0.16), "radius": (0.0052, 0.0065), "tip_length": (0.015, 0.022)},
+    "test": {"length": (0.165, 0.19), "radius": (0.004, 0.0048), "tip_length": (0.024, 0.032)},
+}
+"""Pencil parameter ranges (m) per split; the unseen (test) pencils are longer, thinner
+and have longer tips than any training pencil (disjoint ranges)."""
 
 
 def build_pencil(scene: sapien.Scene, spec: PencilSpec, name: str = "pencil") -> sapien.Entity:
@@ -96,23 +105,54 @@ def build_pencil(scene: sapien.Scene, spec: PencilSpec, name: str = "pencil") ->
 
 @dataclass(frozen=True)
 class SharpenerSpec:
-    """A block with a square vertical hole through it (the pencil goes in the hole)."""
+    """A block with a square vertical hole through it (the pencil goes in the hole).
+
+    The footprint is ``2 outer_half`` (x) by ``2 outer_half_y`` (y): square in the
+    training split, oblong in the unseen split.
+    """
 
     outer_half: float
     height: float
     hole_half: float
     color: tuple[float, ...]
     round_outer: bool
+    outer_half_y: float = 0.0
+    """0 means square (``outer_half``)."""
+
+    @property
+    def half_y(self) -> float:
+        return self.outer_half_y or self.outer_half
 
     @staticmethod
-    def sample(rng: np.random.Generator) -> SharpenerSpec:
+    def sample(rng: np.random.Generator, split: str = "train") -> SharpenerSpec:
+        r = SHARPENER_RANGES[split]
+        outer = float(rng.uniform(*r["outer_half"]))
         return SharpenerSpec(
-            outer_half=float(rng.uniform(0.03, 0.04)),
-            height=float(rng.uniform(0.06, 0.07)),
-            hole_half=float(rng.uniform(0.0135, 0.015)),
+            outer_half=outer,
+            height=float(rng.uniform(*r["height"])),
+            hole_half=float(rng.uniform(*r["hole_half"])),
             color=random_color(rng),
             round_outer=bool(rng.random() < 0.5),
+            outer_half_y=outer * float(rng.uniform(*r["aspect"])),
         )
+
+
+SHARPENER_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "train": {
+        "outer_half": (0.03, 0.036),
+        "aspect": (1.0, 1.0),
+        "height": (0.06, 0.07),
+        "hole_half": (0.0135, 0.015),
+    },
+    "test": {
+        "outer_half": (0.038, 0.044),
+        "aspect": (1.3, 1.6),
+        "height": (0.05, 0.058),
+        "hole_half": (0.0125, 0.0133),
+    },
+}
+"""Sharpener ranges (m) per split: unseen ones are lower, wider, oblong (footprint
+aspect 1.3-1.6) with a smaller hole."""
 
 
 FUNNEL_M = 0.01
@@ -131,21 +171,27 @@ def build_sharpener(
     b = scene.create_actor_builder()
     phys = scene.create_physical_material(0.3, 0.3, 0.0)  # low friction: tips slide in
     mat = _mat(spec.color)
-    hole, outer, height, c = spec.hole_half, spec.outer_half, spec.height, FUNNEL_M
+    hole, height, c = spec.hole_half, spec.height, FUNNEL_M
     plate = 0.002
     normal = np.array([np.sqrt(0.5), 0.0, -np.sqrt(0.5)])  # into the wall
     for ang in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2):
         R = rot_z(ang)
+        # extent along this side's outward normal, and along the side
+        outer, lateral = (
+            (spec.outer_half, spec.half_y)
+            if ang in (0.0, np.pi)
+            else (spec.half_y, spec.outer_half)
+        )
         parts = [
             (
                 R,
                 [(hole + outer) / 2, 0, (height - c) / 2],
-                [(outer - hole) / 2, outer, (height - c) / 2],
+                [(outer - hole) / 2, lateral, (height - c) / 2],
             ),
             (
                 R,
                 [(hole + c + outer) / 2, 0, height - c / 2],
-                [(outer - hole - c) / 2, outer, c / 2],
+                [(outer - hole - c) / 2, lateral, c / 2],
             ),
             (
                 R @ rot_y(np.pi / 4),
@@ -158,7 +204,7 @@ def build_sharpener(
             b.add_box_collision(_spose(T), half, material=phys)
             b.add_box_visual(_spose(T), half, mat)
         if spec.round_outer:  # a visual flourish: posts on the corners
-            corner = R @ np.array([outer, outer, height / 2])
+            corner = R @ np.array([outer, lateral, height / 2])
             b.add_cylinder_visual(_spose(pose(rot_y(np.pi / 2), corner)), 0.006, height / 2, mat)
     b.set_name(name)
     return b.build_static(name=name)
@@ -182,15 +228,16 @@ class MugSpec:
     stripe_color: tuple[float, ...] | None
 
     @staticmethod
-    def sample(rng: np.random.Generator) -> MugSpec:
+    def sample(rng: np.random.Generator, split: str = "train") -> MugSpec:
+        r = MUG_RANGES[split]
         return MugSpec(
-            radius=float(rng.uniform(0.034, 0.042)),
-            height=float(rng.uniform(0.075, 0.095)),
+            radius=float(rng.uniform(*r["radius"])),
+            height=float(rng.uniform(*r["height"])),
             wall=0.005,
-            handle_shape=str(rng.choice(["round", "square"])),
-            handle_height=float(rng.uniform(0.05, 0.062)),
-            handle_reach=float(rng.uniform(0.032, 0.04)),
-            handle_thickness=float(rng.uniform(0.006, 0.008)),
+            handle_shape=str(rng.choice(MUG_HANDLE_SHAPES[split])),
+            handle_height=float(rng.uniform(*r["handle_height"])),
+            handle_reach=float(rng.uniform(*r["handle_reach"])),
+            handle_thickness=float(rng.uniform(*r["handle_thickness"])),
             color=random_color(rng),
             stripe_color=random_color(rng) if rng.random() < 0.5 else None,
         )
@@ -203,9 +250,35 @@ class MugSpec:
             a = np.linspace(-np.pi / 2, np.pi / 2, 9)
             return np.stack([self.radius + r * np.cos(a), z0 + h * np.sin(a)], axis=1)
         x0 = self.radius - 0.002
+        if self.handle_shape == "d":  # flat top and bottom, a pointed outer side
+            return np.array(
+                [[x0, z0 - h], [x0 + 0.6 * r, z0 - h], [x0 + r, z0], [x0 + 0.6 * r, z0 + h],
+                 [x0, z0 + h]], dtype=np.float64,
+            )  # fmt: skip
         return np.array(
             [[x0, z0 - h], [x0 + r, z0 - h], [x0 + r, z0 + h], [x0, z0 + h]], dtype=np.float64
         )
+
+
+MUG_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "train": {
+        "radius": (0.034, 0.04),
+        "height": (0.075, 0.095),
+        "handle_height": (0.05, 0.062),
+        "handle_reach": (0.032, 0.04),
+        "handle_thickness": (0.006, 0.008),
+    },
+    "test": {
+        "radius": (0.041, 0.046),
+        "height": (0.07, 0.09),
+        "handle_height": (0.052, 0.06),
+        "handle_reach": (0.034, 0.04),
+        "handle_thickness": (0.0065, 0.0085),
+    },
+}
+"""Mug ranges (m) per split: unseen mugs are wider than any training mug."""
+MUG_HANDLE_SHAPES = {"train": ("round", "square"), "test": ("d",)}
+"""Handle shapes per split: the unseen split has only the D-shaped handle."""
 
 
 def build_mug(scene: sapien.Scene, spec: MugSpec, name: str = "mug") -> sapien.Entity:
@@ -265,16 +338,21 @@ class MugTreeSpec:
     color: tuple[float, ...]
 
     @staticmethod
-    def sample(rng: np.random.Generator) -> MugTreeSpec:
+    def sample(rng: np.random.Generator, split: str = "train") -> MugTreeSpec:
+        r = TREE_RANGES[split]
         return MugTreeSpec(
-            pole_height=float(rng.uniform(0.27, 0.31)),
-            pole_radius=float(rng.uniform(0.011, 0.015)),
-            branch_height=float(rng.uniform(0.2, 0.23)),
-            branch_length=float(rng.uniform(0.09, 0.11)),
-            branch_radius=float(rng.uniform(0.005, 0.0065)),
-            branch_tilt=float(rng.uniform(0.35, 0.5)),
+            pole_height=float(rng.uniform(*r["pole_height"])),
+            pole_radius=float(rng.uniform(*r["pole_radius"])),
+            branch_height=float(rng.uniform(*r["branch_height"])),
+            branch_length=float(rng.uniform(*r["branch_length"])),
+            branch_radius=float(rng.uniform(*r["branch_radius"])),
+            branch_tilt=float(rng.uniform(*r["branch_tilt"])),
             color=random_color(rng, sat=(0.2, 0.6), val=(0.35, 0.7)),
         )
+
+    def branch_segment(self) -> tuple[np.ndarray, np.ndarray]:
+        """(start, tip) (3,) of the branch's axis in the tree frame."""
+        return np.array([self.pole_radius * 0.5, 0.0, self.branch_height]), self.branch_tip()
 
     def branch_tip(self) -> np.ndarray:
         """Branch tip (3,) in the tree frame (branch towards +x)."""
@@ -285,6 +363,28 @@ class MugTreeSpec:
                 self.branch_height + self.branch_length * np.sin(self.branch_tilt),
             ]
         )
+
+
+TREE_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "train": {
+        "pole_height": (0.27, 0.31),
+        "pole_radius": (0.011, 0.015),
+        "branch_height": (0.2, 0.23),
+        "branch_length": (0.09, 0.11),
+        "branch_radius": (0.005, 0.0065),
+        "branch_tilt": (0.35, 0.5),
+    },
+    "test": {
+        "pole_height": (0.23, 0.26),
+        "pole_radius": (0.011, 0.015),
+        "branch_height": (0.17, 0.195),
+        "branch_length": (0.09, 0.11),
+        "branch_radius": (0.005, 0.0065),
+        "branch_tilt": (0.25, 0.33),
+    },
+}
+"""Mug tree ranges (m, rad) per split: unseen trees are shorter, with lower and flatter
+branches."""
 
 
 def build_mug_tree(scene: sapien.Scene, spec: MugTreeSpec, name: str = "mug_tree") -> sapien.Entity:
@@ -298,8 +398,7 @@ def build_mug_tree(scene: sapien.Scene, spec: MugTreeSpec, name: str = "mug_tree
     base = pose(rot_y(-np.pi / 2), [0, 0, 0.006])
     b.add_cylinder_collision(_spose(base), 0.07, 0.006, material=phys)
     b.add_cylinder_visual(_spose(base), 0.07, 0.006, mat)
-    start = np.array([spec.pole_radius * 0.5, 0, spec.branch_height])
-    tip = spec.branch_tip()
+    start, tip = spec.branch_segment()
     c = (start + tip) / 2
     half = float(np.linalg.norm(tip - start)) / 2
     T = pose(rot_y(-spec.branch_tilt), c)

@@ -8,6 +8,14 @@ virtual clock that advances ``CONTROL_DT`` per step from the observation's captu
 time (which is the wall clock, so the server's freshness check holds).
 ``obs_interval_s`` of simulated time before each request one more observation is
 published (wall-clock stamped too), so the server has its ``obs_horizon`` history. ``None`` from the scheduler holds the arm.
+
+Episodes run to the end: a policy gets the task's whole ``max_steps``; success never
+stops an episode. The one early end: the strict check (object released and in place)
+has held for ``EARLY_END_STEPS`` consecutive control steps with the object at rest.
+Then (and at the step limit, or when the expert's script ends) the end state is judged
+by ``Task.judge_end_state`` (settle, check, settle, check). GenDP's criterion counts if
+it held at any control step. ``steps_to_success`` is the first step of the final run of
+steps on which the strict check held.
 """
 
 from __future__ import annotations
@@ -17,9 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gendp_sim.collect import SETTLE_STEPS
 from gendp_sim.env import SimEnv
 from gendp_sim.scene import CONTROL_DT, SUBSTEPS
+from gendp_sim.tasks.base import EARLY_END_STEPS
 
 
 @dataclass
@@ -28,6 +36,7 @@ class RolloutResult:
     split: str
     instance_index: int
     success: bool
+    """The strict end-state check (``Task.success`` after settling)."""
     steps: int
     frames: list[np.ndarray] = field(default_factory=list)
     """Camera mosaics (H, W*cams, 3) uint8 for the GIF, when recorded."""
@@ -35,21 +44,57 @@ class RolloutResult:
     chunks: int = 0
     milestones: list[str] = field(default_factory=list)
     """The task's milestones reached at any control step (in the task's order)."""
+    gendp_criterion: bool = False
+    """GenDP's criterion held at some control step."""
+    steps_to_success: int | None = None
+    """First control step of the final run of strict-check steps (None: no success)."""
+    ended_early: bool = False
+    """The episode ended before its step limit because the strict check held at rest."""
 
 
-class _Milestones:
-    """Union of ``task.reached()`` over an episode's control steps."""
+class _EpisodeChecks:
+    """Per control step: milestones reached, GenDP's criterion, the strict-check streak."""
 
     def __init__(self, env: SimEnv) -> None:
         self.task = env.task
         self.seen: set[str] = set()
+        self.gendp = False
+        self.streak_start: int | None = None
+        self.streak = 0
+        self.resting_streak = 0
 
-    def update(self) -> None:
+    def update(self, step: int) -> None:
         if len(self.seen) < len(self.task.milestones):
             self.seen |= self.task.reached()
+        self.gendp = self.gendp or self.task.gendp_criterion()
+        if self.task.success():
+            if self.streak_start is None:
+                self.streak_start = step
+            self.streak += 1
+            self.resting_streak = self.resting_streak + 1 if self.task.at_rest() else 0
+        else:
+            self.streak_start, self.streak, self.resting_streak = None, 0, 0
+
+    @property
+    def may_end(self) -> bool:
+        """The strict check held at rest for ``EARLY_END_STEPS`` consecutive steps."""
+        return self.resting_streak >= EARLY_END_STEPS
 
     def ordered(self) -> list[str]:
         return [m for m in self.task.milestones if m in self.seen]
+
+    def finish(self, result: RolloutResult) -> RolloutResult:
+        """Judge the settled end state and fill the result's checks."""
+        result.success = self.task.judge_end_state()
+        self.seen |= self.task.reached()
+        result.milestones = self.ordered()
+        result.gendp_criterion = self.gendp or self.task.gendp_criterion()
+        result.steps_to_success = (
+            (self.streak_start if self.streak_start is not None else result.steps)
+            if result.success
+            else None
+        )
+        return result
 
 
 def mosaic(obs) -> np.ndarray:
@@ -63,7 +108,7 @@ def run_expert_rollout(env: SimEnv, seed: int, split: str, record_every: int = 0
     expert = env.task.expert()
     frames = []
     steps = 0
-    reached = _Milestones(env)
+    checks = _EpisodeChecks(env)
     for t in range(env.task.max_steps):
         try:
             action = next(expert)
@@ -72,15 +117,10 @@ def run_expert_rollout(env: SimEnv, seed: int, split: str, record_every: int = 0
         if record_every and t % record_every == 0:
             frames.append(mosaic(env.observe()))
         env.step(action, "ee_pose")
-        reached.update()
         steps += 1
-    for _ in range(SETTLE_STEPS):
-        env.cell.settle(10)
-    reached.update()
-    return RolloutResult(
-        seed, env.split, env.instance_index, env.success(), steps, frames,
-        milestones=reached.ordered(),
-    )  # fmt: skip
+        checks.update(steps)
+    result = RolloutResult(seed, env.split, env.instance_index, False, steps, frames)
+    return checks.finish(result)
 
 
 def run_policy_rollout(
@@ -112,8 +152,9 @@ def run_policy_rollout(
     limit = max_steps or env.task.max_steps
     frames: list[np.ndarray] = []
     holds = chunks = steps = 0
-    reached = _Milestones(env)
-    while steps < limit:
+    checks = _EpisodeChecks(env)
+    ended_early = False
+    while steps < limit and not ended_early:
         if info.obs_horizon > 1 and steps == 0:
             client.publish(env.observe(capture_time_ns=time.time_ns()))
             for _ in range(history_steps):
@@ -135,19 +176,18 @@ def run_policy_rollout(
                 _hold_step(env)
             else:
                 env.step(action, info.action_space)
-            reached.update()
             steps += 1
+            checks.update(steps)
+            if checks.may_end:
+                ended_early = True
+                break
             if info.obs_horizon > 1 and k == replan_steps - history_steps:
                 client.publish(env.observe(capture_time_ns=time.time_ns()))
-        if env.success():
-            break
-    for _ in range(SETTLE_STEPS):
-        env.cell.settle(10)
-    reached.update()
-    return RolloutResult(
-        seed, env.split, env.instance_index, env.success(), steps, frames, holds, chunks,
-        reached.ordered(),
+    result = RolloutResult(
+        seed, env.split, env.instance_index, False, steps, frames, holds, chunks,
+        ended_early=ended_early,
     )  # fmt: skip
+    return checks.finish(result)
 
 
 def _hold_step(env: SimEnv) -> None:

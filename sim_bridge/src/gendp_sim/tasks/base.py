@@ -1,10 +1,15 @@
-"""The base task: instances split by seed, scene building, success check, scripted expert.
+"""The base task: instances split by seed, scene building, success checks, scripted expert.
 
 A new task copies :class:`~gendp_sim.tasks.insert_pencil.InsertPencil`: give it a
-``name``, an instance dataclass with ``sample(rng)``, ``build`` (add the objects at
-randomized poses), ``success`` and ``expert`` (a generator of ee-pose actions, written
-with :class:`WaypointMotion` from ground-truth poses), and optionally ``milestones``
-with ``reached`` (the stages on the way to success, for failure analysis).
+``name``, an instance dataclass made from the split's parameter ranges, ``build`` (add
+the objects at randomized poses), ``success`` (the strict end state: released, in
+place), ``gendp_criterion`` (the paper's looser per-step check), ``expert`` (a generator
+of ee-pose actions, written with :class:`WaypointMotion` from ground-truth poses), and
+``milestones`` with ``reached`` (the stages on the way to success, for failure analysis).
+
+Success is judged by :meth:`Task.judge_end_state` after the episode: the scene settles
+for ``SETTLE_STEPS`` control steps with the arm holding its targets, the strict check
+must hold, then it must still hold after ``SETTLE_STEPS`` more (nothing slides out).
 """
 
 from __future__ import annotations
@@ -23,8 +28,22 @@ from gendp_sim.robot import SimArm
 from gendp_sim.scene import Workcell
 
 SPLITS = ("train", "test")
+SETTLE_STEPS = 5
+"""Control steps of settling (arm holding its targets) per judging window."""
+TOUCH_SEPARATION_M = 0.001
+"""A contact pair closer than this (or pushing) counts as touching."""
+EARLY_END_STEPS = 25
+"""A rollout may end early once the strict check has held for this many consecutive
+control steps (1 s) with the object at rest; the end state is then judged as usual."""
+REST_SPEED_M_S = 0.01
+"""An object moving slower than this (linear, m/s) is at rest."""
 TEST_SEED_OFFSET = 100_000
 """Instance seeds: train instances use 0..n_train-1, unseen test instances start here."""
+
+
+def split_of_instance_seed(instance_seed: int) -> str:
+    """``train`` or ``test``: which split's parameter ranges an instance seed draws from."""
+    return "test" if instance_seed >= TEST_SEED_OFFSET else "train"
 
 
 def split_name(split: str) -> str:
@@ -41,8 +60,10 @@ class Task(ABC):
     name: ClassVar[str]
     n_arms: ClassVar[int] = 1
     max_steps: ClassVar[int] = 300
-    n_train_instances: ClassVar[int] = 3
-    n_test_instances: ClassVar[int] = 2
+    n_train_instances: ClassVar[int] = 1000
+    n_test_instances: ClassVar[int] = 1000
+    """Procedural splits: instance i of a split is drawn from the split's parameter
+    ranges (disjoint between train and test) with its own seed."""
     home_q: ClassVar[np.ndarray] = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])
     """ALOHA's start pose (the gym-aloha keyframe) for every arm."""
 
@@ -53,7 +74,8 @@ class Task(ABC):
     # ------------------------------------------------------------ instances
     @abstractmethod
     def make_instance(self, instance_seed: int) -> Any:
-        """The object instance (a frozen dataclass) generated from its seed."""
+        """The object instance (a frozen dataclass) generated from its seed, from the
+        ranges of the split the seed belongs to (:func:`split_of_instance_seed`)."""
 
     def instance_seeds(self, split: str) -> list[int]:
         split = split_name(split)
@@ -85,7 +107,57 @@ class Task(ABC):
 
     @abstractmethod
     def success(self) -> bool:
-        """Whether the task is achieved in the current state."""
+        """The strict check on the current state: the object released and in place.
+
+        Meant for a settled scene; :meth:`judge_end_state` settles and calls it twice.
+        """
+
+    @abstractmethod
+    def gendp_criterion(self) -> bool:
+        """GenDP's sim check (its ``get_reward``) on the current state; an episode
+        passes it when it held at any control step."""
+
+    check_name: ClassVar[str] = "strict end state"
+
+    def manipulated(self) -> sapien.Entity:
+        """The object the task moves (whose contacts and rest are checked)."""
+        raise NotImplementedError
+
+    def gripper_touches(self, entity: sapien.Entity) -> bool:
+        """Whether any finger or palm of any arm touches ``entity`` (SAPIEN contacts)."""
+        grip = {
+            link.entity.name
+            for arm in self.cell.arms
+            for link in arm.articulation.get_links()
+            if link.get_name().endswith(("finger_link", "gripper_link"))
+        }
+        for c in self.cell.scene.get_contacts():
+            names = {b.entity.name for b in c.bodies}
+            if entity.name in names and names & grip and _touching(c):
+                return True
+        return False
+
+    def touches(self, a: sapien.Entity, b: sapien.Entity) -> bool:
+        """Whether entities ``a`` and ``b`` are in contact."""
+        for c in self.cell.scene.get_contacts():
+            names = [x.entity.name for x in c.bodies]
+            if sorted(names) == sorted([a.name, b.name]) and _touching(c):
+                return True
+        return False
+
+    def at_rest(self) -> bool:
+        """Whether the manipulated object is (nearly) still."""
+        body = self.manipulated().find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+        return float(np.linalg.norm(body.get_linear_velocity())) < REST_SPEED_M_S
+
+    def judge_end_state(self) -> bool:
+        """Settle, strict check, settle again, strict check: True if both hold."""
+        ok = True
+        for _ in range(2):
+            for _ in range(SETTLE_STEPS):
+                self.cell.settle(10)
+            ok = self.success() and ok
+        return ok
 
     milestones: ClassVar[tuple[str, ...]] = ()
     """Names of the stages an episode passes on its way to success, in order."""
@@ -172,6 +244,10 @@ class WaypointMotion:
 
     def hold(self, steps: int, gripper: float | None = None) -> Iterator[np.ndarray]:
         yield from self.move_linear(self.T.copy(), steps, gripper)
+
+
+def _touching(contact) -> bool:
+    return any(p.separation < TOUCH_SEPARATION_M or np.any(p.impulse != 0) for p in contact.points)
 
 
 def entity_pose(entity: sapien.Entity) -> np.ndarray:

@@ -1,7 +1,10 @@
 """Hang Mug: pick a mug standing on the table and hang it by its handle on a mug tree.
 
-Success (GenDP's check): the mug's body centre is within 0.1 m of the tree's pole in
-xy and 0.1 m < z < 0.3 m. The expert pinches the rim top-down on the side opposite the
+Success (strict, judged on the settled end state): the branch passes through the
+handle's opening (geometrically, from the instance), the mug touches neither the table
+nor the gripper. GenDP's looser criterion (``gendp_criterion``: the mug's centre within
+0.1 m of the pole in xy and 0.1 m < z < 0.3 m, at any step) is reported beside it.
+The expert pinches the rim top-down on the side opposite the
 handle, lifts the mug, turns it so the handle's hole faces along the branch, threads
 the hole onto the branch from beyond its tip (moving along the tilted branch line),
 lowers the handle onto the branch and lets go, all from ground-truth poses.
@@ -17,7 +20,7 @@ import sapien
 
 from gendp_sim.objects import MugSpec, MugTreeSpec, build_mug, build_mug_tree
 from gendp_sim.poses import pose, rot_z
-from gendp_sim.tasks.base import Task, WaypointMotion, entity_pose
+from gendp_sim.tasks.base import Task, WaypointMotion, entity_pose, split_of_instance_seed
 
 PAD_BELOW_RIM = 0.012
 """The ee (pad centre) sits this far below the rim when pinching it."""
@@ -33,12 +36,13 @@ class MugInstance:
 class HangMug(Task):
     name = "hang_mug"
     max_steps = 240
-    n_train_instances = 3
-    n_test_instances = 2
 
     def make_instance(self, instance_seed: int) -> MugInstance:
         rng = np.random.default_rng([instance_seed, 11])
-        return MugInstance(instance_seed, MugSpec.sample(rng), MugTreeSpec.sample(rng))
+        split = split_of_instance_seed(instance_seed)
+        return MugInstance(
+            instance_seed, MugSpec.sample(rng, split), MugTreeSpec.sample(rng, split)
+        )
 
     def build(self, scene: sapien.Scene, instance: MugInstance, rng: np.random.Generator) -> None:
         handle_yaw = rng.uniform(-0.7, 0.7)  # the handle points away from the robot (+x)
@@ -54,20 +58,57 @@ class HangMug(Task):
         T = entity_pose(self.mug)
         return T[:3, 3] + T[:3, 2] * self.instance.mug.height / 2
 
+    def manipulated(self) -> sapien.Entity:
+        return self.mug
+
+    def handle_around_branch(self) -> bool:
+        """Whether the branch's axis passes through the handle's opening: the branch
+        segment crosses the handle's plane (the mug's x-z plane) at a point inside the
+        polygon of the handle's centre line closed along the mug wall."""
+        T_mug_tree = np.linalg.inv(entity_pose(self.mug)) @ entity_pose(self.tree)
+        a, b = (
+            T_mug_tree[:3, :3] @ p + T_mug_tree[:3, 3] for p in self.instance.tree.branch_segment()
+        )
+        if a[1] * b[1] > 0 or a[1] == b[1]:
+            return False
+        s = a[1] / (a[1] - b[1])
+        hit = a + s * (b - a)
+        return _inside_polygon(hit[[0, 2]], self.instance.mug.handle_path())
+
+    def off_table(self) -> bool:
+        """The mug touches neither the table nor the tree's base plate (bottom above it)."""
+        return bool(entity_pose(self.mug)[2, 3] > 0.02) and not self.touches(
+            self.mug, self.cell.ground
+        )
+
     def success(self) -> bool:
+        """Strict: handle around the branch, off the table, no finger or palm touching."""
+        return (
+            self.handle_around_branch() and self.off_table() and not self.gripper_touches(self.mug)
+        )
+
+    def gendp_criterion(self) -> bool:
+        """GenDP's ``get_reward``: the mug's centre within 0.1 m of the tree's pole in xy
+        and 0.1 m < z < 0.3 m (held in the hand counts)."""
         c = self.mug_center()
         pole = entity_pose(self.tree)[:3, 3]
         return bool(np.linalg.norm(c[:2] - pole[:2]) < 0.1 and 0.1 < c[2] < 0.3)
 
-    milestones = ("lifted", "at_tree")
+    milestones = ("lifted", "at_tree", "on_branch", "released")
 
     def reached(self) -> set[str]:
-        """lifted: 3 cm off the table; at_tree: the success condition holds (maybe in hand)."""
+        """lifted: 3 cm off the table; at_tree: GenDP's criterion holds (maybe in hand);
+        on_branch: the handle around the branch; released: on the branch, off the table,
+        no finger touching."""
         out = set()
         if entity_pose(self.mug)[2, 3] > 0.03:
             out.add("lifted")
-        if self.success():
+        if self.gendp_criterion():
             out.add("at_tree")
+        if self.handle_around_branch():
+            out.add("on_branch")
+            if self.success():
+                out.add("released")
         return out
 
     def expert(self) -> Iterator[np.ndarray]:
@@ -131,3 +172,13 @@ def _ee_for_hole(
     """ee pose (4, 4) with rotation R_ee that puts the mug's handle hole at hole_world."""
     hole_in_ee = (T_ee_mug @ hole_in_mug)[:3]
     return pose(R_ee, hole_world - R_ee @ hole_in_ee)
+
+
+def _inside_polygon(point: np.ndarray, polygon: np.ndarray) -> bool:
+    """Even-odd test: is ``point`` (2,) inside the closed ``polygon`` (N, 2)?"""
+    x, y = point
+    inside = False
+    for (x0, y0), (x1, y1) in zip(polygon, np.roll(polygon, -1, axis=0)):
+        if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+            inside = not inside
+    return inside

@@ -1,8 +1,10 @@
 """Insert Pencil: pick a pencil lying on the table and stand it, tip down, in a sharpener.
 
-Success (GenDP's check, in this scene's frames): the pencil is upright (its axis within
-~37 degrees of vertical), its centre is higher than 0.05 m and its lower end is inside
-the sharpener's hole. The expert grasps the pencil top-down with the pencil along the
+Success (strict, judged on the settled end state): the pencil stands tip down (axis
+within ~37 degrees of vertical) with its lower end inside the hole's walls (inside the
+footprint, below the funnel) and no finger touches it. GenDP's looser criterion
+(``gendp_criterion``: centre above 0.05 m and upright, at any step) is reported beside
+it. The expert grasps the pencil top-down with the pencil along the
 gripper's z axis, lifts it, turns the gripper to point horizontally (which stands the
 pencil up, tip down), moves it over the hole from ground-truth poses, lowers and lets go.
 The hole is generous (13.5-15 mm half-width for 5-6.5 mm pencils, walls 60-70 mm high, a
@@ -17,12 +19,20 @@ from dataclasses import dataclass
 import numpy as np
 import sapien
 
-from gendp_sim.objects import PencilSpec, SharpenerSpec, build_pencil, build_sharpener
+from gendp_sim.objects import (
+    FUNNEL_M,
+    PencilSpec,
+    SharpenerSpec,
+    build_pencil,
+    build_sharpener,
+)
 from gendp_sim.poses import pose, rot_z
-from gendp_sim.tasks.base import Task, WaypointMotion, entity_pose
+from gendp_sim.tasks.base import Task, WaypointMotion, entity_pose, split_of_instance_seed
 
 GRASP_EE_HEIGHT = 0.027
 """ee height for the top-down grasp (pad tips ~3 mm above the table)."""
+UPRIGHT_COS = 0.8
+"""Upright: the pencil axis within acos(0.8) ~ 37 degrees of vertical (GenDP's threshold)."""
 
 
 @dataclass(frozen=True)
@@ -35,14 +45,15 @@ class PencilInstance:
 class InsertPencil(Task):
     name = "insert_pencil"
     max_steps = 200
-    n_train_instances = 3
-    n_test_instances = 2
     place_offset: tuple[float, float] = (0.0, 0.0)
     """xy error (m) the expert adds where it lowers the tip (to test how forgiving it is)."""
 
     def make_instance(self, instance_seed: int) -> PencilInstance:
         rng = np.random.default_rng([instance_seed, 7])
-        return PencilInstance(instance_seed, PencilSpec.sample(rng), SharpenerSpec.sample(rng))
+        split = split_of_instance_seed(instance_seed)
+        return PencilInstance(
+            instance_seed, PencilSpec.sample(rng, split), SharpenerSpec.sample(rng, split)
+        )
 
     def build(
         self, scene: sapien.Scene, instance: PencilInstance, rng: np.random.Generator
@@ -59,38 +70,55 @@ class InsertPencil(Task):
         )
 
     # --------------------------------------------------------------- checks
-    milestones = ("lifted", "upright", "in_hole")
+    milestones = ("lifted", "upright", "in_hole", "released")
+
+    def manipulated(self) -> sapien.Entity:
+        return self.pencil
 
     def pencil_axis(self) -> np.ndarray:
         """Unit vector (3,) from the pencil's back end to its tip (world)."""
         return entity_pose(self.pencil)[:3, 0]
 
-    def _checks(self) -> tuple[bool, bool, bool, bool]:
-        """(lifted, upright, high, lower end over the hole) of the pencil now."""
+    def lower_end_in_sharpener(self) -> np.ndarray:
+        """The pencil's lower end (3,) in the sharpener frame (hole centre on the table)."""
         T = entity_pose(self.pencil)
         axis = T[:3, 0]
-        lifted = T[2, 3] > self.instance.pencil.radius + 0.02
-        upright = abs(axis[2]) > 0.8
-        high = T[2, 3] > 0.05
         lower_end = T[:3, 3] - np.sign(axis[2]) * axis * self.instance.pencil.length / 2
-        hole = entity_pose(self.sharpener)
-        local = np.linalg.inv(hole) @ np.append(lower_end, 1.0)
-        inside = bool(np.all(np.abs(local[:2]) < self.instance.sharpener.hole_half + 0.004))
-        return bool(lifted), bool(upright), bool(high), inside
+        return (np.linalg.inv(entity_pose(self.sharpener)) @ np.append(lower_end, 1.0))[:3]
+
+    def in_hole(self) -> bool:
+        """Tip down and upright (axis within ~37 degrees of vertical), the lower end
+        inside the hole's walls: within its footprint and below the funnel."""
+        tip_down = self.pencil_axis()[2] < -UPRIGHT_COS
+        local = self.lower_end_in_sharpener()
+        spec = self.instance.sharpener
+        inside = bool(np.all(np.abs(local[:2]) < spec.hole_half))
+        below_rim = bool(-0.005 < local[2] < spec.height - FUNNEL_M)
+        return bool(tip_down and inside and below_rim)
 
     def success(self) -> bool:
-        _, upright, high, inside = self._checks()
-        return upright and high and inside
+        """Strict: in the hole (:meth:`in_hole`) and no finger or palm touches the pencil."""
+        return self.in_hole() and not self.gripper_touches(self.pencil)
+
+    def gendp_criterion(self) -> bool:
+        """GenDP's ``get_reward``: centre above 0.05 m and the axis within ~37 degrees
+        of vertical (either way up); no hole test, no release."""
+        T = entity_pose(self.pencil)
+        return bool(T[2, 3] > 0.05 and abs(T[2, 0]) > UPRIGHT_COS)
 
     def reached(self) -> set[str]:
-        """lifted: 2 cm off the table; upright: lifted and standing; in_hole: the success
-        condition holds (perhaps still in the hand: an episode can lose it afterwards)."""
-        lifted, upright, high, inside = self._checks()
+        """lifted: 2 cm off the table; upright: lifted and standing; in_hole: the lower
+        end inside the hole's walls (maybe still in the hand); released: in the hole
+        with no finger touching it."""
+        T = entity_pose(self.pencil)
+        lifted = T[2, 3] > self.instance.pencil.radius + 0.02
         out = {"lifted"} if lifted else set()
-        if lifted and upright:
+        if lifted and abs(T[2, 0]) > UPRIGHT_COS:
             out.add("upright")
-        if upright and high and inside:
+        if self.in_hole():
             out.add("in_hole")
+            if not self.gripper_touches(self.pencil):
+                out.add("released")
         return out
 
     # --------------------------------------------------------------- expert
