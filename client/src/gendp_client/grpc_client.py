@@ -24,6 +24,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 
 import grpc
 from gendp_protocols import (
@@ -56,6 +57,30 @@ ROBOT_ID_METADATA = "gendp-robot-id"
 """Call metadata naming the robot (what the zenoh key's robot id is on zenoh)."""
 
 
+def tls_channel_credentials(
+    root_ca: Path | str,
+    certificate: Path | str | None = None,
+    private_key: Path | str | None = None,
+) -> grpc.ChannelCredentials:
+    """TLS credentials from ``gendp-certs`` files: the lab CA verifies the server (its SANs
+    must name the target host), ``certificate``/``private_key`` are this robot's identity
+    (``robot-<id>/cert.pem``, ``key.pem``) for servers that require client certificates."""
+    if (certificate is None) != (private_key is None):
+        raise ValueError("tls: give both certificate and private_key, or neither")
+
+    def read(setting: str, path: Path | str) -> bytes:
+        try:
+            return Path(path).read_bytes()
+        except OSError as e:
+            raise ValueError(f"tls ({setting}): cannot read {path}: {e}") from None
+
+    return grpc.ssl_channel_credentials(
+        root_certificates=read("root_ca", root_ca),
+        private_key=read("private_key", private_key) if private_key is not None else None,
+        certificate_chain=read("certificate", certificate) if certificate is not None else None,
+    )
+
+
 def channel_options(max_bytes: int = DEFAULT_MAX_BYTES) -> list[tuple[str, int]]:
     """Message-size limits that fit four 640x480 RGBD frames (and more)."""
     return [
@@ -73,7 +98,12 @@ class GrpcPolicyClient:
         robot_id: this robot's id (must match every observation's ``robot_id``).
         accept_action_spaces: action spaces this robot can execute; None accepts any.
         compression: how camera images travel (RAW on one host; COMPRESSED on Wi-Fi).
-        credentials: ``grpc.ssl_channel_credentials(...)`` for TLS, None for plain TCP.
+        credentials: ``grpc.ssl_channel_credentials(...)`` for TLS, None for plain TCP (or
+            the ``tls_*`` files below).
+        tls_root_ca, tls_certificate, tls_private_key: the lab CA and this robot's certificate
+            and key from ``gendp-certs`` (the same files as the zenoh client's
+            ``SessionConfig.tls_*``); with them the channel is mutual TLS. The certificate's
+            common name ``robot-<id>`` must be this ``robot_id`` when the server binds ids.
         health_period_s: how often the monitor thread checks the server's health.
     """
 
@@ -86,6 +116,9 @@ class GrpcPolicyClient:
         compression: Compression = RAW,
         credentials: grpc.ChannelCredentials | None = None,
         health_period_s: float = 0.25,
+        tls_root_ca: Path | str | None = None,
+        tls_certificate: Path | str | None = None,
+        tls_private_key: Path | str | None = None,
         on_chunk: Callable[[ActionChunk], None] | None = None,
         on_error: Callable[[Error], None] | None = None,
         on_server: Callable[[str, bool], None] | None = None,
@@ -99,6 +132,12 @@ class GrpcPolicyClient:
         self.on_error = on_error
         self.on_server = on_server
         opts = channel_options(max_bytes)
+        if tls_root_ca is not None:
+            if credentials is not None:
+                raise ValueError("give credentials or the tls_* files, not both")
+            credentials = tls_channel_credentials(tls_root_ca, tls_certificate, tls_private_key)
+        elif tls_certificate is not None or tls_private_key is not None:
+            raise ValueError("tls_root_ca: needed with tls_certificate/tls_private_key")
         self._channel = (
             grpc.secure_channel(target, credentials, options=opts)
             if credentials is not None

@@ -37,7 +37,9 @@ class TransportConfig(BaseModel):
     grpc_health_period_s: float = Field(default=0.25, gt=0)
     """How often the gRPC client checks the server's health (its ``on_server`` events)."""
     zenoh: SessionConfig = Field(default_factory=SessionConfig)
-    """The zenoh session (``kind: zenoh``)."""
+    """The zenoh session (``kind: zenoh``). Its ``tls_root_ca``/``tls_certificate``/
+    ``tls_private_key`` are also the gRPC channel's TLS files (``kind: grpc``): one robot
+    identity for both transports."""
 
 
 class ZenohPolicyClient(PolicyClient):
@@ -81,7 +83,14 @@ def make_policy_client(
     if config.kind == "grpc":
         from gendp_client.grpc_client import GrpcPolicyClient
 
+        z = config.zenoh
         return GrpcPolicyClient(
-            config.grpc_target, robot_id, health_period_s=config.grpc_health_period_s, **common
+            config.grpc_target,
+            robot_id,
+            health_period_s=config.grpc_health_period_s,
+            tls_root_ca=z.tls_root_ca,
+            tls_certificate=z.tls_certificate,
+            tls_private_key=z.tls_private_key,
+            **common,
         )
     return ZenohPolicyClient(open_session(config.zenoh), robot_id, **common)

@@ -51,7 +51,18 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-streaming", dest="streaming", action="store_false", default=None)
     s.add_argument("--no-request", dest="request", action="store_false", default=None)
     s.add_argument("--grpc-port", type=int, help="gRPC port (default 50051, 0 = any free port)")
-    s.add_argument("--grpc-host", help="gRPC listen address (default 0.0.0.0)")
+    s.add_argument("--grpc-host", help="gRPC listen address (default: zenoh's, else loopback)")
+    s.add_argument("--grpc-tls-cert", type=Path, help="gRPC TLS: this server's certificate")
+    s.add_argument("--grpc-tls-key", type=Path, help="gRPC TLS: this server's private key")
+    s.add_argument("--grpc-tls-root-ca", type=Path, help="gRPC TLS: the lab CA for clients")
+    s.add_argument(
+        "--grpc-no-client-auth", action="store_true",
+        help="gRPC TLS without client certificates (robot ids then not bound to identities)",
+    )  # fmt: skip
+    s.add_argument(
+        "--grpc-insecure", action="store_true",
+        help="allow plaintext gRPC on a non-loopback address beside a secured zenoh",
+    )  # fmt: skip
     s.add_argument("--no-grpc", action="store_true", help="no gRPC endpoint")
     s.add_argument(
         "--no-zenoh", dest="zenoh_enabled", action="store_false", default=None,
@@ -121,6 +132,21 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
         updates["metrics_port"] = None
     if getattr(args, "no_grpc", False):
         updates["grpc_port"] = None
+    g = {
+        k: v
+        for k, v in (
+            ("tls_certificate", getattr(args, "grpc_tls_cert", None)),
+            ("tls_private_key", getattr(args, "grpc_tls_key", None)),
+            ("tls_root_ca", getattr(args, "grpc_tls_root_ca", None)),
+            ("require_client_auth", False if getattr(args, "grpc_no_client_auth", False) else None),
+            ("insecure", True if getattr(args, "grpc_insecure", False) else None),
+        )
+        if v is not None
+    }
+    if g:
+        from gendp_server.service.grpc_security import GrpcSecurity
+
+        updates["grpc"] = GrpcSecurity.model_validate({**settings.grpc.model_dump(), **g})
     if getattr(args, "replicas", None) or getattr(args, "assign", None):
         updates["replicas"] = _replica_flags(settings.replicas, args.assign or [])
     z = {

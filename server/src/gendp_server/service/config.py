@@ -13,6 +13,7 @@ from typing import Any, Literal
 from gendp_client.session import DEFAULT_PORT, SessionConfig
 from gendp_protocols.codec import DEFAULT_MAX_BYTES
 from gendp_protocols.keys import DEFAULT_PREFIX
+from gendp_server.service.grpc_security import GrpcSecurity
 from gendp_server.service.replicas import ReplicaSettings
 from pydantic import Field, field_validator
 from pydantic_settings import (
@@ -60,7 +61,13 @@ class ServerSettings(BaseSettings):
     grpc_port: int | None = Field(default=DEFAULT_GRPC_PORT, ge=0, le=65535)
     """gRPC endpoint port (``gendp.v1.PolicyService`` + ``grpc.health.v1``); None (``--no-grpc``)
     turns gRPC off, 0 picks a free port (logged in the ``ready`` event as ``grpc_port``)."""
-    grpc_host: str = "0.0.0.0"
+    grpc_host: str | None = None
+    """gRPC listen address; None follows zenoh's listen endpoints (loopback when zenoh listens
+    nowhere), see :func:`gendp_server.service.grpc_security.grpc_listen_host`."""
+    grpc: GrpcSecurity = Field(default_factory=GrpcSecurity)
+    """gRPC TLS and client certificates (:class:`~gendp_server.service.grpc_security.GrpcSecurity`),
+    e.g. ``GENDP_SERVER_GRPC__TLS_CERTIFICATE``; ``insecure: true`` allows plaintext gRPC on a
+    non-loopback address beside a secured zenoh."""
 
     streaming: bool = True
     """Publish a chunk whenever a new observation arrives on ``.../obs`` and the model is free."""

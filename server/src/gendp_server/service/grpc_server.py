@@ -47,6 +47,12 @@ from gendp_protocols.rpc.convert import (
     observation_from_pb,
 )
 from gendp_protocols.rpc.status import error_details, error_metadata, status_of
+from gendp_server.service.grpc_security import (
+    IdentityGuard,
+    check_exposure,
+    grpc_listen_host,
+    server_credentials,
+)
 from gendp_server.service.logs import log_event
 from gendp_server.service.validation import check_observation
 from gendp_server.service.worker import Delivery, Job
@@ -110,22 +116,28 @@ class GrpcFrontend:
         self._lock = threading.Lock()
         self._sinks: set[_StreamSink] = set()
         self._accepting = True
+        self.guard = IdentityGuard(bound=st.grpc.mutual)
         self.set_state(server.state)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> int:
         """Bind and start serving; returns the bound port (``grpc_port: 0`` picks one)."""
         st = self.server.settings
-        address = f"{st.grpc_host}:{st.grpc_port}"
+        host = grpc_listen_host(st)
+        check_exposure(st, host)
+        address = f"{host}:{st.grpc_port}"
         try:
-            port = self._grpc.add_insecure_port(address)
+            if st.grpc.tls:
+                port = self._grpc.add_secure_port(address, server_credentials(st.grpc))
+            else:
+                port = self._grpc.add_insecure_port(address)
         except RuntimeError as e:
             raise OSError(f"grpc_port: cannot listen on {address}: {e}") from None
         if port == 0:
             raise OSError(f"grpc_port: cannot listen on {address} (in use?)")
         self._grpc.start()
         self.port = port
-        log_event(log, "grpc_listening", address=f"{st.grpc_host}:{port}")
+        log_event(log, "grpc_listening", address=f"{host}:{port}", mode=st.grpc.mode)
         return port
 
     def set_state(self, state: ServerState) -> None:
@@ -175,8 +187,15 @@ class GrpcFrontend:
     def _get_info(self, request: pb.GetInfoRequest, context: grpc.ServicerContext) -> pb.ServerInfo:
         return info_to_pb(self.server.info())
 
-    def _accept(self, payload: bytes, metadata_robot: str | None) -> tuple[Observation, float]:
-        """Parse, convert and check one observation; raises ProtocolError naming the field."""
+    def _accept(
+        self,
+        payload: bytes,
+        metadata_robot: str | None,
+        context: grpc.ServicerContext | None = None,
+    ) -> tuple[Observation, float]:
+        """Parse, convert and check one observation; raises ProtocolError naming the field.
+
+        ``metadata_robot`` is the call's robot id (:meth:`IdentityGuard.robot_of_call`)."""
         t = time.perf_counter()
         srv = self.server
         if srv.state != "ready" or not self._accepting or srv.worker is None:
@@ -190,6 +209,8 @@ class GrpcFrontend:
         except DecodeError as e:
             raise ProtocolError("payload", f"not a gendp.v1.Observation: {e}", MALFORMED) from None
         obs = observation_from_pb(msg, self.max_bytes)
+        if context is not None:
+            self.guard.check_observation_robot(context, metadata_robot, obs.robot_id)
         st = srv.settings
         check_observation(
             obs,
@@ -199,6 +220,7 @@ class GrpcFrontend:
             st.max_obs_age_s,
             st.allow_nan_depth,
         )
+        srv.claims.admit(obs.robot_id, "grpc")
         return obs, (time.perf_counter() - t) * 1e3
 
     def _reject(self, e: Exception, robot_id: str) -> Error:
@@ -221,7 +243,8 @@ class GrpcFrontend:
         self._count_received()
         srv = self.server
         try:
-            obs, decode_ms = self._accept(payload, robot)
+            robot = self.guard.robot_of_call(context, robot)
+            obs, decode_ms = self._accept(payload, robot, context)
         except Exception as e:
             _abort(context, self._reject(e, robot or ""))
         assert srv.registry is not None and srv.worker is not None
@@ -261,12 +284,16 @@ class GrpcFrontend:
         self, requests: Iterator[bytes], context: grpc.ServicerContext
     ) -> Iterator[pb.StreamReply]:
         robot = _metadata_robot(context)
+        try:
+            robot = self.guard.robot_of_call(context, robot)
+        except ProtocolError as e:
+            _abort(context, self._reject(e, robot or ""))
         sink = _StreamSink()
         with self._lock:
             self._sinks.add(sink)
         reader = threading.Thread(
             target=self._read_stream,
-            args=(requests, sink, robot),
+            args=(requests, sink, robot, context),
             name=f"gendp-grpc-read-{robot or 'any'}",
             daemon=True,
         )
@@ -284,14 +311,20 @@ class GrpcFrontend:
             sink.open = False
             self._forget(sink)
 
-    def _read_stream(self, requests: Iterator[bytes], sink: _StreamSink, robot: str | None) -> None:
+    def _read_stream(
+        self,
+        requests: Iterator[bytes],
+        sink: _StreamSink,
+        robot: str | None,
+        context: grpc.ServicerContext | None = None,
+    ) -> None:
         srv = self.server
         try:
             for payload in requests:
                 received = time.time_ns()
                 self._count_received()
                 try:
-                    obs, decode_ms = self._accept(payload, robot)
+                    obs, decode_ms = self._accept(payload, robot, context)
                 except Exception as e:
                     sink.send(pb.StreamReply(error=error_to_pb(self._reject(e, robot or ""))))
                     continue

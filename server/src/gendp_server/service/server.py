@@ -42,6 +42,7 @@ from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import Pipeline, PipelineSpec
 from gendp_server.service.replicas import OwnedInferenceWorker, ReplicaSet
 from gendp_server.service.sessions import SessionRegistry
+from gendp_server.service.transport_claims import TransportClaims
 from gendp_server.service.validation import check_observation
 from gendp_server.service.worker import InferenceWorker, Job
 
@@ -70,6 +71,8 @@ class PolicyServer:
         self.registry: SessionRegistry | None = None
         self.worker: InferenceWorker | None = None
         self._allowed = set(settings.robots) if settings.robots is not None else None
+        self.claims = TransportClaims(settings.session_idle_s)
+        """Which transport (zenoh or gRPC) holds each robot id: one at a time."""
         self.grpc: Any = None
         """The :class:`~gendp_server.service.grpc_server.GrpcFrontend` when gRPC is on."""
         self.replicas: ReplicaSet | None = None
@@ -326,6 +329,7 @@ class PolicyServer:
             self.settings.max_obs_age_s,
             self.settings.allow_nan_depth,
         )
+        self.claims.admit(robot_id, "zenoh")
         return obs, (time.perf_counter() - t) * 1e3
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
