@@ -84,8 +84,9 @@ def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path, capsys) -> None
     proprio = store.proprio(ep.index)
     assert actions.shape == (ep.length, 14) and proprio.shape == (ep.length, 14)
     assert np.ptp(actions[:, 0]) > 0.1  # the leader waist swung
-    # the puppet followed the leader while recording (50 Hz mirroring, one step behind)
-    assert np.abs(proprio[:, 0] - actions[:, 0]).max() < 0.06
+    # the puppet followed the leader while recording (50 Hz mirroring, one step behind plus
+    # the fake bus's transfer and 1 ms latency-timer time per read)
+    assert np.abs(proprio[:, 0] - actions[:, 0]).max() < 0.08
     times = store.capture_times(ep.index)
     assert np.all(np.diff(times) > 0)
     assert np.median(np.diff(times)) * 1e-9 == pytest.approx(0.1, abs=0.04)

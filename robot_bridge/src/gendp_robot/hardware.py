@@ -49,7 +49,7 @@ class Hardware:
         for a in self.config.arms:
             bus = DynamixelBus(a.puppet.port, a.puppet.baudrate, self.port_factory)
             puppets.append(
-                PuppetArm(a.name, bus, a.puppet, a.puppet_gripper, a.gripper_current_limit_ma)
+                PuppetArm(a.name, bus, a.puppet, a.puppet_gripper, a.gripper_goal_current_units)
             )
             if a.leader is not None:
                 lbus = DynamixelBus(a.leader.port, a.leader.baudrate, self.port_factory)
@@ -82,8 +82,10 @@ def real_hardware(config: RobotConfig) -> Hardware:
     return Hardware(config, RealSenseDriver(), dxl.PortHandler, load_calibration(config))
 
 
-def fake_network_for(config: RobotConfig) -> FakeDynamixelNetwork:
-    """One fake chain per configured port; puppets and leaders start at ``FAKE_START_RAD``."""
+def fake_network_for(config: RobotConfig, **chain_kw: float) -> FakeDynamixelNetwork:
+    """One fake chain per configured port (shadows included, servos mounted for the
+    configured drive modes); puppets and leaders start at ``FAKE_START_RAD``.
+    ``chain_kw`` goes to every :class:`FakeChain` (latency timer, drops)."""
     net = FakeDynamixelNetwork()
     for a in config.arms:
         for chain, gripper, leader in (
@@ -96,8 +98,16 @@ def fake_network_for(config: RobotConfig) -> FakeDynamixelNetwork:
                 FAKE_START_RAD, gripper.closed_rad + 0.5 * (gripper.open_rad - gripper.closed_rad)
             )
             servo_rad = (rad - np.asarray(chain.offsets_rad)) / np.asarray(chain.signs)
-            ticks = ct.rad_to_ticks(servo_rad).astype(float).tolist()
-            net.add_chain(chain.port, vx300s_chain(chain.ids, ticks, leader=leader))
+            ticks = (ct.rad_to_ticks(servo_rad) - np.asarray(chain.homing_offsets)).astype(float)
+            servos = vx300s_chain(
+                chain.ids,
+                ticks.tolist(),
+                leader=leader,
+                shadows=chain.shadows,
+                drive_modes=chain.drive_modes,
+                shadow_drive_modes=chain.shadow_drive_modes,
+            )
+            net.add_chain(chain.port, servos, **chain_kw)
     return net
 
 

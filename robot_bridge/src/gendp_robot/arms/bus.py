@@ -15,6 +15,7 @@ import dynamixel_sdk as dxl
 
 from gendp_robot.arms.control_table import (
     MODEL_NUMBER,
+    STATUS_ALERT,
     Register,
     to_signed,
     to_unsigned,
@@ -55,7 +56,9 @@ class DynamixelBus:
     def _check(self, what: str, result: int, error: int = 0) -> None:
         if result != dxl.COMM_SUCCESS:
             raise DynamixelError(f"{self.port_name}: {what}: {self._packet.getTxRxResult(result)}")
-        if error:
+        # The alert bit only says a hardware error is latched (read address 70); the data
+        # of the reply is valid, so it is not a failed transfer.
+        if error & ~STATUS_ALERT:
             raise DynamixelError(
                 f"{self.port_name}: {what}: {self._packet.getRxPacketError(error)}"
             )
@@ -113,6 +116,12 @@ class DynamixelBus:
                 group.addParam(i, list(raw.to_bytes(reg.size, "little")))
             result = group.txPacket()
         self._check(f"sync write address {reg.address} ids {list(values)}", result)
+
+    def reboot(self, servo_id: int) -> None:
+        """Reboot one servo: clears a latched hardware error; torque comes back off."""
+        with self._lock:
+            result, error = self._packet.reboot(self._port, servo_id)
+        self._check(f"reboot id {servo_id}", result, error)
 
     def models(self, ids: Iterable[int]) -> dict[int, int]:
         return {i: self.read(i, MODEL_NUMBER) for i in ids}

@@ -20,8 +20,10 @@ class Register:
 
 MODEL_NUMBER = Register(0, 2)
 ID = Register(7, 1)
+DRIVE_MODE = Register(10, 1)
 OPERATING_MODE = Register(11, 1)
 SECONDARY_ID = Register(12, 1)
+HOMING_OFFSET = Register(20, 4, signed=True)
 CURRENT_LIMIT = Register(38, 2)
 MAX_POSITION_LIMIT = Register(48, 4)
 MIN_POSITION_LIMIT = Register(52, 4)
@@ -37,6 +39,21 @@ PRESENT_VELOCITY = Register(128, 4, signed=True)
 PRESENT_POSITION = Register(132, 4, signed=True)
 PRESENT_INPUT_VOLTAGE = Register(144, 2)
 PRESENT_TEMPERATURE = Register(146, 1)
+
+DRIVE_MODE_REVERSE = 0x01
+DRIVE_MODE_TIME_BASED_PROFILE = 0x04
+SECONDARY_ID_NONE = 255
+
+# Hardware Error Status bits (address 70); a latched error turns torque off until a reboot.
+HARDWARE_ERRORS = {
+    0x01: "input voltage error",
+    0x04: "overheating",
+    0x08: "motor encoder error",
+    0x10: "electrical shock",
+    0x20: "overload",
+}
+STATUS_ALERT = 0x80
+"""Status packet error bit 7: the servo has a latched hardware error."""
 
 EEPROM_END = 64
 """Addresses below this are EEPROM: writable only with torque off."""
@@ -76,3 +93,16 @@ def to_signed(value: int, size: int) -> int:
     bits = 8 * size
     value = int(value) & ((1 << bits) - 1)
     return value - (1 << bits) if value >= 1 << (bits - 1) else value
+
+
+def register_name(reg: Register) -> str:
+    """``Register(70, 1)`` -> ``"HARDWARE_ERROR_STATUS"`` (for messages)."""
+    for name, value in globals().items():
+        if value is reg or (isinstance(value, Register) and value == reg):
+            return name
+    return f"address {reg.address}"
+
+
+def describe_hardware_error(bits: int) -> str:
+    names = [name for bit, name in HARDWARE_ERRORS.items() if bits & bit]
+    return ", ".join(names) or f"status {bits:#04x}"
