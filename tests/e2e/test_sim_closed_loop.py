@@ -43,7 +43,8 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
             result = run_policy_rollout(env, client, seed=0, split="train", max_steps=40)
         finally:
             client.close()
-    assert result.steps == 40
+    assert result.steps == 40 and not result.ended_early  # runs to its step limit
+    assert not result.success and result.steps_to_success is None
     assert result.chunks >= 2
     assert result.holds < result.steps
     ee = env.cell.arms[0].ee_pose()
@@ -57,5 +58,8 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
     assert cli.main(argv) == 0
     table = json.loads((out / "success.json").read_text())
     assert table["task"] == "insert_pencil" and table["episodes"] == 1
+    assert table["check"].startswith("strict") and table["success"]["n"] == 1
+    assert set(table["milestones"]) == set(env.task.milestones)
     assert (out / "rollouts.gif").stat().st_size > 0
-    assert "| instance |" in (out / "success.md").read_text()
+    md = (out / "success.md").read_text()
+    assert "| strict | 1 | 0 | 0% | 0-79% |" in md and "| gendp_criterion | 1 |" in md

@@ -153,3 +153,39 @@ def test_mug_hung_by_hand_and_released_is_success() -> None:
         sapien.Pose(pose(rot_z(0.0), T_tree[:3, 3] + [-0.12, 0, 0]).astype(np.float32))
     )
     assert not task.judge_end_state()
+
+
+def test_an_episode_ends_early_only_after_the_strict_check_held_at_rest() -> None:
+    """Rollout bookkeeping (the policy loop uses the same): GenDP's criterion and the
+    in-hole geometry while the pencil is still held never end an episode; after the
+    release it may end once the strict check held for EARLY_END_STEPS settled steps."""
+    from gendp_sim.rollout import RolloutResult, _EpisodeChecks, _hold_step
+    from gendp_sim.tasks.base import EARLY_END_STEPS
+
+    env = SimEnv("insert_pencil", render=False)
+    env.reset(2, "train")
+    checks = _EpisodeChecks(env)
+    script = env.task.expert()
+    step = 0
+    for action in itertools.islice(script, PENCIL_STEPS_BEFORE_RELEASE):
+        env.step(action, "ee_pose")
+        step += 1
+        checks.update(step)
+        assert not checks.may_end
+    assert checks.gendp and env.task.in_hole() and checks.streak == 0
+    for action in script:  # open and withdraw
+        env.step(action, "ee_pose")
+        step += 1
+        checks.update(step)
+    first = checks.streak_start
+    assert first is not None and first > PENCIL_STEPS_BEFORE_RELEASE
+    held = 0
+    while not checks.may_end:
+        _hold_step(env)
+        step += 1
+        held += 1
+        checks.update(step)
+        assert held <= EARLY_END_STEPS + 5
+    result = checks.finish(RolloutResult(2, "train", 2, False, step))
+    assert result.success and result.gendp_criterion
+    assert result.steps_to_success == first
