@@ -73,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="expert only: physics without cameras (no GIF), for measuring success cheaply",
     )
     e.add_argument("--workers", type=int, default=1, help="expert only: parallel processes")
+
+    g = sub.add_parser("gallery", help="PNG grid of train and unseen instances, one camera")
+    g.add_argument("--task", required=True, choices=sorted(TASKS))
+    g.add_argument("--out", required=True)
+    g.add_argument("--cols", type=int, default=6)
+    g.add_argument("--rows-per-split", type=int, default=2)
     return parser
 
 
@@ -205,6 +211,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "collect":
         return _collect(args)
+    if args.command == "gallery":
+        from gendp_sim.gallery import write_gallery
+
+        path = write_gallery(
+            args.task, Path(args.out), rows_per_split=args.rows_per_split, cols=args.cols
+        )
+        print(path)
+        return 0
     if args.command == "run":
         return _report(args, _rollouts(args, "server"), None)
     default = f"reports/sim/{args.task}-{args.split}-{args.policy}"
