@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 from gendp_protocols.messages import ActionChunk
+from gendp_robot.config import SLEEP_POSE_RAD
 from gendp_robot.estop import EStop
 from gendp_robot.runner import build_executor, wait_for
 
@@ -118,41 +119,103 @@ def test_lost_server_holds_mid_chunk(executor) -> None:
     assert executor.scheduler.num_chunks == 0  # chunks of a lost server are dropped
 
 
-def test_estop_signal_holds_then_disables_torque(executor, rig) -> None:
+def at_sleep(q: np.ndarray, tol: float = 0.06) -> bool:
+    sleep = np.asarray(SLEEP_POSE_RAD)
+    return bool(np.all(np.abs(q.reshape(-1, 7)[:, :6] - sleep) <= tol))
+
+
+def watch(executor, stop_when, timeout_s: float = 20.0) -> list[tuple[float, np.ndarray, bool]]:
+    """(time, present state, torque on) samples until ``stop_when()``."""
+    samples = []
+    deadline = time.monotonic() + timeout_s
+    while not stop_when() and time.monotonic() < deadline:
+        samples.append((time.monotonic(), executor.present_state(), not executor.torque_disabled))
+        time.sleep(0.05)
+    samples.append((time.monotonic(), executor.present_state(), not executor.torque_disabled))
+    return samples
+
+
+def test_estop_signal_moves_to_sleep_pose_then_disables_torque(executor, rig) -> None:
     estop = executor.estop
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGUSR1)}
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)}
     try:
         estop.install_signal_handlers()
         q0 = executor.present_state()
+        assert not at_sleep(q0)
         assert executor.admit_now(make_chunk(q0, np.linspace(0.02, 0.3, 15)))
         time.sleep(0.2)
         os.kill(os.getpid(), signal.SIGUSR1)
         assert wait_for(lambda: estop.triggered, 1.0)
-        assert estop.reason == "signal SIGUSR1"
-        t_stop = time.monotonic()
-        assert wait_for(lambda: executor.torque_disabled, 2.0)
-        assert time.monotonic() - t_stop >= estop.hold_s * 0.8  # held first
+        assert estop.reason == "signal SIGUSR1" and not estop.hard
+        samples = watch(executor, lambda: executor.torque_disabled)
+        assert executor.torque_disabled, "the safe stop never reached the sleep pose"
+        # Torque was on the whole way; it went off only once the arms rested in sleep.
+        assert all(on for _, _, on in samples[:-1])
+        assert at_sleep(samples[-1][1])
+        assert not rig.puppet_torque().any()  # read back from the servos
+        # Bounded speed: no joint faster than the stop speed (plus servo lag and sampling).
+        speed = executor.stopper.step_rad * 50.0
+        for (t0, a, _), (t1, b, _) in zip(samples, samples[1:]):
+            assert np.abs(b - a).max() <= speed * (t1 - t0) + 0.05
         executor.join(1.0)
         assert not executor.running
-        assert not rig.puppet_torque().any()  # read back from the servos
-        held = executor.command.copy()
-        assert held[0] - q0[0] < 0.15
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
 
 
-def test_bus_errors_skip_ticks_then_trigger_estop(executor, fake_hw, rig) -> None:
+def test_second_stop_is_a_hard_stop(executor, rig) -> None:
+    estop = executor.estop
+    estop.trigger("key x")
+    time.sleep(0.5)
+    assert not executor.torque_disabled  # the safe stop is moving the arms
+    estop.trigger("key x")
+    assert estop.hard
+    assert wait_for(lambda: executor.torque_disabled, 1.0)
+    assert not at_sleep(executor.present_state())  # torque off where the arm was
+    assert not rig.puppet_torque().any()
+
+
+def test_bus_errors_skip_ticks_then_safe_stop(executor, fake_hw, rig) -> None:
     # rig's fake chains belong to fake_hw's network
     chain = fake_hw.fake_network.chains[fake_hw.config.arms[0].puppet.port]
-    chain.drop_replies = 2  # two lost status packets: two failed sync reads
+    chain.drop_replies = 2  # two lost status packets: a read and its retry
     assert wait_for(lambda: executor.bus_errors >= 1, 1.0)
     time.sleep(0.2)
     assert executor.running and not executor.estop.triggered
     assert executor.refusals.snapshot()["bus_error"] >= 1
     chain.drop_replies = 10_000  # the cable is gone
     assert wait_for(lambda: executor.estop.triggered, 5.0)
-    assert "bus errors in a row" in executor.estop.reason
-    assert wait_for(lambda: executor.torque_disabled, 5.0)
-    chain.drop_replies = 0
+    assert "bus errors in a row" in executor.estop.reason and not executor.estop.hard
+    time.sleep(0.5)
+    assert not executor.torque_disabled  # never torque off without knowing where the arm is
+    chain.drop_replies = 0  # the cable is back: the safe stop finishes
+    assert wait_for(lambda: executor.torque_disabled, 20.0)
+    assert at_sleep(executor.present_state())
     assert not rig.puppet_torque().any()
+
+
+@pytest.mark.parametrize("drop", [0.01, 0.05])
+def test_random_drops_never_stop_execution(fake_cfg, rig, fake_hw, drop: float) -> None:
+    for chain in fake_hw.fake_network.chains.values():
+        chain.drop_probability = drop
+    ex = build_executor(fake_cfg, rig, BASES, EStop())
+    ex.start()
+    try:
+        q0 = ex.present_state()
+        assert ex.admit_now(make_chunk(q0, np.linspace(0.02, 0.16, 8)))
+        time.sleep(1.5)
+        assert ex.running and not ex.estop.triggered
+        assert abs(ex.present_state()[0] - (q0[0] + 0.16)) < 0.02
+    finally:
+        ex.stop()
+
+
+def test_overload_stops_the_run_naming_the_motor(executor, fake_hw) -> None:
+    arm = fake_hw.config.arms[1]
+    elbow = fake_hw.fake_network.chains[arm.puppet.port].servos[arm.puppet.ids[2]]
+    elbow.latch_error(0x20)
+    assert wait_for(lambda: executor.hardware_fault is not None, 3.0)
+    assert "right puppet id 4 (elbow): overload" in executor.hardware_fault
+    assert "power-cycle" in executor.hardware_fault
+    assert executor.estop.triggered and "overload" in executor.estop.reason

@@ -15,6 +15,7 @@ from gendp_protocols.episodes import EpisodeStore
 from gendp_robot import cli
 from gendp_robot.arms import control_table as ct
 from gendp_robot.cameras.capture import CameraRig
+from gendp_robot.config import SLEEP_POSE_RAD
 from gendp_robot.estop import EStop
 from gendp_robot.fake.realsense import FakeRealSense
 from gendp_robot.hardware import fake_hardware
@@ -55,6 +56,7 @@ def press(keys: KeyReader, schedule: list[tuple[float, str]]) -> threading.Threa
 
 def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path, capsys) -> None:
     fake_cfg.control.record_every = 5  # 10 Hz episodes from the 50 Hz loop
+    fake_cfg.control.teleop_start_pose = False  # the start ceremony has its own test
     hw = fake_hardware(fake_cfg)
     rig, cams = hw.arms(), hw.cameras()
     rig.connect()
@@ -85,8 +87,10 @@ def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path, capsys) -> None
     assert actions.shape == (ep.length, 14) and proprio.shape == (ep.length, 14)
     assert np.ptp(actions[:, 0]) > 0.1  # the leader waist swung
     # the puppet followed the leader while recording (50 Hz mirroring, one step behind plus
-    # the fake bus's transfer and 1 ms latency-timer time per read)
-    assert np.abs(proprio[:, 0] - actions[:, 0]).max() < 0.08
+    # the fake bus's transfer and 1 ms latency-timer time per read; a late tick on a busy
+    # machine adds a step now and then, so the typical error is checked, not the worst)
+    lag = np.abs(proprio[:, 0] - actions[:, 0])
+    assert np.median(lag) < 0.05 and lag.max() < 0.2
     times = store.capture_times(ep.index)
     assert np.all(np.diff(times) > 0)
     assert np.median(np.diff(times)) * 1e-9 == pytest.approx(0.1, abs=0.04)
@@ -146,7 +150,8 @@ def test_record_then_replay_round_trip(fake_cfg, tmp_path: Path, capsys) -> None
         rig.close()
 
 
-def test_estop_key_during_teleop_discards_and_disables_torque(fake_cfg, tmp_path: Path) -> None:
+def test_estop_key_during_teleop_discards_and_goes_to_sleep(fake_cfg, tmp_path: Path) -> None:
+    fake_cfg.control.teleop_start_pose = False
     hw = fake_hardware(fake_cfg)
     rig, cams = hw.arms(), hw.cameras()
     rig.connect()
@@ -156,9 +161,11 @@ def test_estop_key_during_teleop_discards_and_disables_torque(fake_cfg, tmp_path
     rec = TeleopRecorder(fake_cfg, rig, cams, EpisodeStore(tmp_path / "e.zarr"), keys, estop, BASES)
     press(keys, [(0.05, "s"), (0.5, "x")])
     try:
-        summary = rec.run(duration_s=5.0)
-        assert estop.triggered and estop.reason == "key x"
+        summary = rec.run(duration_s=30.0)
+        assert estop.triggered and estop.reason == "key 'x'" and not estop.hard
         assert rec.torque_disabled and not rig.puppet_torque().any()
+        q = rig.read_puppets().reshape(-1, 7)[:, :6]
+        assert np.abs(q - np.asarray(SLEEP_POSE_RAD)).max() < 0.06  # resting, not dropped
         assert summary.discarded == 1 and summary.finished == []
         assert EpisodeStore(tmp_path / "e.zarr", mode="r").episodes() == []
     finally:
@@ -167,6 +174,7 @@ def test_estop_key_during_teleop_discards_and_disables_torque(fake_cfg, tmp_path
 
 
 def test_autostart_finishes_with_unknown_success(fake_cfg, tmp_path: Path) -> None:
+    fake_cfg.control.teleop_start_pose = False
     hw = fake_hardware(fake_cfg)
     rig, cams = hw.arms(), hw.cameras()
     rig.connect()

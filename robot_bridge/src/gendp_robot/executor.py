@@ -6,9 +6,12 @@ client's :class:`~gendp_client.scheduling.ActionScheduler`. Every control tick r
 puppets, asks the scheduler for the action at that time (linear interpolation between
 chunk steps), clamps it (:class:`~gendp_robot.safety.CommandLimiter`) and writes it.
 No chunk, a stale or expired chunk, or a lost server: the arms hold their last command.
-Emergency stop: hold for ``estop.hold_s``, then torque off, then the loop ends.
-A failed bus transfer is counted and the tick skipped (the servos hold their last goal);
-``max_consecutive_bus_errors`` in a row trigger the emergency stop.
+Emergency stop (:mod:`gendp_robot.estop`): the safe stop moves the arms to their sleep
+pose and turns torque off there; a hard stop turns torque off at once.
+A failed read is retried, then counted and the last command held (the servos keep their
+goal); ``max_consecutive_bus_errors`` in a row request the safe stop. Every
+``hardware_error_poll_every`` ticks and after a failed read the servos' Hardware Error
+Status is read; a latched error stops the run naming the motor (``hardware_fault``).
 """
 
 from __future__ import annotations
@@ -26,9 +29,11 @@ from gendp_protocols.messages import ActionChunk
 
 from gendp_robot.arms.bus import DynamixelError
 from gendp_robot.arms.rig import ArmRig
+from gendp_robot.config import ControlConfig, SafetyConfig
 from gendp_robot.control_loop import RateLoop
 from gendp_robot.estop import EStop
 from gendp_robot.safety import ChunkGate, CommandLimiter, RefusalLog
+from gendp_robot.stopping import BusGuard, HardwareErrorPoller, StopSequence
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +52,11 @@ class SafeExecutor:
         rate_hz: float = 50.0,
         server_alive: Callable[[], bool] | None = None,
         horizon: int | None = None,
-        max_consecutive_bus_errors: int = 10,
+        control: ControlConfig | None = None,
+        safety: SafetyConfig | None = None,
     ) -> None:
+        control = control or ControlConfig(rate_hz=rate_hz)
+        safety = safety or SafetyConfig()
         self.rig = rig
         self.scheduler = scheduler
         self.gate = gate
@@ -59,8 +67,6 @@ class SafeExecutor:
         self.horizon = horizon
         self.loop = RateLoop(rate_hz, self._tick)
         self.command: np.ndarray | None = None
-        self.torque_disabled = False
-        self._estop_seen_ns: int | None = None
         self._state_lock = threading.Lock()
         self._history: deque[tuple[int, np.ndarray]] = deque(maxlen=100)
         self._inbox: queue.Queue[ActionChunk | None] = queue.Queue()
@@ -68,9 +74,24 @@ class SafeExecutor:
         self._thread: threading.Thread | None = None
         self.admitted = 0
         self.executed_ticks = 0
-        self.bus_errors = 0
-        self._consecutive_bus_errors = 0
-        self.max_consecutive_bus_errors = max_consecutive_bus_errors
+        self.guard = BusGuard(
+            estop, refusals, control.bus_read_retries, control.max_consecutive_bus_errors
+        )
+        self.poller = HardwareErrorPoller(rig.puppets, estop, control.hardware_error_poll_every)
+        self.stopper = StopSequence(rig, estop, safety, rate_hz, refusals)
+        self.paused: str | None = None  # e.g. a stalled camera: hold until cleared
+
+    @property
+    def bus_errors(self) -> int:
+        return self.guard.errors
+
+    @property
+    def torque_disabled(self) -> bool:
+        return self.stopper.torque_disabled
+
+    @property
+    def hardware_fault(self) -> str | None:
+        return self.poller.fault
 
     # ------------------------------------------------------------------ chunks
     def submit(self, chunk: ActionChunk) -> None:
@@ -121,42 +142,38 @@ class SafeExecutor:
             return min(self._history, key=lambda h: abs(h[0] - t_ns))[1].copy()
 
     # ------------------------------------------------------------------ loop
-    def _read_arms(self) -> np.ndarray | None:
-        """Present state, or None after a bus error (counted; too many in a row: e-stop)."""
-        try:
-            q = self.rig.read_puppets()
-        except DynamixelError as e:
-            self.bus_errors += 1
-            self._consecutive_bus_errors += 1
-            self.refusals.refuse("bus_error", str(e))
-            if self._consecutive_bus_errors >= self.max_consecutive_bus_errors:
-                self.estop.trigger(f"{self._consecutive_bus_errors} bus errors in a row ({e})")
-            return None
-        self._consecutive_bus_errors = 0
-        return q
-
     def _write(self, q: np.ndarray) -> None:
         try:
             self.rig.write_puppets(q)
         except DynamixelError as e:
-            self.bus_errors += 1
+            self.guard.errors += 1
             self.refusals.refuse("bus_error", str(e))
 
     def _tick(self, t_ns: int, k: int) -> bool:
-        q = self._read_arms()
-        if q is None:
-            if self.estop.triggered and self.command is not None:
-                return self._estop_tick(t_ns)
-            return True  # the servos keep holding their last goal on their own
-        with self._state_lock:
-            self._history.append((t_ns, q))
+        q = self.guard.read(self.rig.read_puppets)
+        self.poller.tick(k, self.guard)
+        if q is not None:
+            with self._state_lock:
+                self._history.append((t_ns, q))
         if self.command is None:
+            if q is None:
+                return True  # nothing commanded yet: the servos hold on their own
             self.command = q.copy()  # hold where the arm is
         if self.estop.triggered:
-            return self._estop_tick(t_ns)
+            if self.stopper.started_ns is None:
+                self.scheduler.reset()
+            self.command, keep_going = self.stopper.tick(t_ns, self.command, q)
+            return keep_going
+        if q is None:
+            self._write(self.command)  # a missed reading: hold the last command
+            return True
         if self.server_alive is not None and not self.server_alive():
             self.scheduler.reset()
             self.refusals.hold("server_lost")
+            self._write(self.command)
+            return True
+        if self.paused is not None:
+            self.refusals.hold(self.paused)
             self._write(self.command)
             return True
         target = self.scheduler.action_at(t_ns)
@@ -169,24 +186,6 @@ class SafeExecutor:
             self.command = result.command
             self.executed_ticks += 1
             self.refusals.moving()
-        self._write(self.command)
-        return True
-
-    def _estop_tick(self, t_ns: int) -> bool:
-        """Hold for ``estop.hold_s``, then torque off (retried until the bus takes it)."""
-        if self._estop_seen_ns is None:
-            self._estop_seen_ns = t_ns
-            self.scheduler.reset()
-        if (t_ns - self._estop_seen_ns) * 1e-9 >= self.estop.hold_s:
-            try:
-                self.rig.set_puppet_torque(False)
-            except DynamixelError as e:
-                self.refusals.refuse("bus_error", f"torque off failed, retrying: {e}")
-                return True
-            self.torque_disabled = True
-            log.error("emergency stop (%s): torque disabled", self.estop.reason)
-            return False
-        self.refusals.hold("estop")
         self._write(self.command)
         return True
 

@@ -55,12 +55,14 @@ def build_executor(
         rig,
         scheduler,
         ChunkGate(config.safety, T_world_base, refusals),
-        CommandLimiter(config.safety, len(config.arms)),
+        CommandLimiter(config.safety, len(config.arms), T_world_base),
         refusals,
         estop,
         rate_hz=config.control.rate_hz,
         server_alive=server_alive,
         horizon=horizon,
+        control=config.control,
+        safety=config.safety,
     )
 
 
@@ -168,8 +170,8 @@ class PolicyRunner:
                     self.observations += 1
                 next_t += interval
                 time.sleep(max(next_t - time.monotonic(), 0.0))
-            if self.estop.triggered:
-                self.executor.join(self.estop.hold_s + 2.0)
+            while self.estop.triggered and self.executor.running:
+                self.executor.join(0.5)  # the safe stop (a second stop makes it hard)
         finally:
             self.client.on_chunk = None
             self.client.on_error = None

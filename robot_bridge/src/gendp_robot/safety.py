@@ -5,7 +5,11 @@
   step is refused), and IK failure for "ee_pose" chunks. Admitted chunks come out in the
   ALOHA joint layout, so the control loop only ever interpolates joints.
 - :class:`CommandLimiter` clamps every 50 Hz command: joint limits (vx300s, less a margin),
-  gripper to [0, 1], and the largest change per control step.
+  gripper to [0, 1], the largest change per control step, and the workspace: an arm whose
+  end effector (forward kinematics of the command) would leave the world-frame box
+  ``safety.workspace_min_m .. workspace_max_m`` (its z min is the table height plus a
+  clearance) holds its joints, unless the step brings it back toward the box.
+  :class:`ChunkGate` refuses chunks with a step outside the box (after IK for "ee_pose").
 - :class:`RefusalLog` counts every refusal and clamp by reason and logs it.
 
 Layouts: joints (J,) = per arm 6 joint radians + normalized gripper, J = 7 * arms.
@@ -98,6 +102,8 @@ class ChunkGate:
 
     def __init__(self, safety: SafetyConfig, T_world_base: np.ndarray, refusals: RefusalLog):
         self.max_jump = safety.max_ee_jump_m
+        self.box_lo = np.asarray(safety.workspace_min_m, dtype=np.float64)
+        self.box_hi = np.asarray(safety.workspace_max_m, dtype=np.float64)
         self.T_world_base = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         self.T_base_world = np.linalg.inv(self.T_world_base)
         self.arms = len(self.T_world_base)
@@ -146,6 +152,16 @@ class ChunkGate:
         else:
             joints = chunk.actions.astype(np.float64)
             ee = ee_positions_from_joints(joints, self.T_world_base)
+        outside = np.any((ee < self.box_lo) | (ee > self.box_hi), axis=-1)  # (H, A)
+        if outside.any():
+            step, arm = (int(v) for v in np.argwhere(outside)[0])
+            self.refusals.refuse(
+                "workspace",
+                f"chunk obs_seq {chunk.obs_seq}: arm {arm} step {step} end effector at "
+                f"{np.round(ee[step, arm], 3).tolist()} m is outside the workspace box "
+                f"{self.box_lo.tolist()} .. {self.box_hi.tolist()}",
+            )
+            return None
         ee_now = ee_positions_from_joints(q_now, self.T_world_base)
         path = np.concatenate([ee_now[None], ee], axis=0)  # (H+1, A, 3)
         jumps = np.linalg.norm(np.diff(path, axis=0), axis=-1)  # (H, A)
@@ -169,16 +185,28 @@ class LimitResult:
     clamped: list[str]
 
 
-class CommandLimiter:
-    """Clamps a joint command to the joint limits and to a maximum change per control step."""
+def _box_violation(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(..., 3) positions -> (...,) metres outside the box (0 inside)."""
+    return np.sum(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0), axis=-1)
 
-    def __init__(self, safety: SafetyConfig, arms: int) -> None:
+
+class CommandLimiter:
+    """Clamps a joint command to the joint limits, a maximum change per control step and
+    (with ``T_world_base`` (A, 4, 4)) the workspace box."""
+
+    def __init__(
+        self, safety: SafetyConfig, arms: int, T_world_base: np.ndarray | None = None
+    ) -> None:
         lo = vx300s.JOINT_LIMITS[:, 0] + safety.joint_limit_margin_rad
         hi = vx300s.JOINT_LIMITS[:, 1] - safety.joint_limit_margin_rad
         self.lower = np.tile(np.append(lo, 0.0), arms)
         self.upper = np.tile(np.append(hi, 1.0), arms)
         step = np.append(np.full(6, safety.max_joint_step_rad), safety.max_gripper_step)
         self.max_step = np.tile(step, arms)
+        self.arms = arms
+        self.T_world_base = None if T_world_base is None else np.asarray(T_world_base, float)
+        self.box_lo = np.asarray(safety.workspace_min_m, dtype=np.float64)
+        self.box_hi = np.asarray(safety.workspace_max_m, dtype=np.float64)
 
     def limit(self, target: np.ndarray, previous: np.ndarray) -> LimitResult:
         """``target`` and ``previous`` command (J,) -> the command to send and what was clamped."""
@@ -190,4 +218,20 @@ class CommandLimiter:
         capped = np.clip(delta, -self.max_step, self.max_step)
         if np.any(capped != delta):
             clamped.append("max_joint_step")
-        return LimitResult(command=previous + capped, clamped=clamped)
+        cmd = previous + capped
+        if self.T_world_base is not None:
+            new = _box_violation(
+                ee_positions_from_joints(cmd, self.T_world_base), self.box_lo, self.box_hi
+            )
+            if np.any(new > 0):
+                old = _box_violation(
+                    ee_positions_from_joints(previous, self.T_world_base), self.box_lo, self.box_hi
+                )
+                hold = (new > 0) & (new >= old - 1e-9)
+                if hold.any():
+                    per_arm = cmd.reshape(self.arms, ARM_DIM)
+                    prev_arm = np.asarray(previous).reshape(self.arms, ARM_DIM)
+                    per_arm[hold, :6] = prev_arm[hold, :6]
+                    cmd = per_arm.reshape(-1)
+                    clamped.append("workspace")
+        return LimitResult(command=cmd, clamped=clamped)

@@ -1,7 +1,14 @@
 """Teleoperated recording: leaders drive the puppets at 50 Hz; episodes go to the episode store.
 
+Start (ALOHA's): puppets and leaders move to the start pose at a bounded speed, the
+leaders go limp, and the puppets follow only once the operator closes every leader gripper.
+
 Keys: ``s`` start an episode (or stop it: success), ``f`` stop and mark it failed, ``d``
-discard it, ``x`` emergency stop, ``q`` quit (an open episode is discarded).
+discard it, ``x`` or space: safe stop (a second press: hard stop), ``q`` quit (an open
+episode is discarded). A dropped status packet is retried and the last command held;
+only ``max_consecutive_bus_errors`` misses in a row stop the session. A recorded leader
+gripper outside [0, 1] by more than ``safety.gripper_range_margin`` discards the episode
+(the gripper mapping is wrong: run ``gendp-robot calibrate-grippers``).
 Every ``record_every`` control periods (by time) the newest camera frames, the puppet state and the
 leader command (the action, ALOHA convention) are appended; the writes run on a writer
 thread so a slow disk never stalls the control loop.
@@ -19,14 +26,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from gendp_protocols.episodes import EpisodeStore, EpisodeWriter
 
+from gendp_robot.arms.bus import DynamixelError
 from gendp_robot.arms.rig import ArmRig
 from gendp_robot.cameras.capture import CameraRig
-from gendp_robot.config import RobotConfig
+from gendp_robot.config import START_POSE_RAD, RobotConfig
 from gendp_robot.control_loop import RateLoop
 from gendp_robot.estop import EStop
 from gendp_robot.keys import KeyReader
 from gendp_robot.observation import make_observation
 from gendp_robot.safety import CommandLimiter, RefusalLog
+from gendp_robot.stopping import BusGuard, HardwareErrorPoller, StopSequence
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +45,7 @@ class RecordingSummary:
     finished: list[tuple[str, bool | None]] = field(default_factory=list)  # (id, success)
     discarded: int = 0
     steps: int = 0
+    out_of_range: list[str] = field(default_factory=list)  # why episodes were refused
 
 
 class _WriterThread:
@@ -91,7 +101,7 @@ class TeleopRecorder:
         self.T_world_base = T_world_base
         self.task = task
         self.refusals = RefusalLog()
-        self.limiter = CommandLimiter(config.safety, len(config.arms))
+        self.limiter = CommandLimiter(config.safety, len(config.arms), T_world_base)
         self.loop = RateLoop(config.control.rate_hz, self._tick)
         self.summary = RecordingSummary()
         self._writer_thread = _WriterThread()
@@ -101,8 +111,28 @@ class TeleopRecorder:
         self._record_period_ns = round(1e9 * config.control.record_every / config.control.rate_hz)
         self._next_record_ns = 0
         self._command: np.ndarray | None = None
-        self._estop_seen_ns: int | None = None
-        self.torque_disabled = False
+        c = config.control
+        self.guard = BusGuard(
+            estop, self.refusals, c.bus_read_retries, c.max_consecutive_bus_errors
+        )
+        self.poller = HardwareErrorPoller(
+            rig.puppets + rig.leaders, estop, c.hardware_error_poll_every
+        )
+        self.stopper = StopSequence(rig, estop, config.safety, c.rate_hz, self.refusals)
+        self.phase = "start_pose" if c.teleop_start_pose else "follow"
+        self._leader_command: np.ndarray | None = None
+        self._settle_ticks = 0
+        self._start_step = config.safety.stop_speed_rad_s / c.rate_hz
+        self._start_pose = np.tile(np.append(np.asarray(START_POSE_RAD), 0.0), len(config.arms))
+        self._margin = config.safety.gripper_range_margin
+
+    @property
+    def torque_disabled(self) -> bool:
+        return self.stopper.torque_disabled
+
+    @property
+    def hardware_fault(self) -> str | None:
+        return self.poller.fault
 
     @property
     def recording(self) -> bool:
@@ -160,44 +190,114 @@ class TeleopRecorder:
             self.stop_episode(False)
         elif key == "d":
             self.discard_episode()
-        elif key == "x":
-            self.estop.trigger("key x")
+        elif key in ("x", " "):
+            self.estop.trigger(f"key {key!r}")
         elif key == "q":
             self.discard_episode()
             return False
         return True
 
     # --------------------------------------------------------------- loop
+    def _write(self, command: np.ndarray) -> None:
+        try:
+            self.rig.write_puppets(command)
+        except DynamixelError as e:
+            self.refusals.refuse("bus_error", str(e))
+
+    def _towards(self, command: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """One bounded step of the 6 joints per arm toward ``target`` (grippers stay)."""
+        delta = np.clip(target - command, -self._start_step, self._start_step)
+        delta.reshape(-1, 7)[:, 6] = 0.0
+        return command + delta
+
+    def _start_pose_tick(self, leader: np.ndarray | None) -> bool:
+        """Puppets and leaders (torque on) to the start pose; then the leaders go limp."""
+        if self._leader_command is None:
+            if leader is None:
+                self._write(self._command)
+                return True
+            self.rig.set_leader_torque(True)
+            self._leader_command = leader.copy()
+            log.info("teleop: moving puppets and leaders to the start pose")
+        target = self._start_pose.copy()
+        target.reshape(-1, 7)[:, 6] = self._command.reshape(-1, 7)[:, 6]
+        self._command = self._towards(self._command, target)
+        lead_target = self._start_pose.copy()
+        lead_target.reshape(-1, 7)[:, 6] = self._leader_command.reshape(-1, 7)[:, 6]
+        self._leader_command = self._towards(self._leader_command, lead_target)
+        self._write(self._command)
+        try:
+            self.rig.write_leaders(self._leader_command)
+        except DynamixelError as e:
+            self.refusals.refuse("bus_error", str(e))
+        arrived = np.abs(self._command - target).max() < 1e-9 and (
+            np.abs(self._leader_command - lead_target).max() < 1e-9
+        )
+        self._settle_ticks = self._settle_ticks + 1 if arrived else 0
+        if self._settle_ticks >= round(0.3 * self.config.control.rate_hz):
+            self.rig.set_leader_torque(False)
+            self.phase = "wait_grip"
+            log.info("teleop: at the start pose; close the leader grippers to start")
+        return True
+
+    def _check_grippers(self, leader: np.ndarray) -> str | None:
+        grippers = leader.reshape(-1, 7)[:, 6]
+        for arm, g in zip(self.config.arms, grippers):
+            if g < -self._margin or g > 1.0 + self._margin:
+                return (
+                    f"arm {arm.name}: leader gripper reads {g:.2f} (normalized, 0 closed .. 1 "
+                    f"open): the gripper limits in the robot config do not fit this leader. "
+                    f"Run `gendp-robot --config ROBOT.yaml calibrate-grippers` (or set preset "
+                    f"aloha1 / aloha2)"
+                )
+        return None
+
     def _tick(self, t_ns: int, k: int) -> bool:
         if self._writer_thread.error is not None:
             raise RuntimeError("episode writer failed") from self._writer_thread.error
         while (key := self.keys.get()) is not None:
             if not self._handle_key(key):
                 return False
-        puppet = self.rig.read_puppets()
+        puppet = self.guard.read(self.rig.read_puppets)
+        self.poller.tick(k, self.guard)
         if self._command is None:
+            if puppet is None:
+                return True
             self._command = puppet.copy()
         if self.estop.triggered:
             self.discard_episode()
-            if self._estop_seen_ns is None:
-                self._estop_seen_ns = t_ns
-            if (t_ns - self._estop_seen_ns) * 1e-9 >= self.estop.hold_s:
-                self.rig.set_puppet_torque(False)
-                self.torque_disabled = True
-                return False
-            self.rig.write_puppets(self._command)
+            self._command, keep_going = self.stopper.tick(t_ns, self._command, puppet)
+            return keep_going
+        leader = self.guard.read(self.rig.read_leaders)
+        if self.phase == "start_pose":
+            return self._start_pose_tick(leader)
+        if leader is None or puppet is None:
+            self._write(self._command)  # a missed reading: hold the last command
             return True
-        leader = self.rig.read_leaders()
+        if self.phase == "wait_grip":
+            self._write(self._command)
+            if np.all(leader.reshape(-1, 7)[:, 6] < self.config.control.teleop_grip_to_start):
+                self.phase = "follow"
+                log.info("teleop: leader grippers closed, the puppets follow")
+            return True
         result = self.limiter.limit(leader, self._command)
         for reason in result.clamped:
             self.refusals.clamp(reason, f"teleop tick {k}")
         self._command = result.command
-        self.rig.write_puppets(self._command)
+        self._write(self._command)
         if self._episode is not None and t_ns >= self._next_record_ns:
+            problem = self._check_grippers(leader)
+            if problem is not None:
+                log.error("episode %s refused: %s", self._episode_id, problem)
+                self.summary.out_of_range.append(problem)
+                self.discard_episode()
+                return True
             # On time, not on tick count: a skipped (overrun) tick must not drop a frame.
             self._next_record_ns += self._record_period_ns
             if self._next_record_ns <= t_ns:
                 self._next_record_ns = t_ns + self._record_period_ns
+            action = leader.copy()
+            action.reshape(-1, 7)[:, 6] = np.clip(action.reshape(-1, 7)[:, 6], 0.0, 1.0)
             obs = make_observation(
                 self.config.robot_id,
                 self._episode_id,
@@ -205,9 +305,9 @@ class TeleopRecorder:
                 self.cameras.frames(),
                 puppet,
                 self.T_world_base,
-                demo_action=leader,
+                demo_action=action,
             )
-            self._writer_thread.submit(self._episode.append, obs, leader.astype(np.float32))
+            self._writer_thread.submit(self._episode.append, obs, action.astype(np.float32))
             self._seq += 1
             self.summary.steps += 1
         return True

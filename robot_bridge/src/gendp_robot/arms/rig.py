@@ -41,6 +41,18 @@ class ArmRig:
         for arm, qa in zip(self.puppets, q):
             arm.write_goal(qa)
 
+    def write_leaders(self, q: np.ndarray) -> None:
+        """(7A,) leader goal state (only used while they move to the start pose)."""
+        q = np.asarray(q, dtype=np.float64).reshape(len(self.leaders), 7)
+        for arm, qa in zip(self.leaders, q):
+            arm.write_goal(qa)
+
+    def set_leader_torque(self, enabled: bool) -> None:
+        for arm in self.leaders:
+            if enabled:
+                arm.hold_present()
+            arm.set_torque(enabled)
+
     def set_puppet_torque(self, enabled: bool) -> None:
         for arm in self.puppets:
             arm.set_torque(enabled)
