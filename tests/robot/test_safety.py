@@ -123,3 +123,79 @@ def test_every_clamp_counted_but_logged_at_most_once_per_interval(caplog) -> Non
     assert refusals.snapshot() == {"max_joint_step": 100, "hold_stale": 2}
     assert caplog.text.count("clamped (max_joint_step)") == 1
     assert caplog.text.count("holding the arm: stale") == 1
+
+
+TABLE = SafetyConfig().workspace_min_m[2]
+
+
+@pytest.mark.parametrize("arm", [0, 1])
+@pytest.mark.parametrize("joint", range(6))
+def test_limiter_joint_limits_on_every_arm_and_joint(arm: int, joint: int) -> None:
+    safety = SafetyConfig()
+    lim = CommandLimiter(safety, arms=2)
+    lo, hi = vx300s.JOINT_LIMITS[joint]
+    for beyond, edge in (
+        (hi + 1.0, hi - safety.joint_limit_margin_rad),
+        (lo - 1.0, lo + safety.joint_limit_margin_rad),
+    ):
+        cmd = Q0.copy()
+        target = Q0.copy()
+        target[arm * 7 + joint] = beyond
+        for _ in range(400):
+            cmd = lim.limit(target, cmd).command
+        assert cmd[arm * 7 + joint] == pytest.approx(edge)
+        others = np.delete(np.arange(14), arm * 7 + joint)
+        assert np.array_equal(cmd[others], Q0[others])
+
+
+@pytest.mark.parametrize("arm", [0, 1])
+@pytest.mark.parametrize("joint", [1, 2])  # shoulder, elbow tip the gripper down
+def test_limiter_stops_each_arm_at_the_table(arm: int, joint: int) -> None:
+    lim = CommandLimiter(SafetyConfig(), arms=2, T_world_base=BASES)
+    target = Q0.copy()
+    target[arm * 7 + joint] = vx300s.JOINT_LIMITS[joint, 1] - 0.05
+    z_target = ee_positions_from_joints(target, BASES)[arm, 2]
+    assert z_target < TABLE  # unlimited, this command would drive the gripper into the table
+    cmd, clamped = Q0.copy(), set()
+    for _ in range(300):
+        result = lim.limit(target, cmd)
+        cmd = result.command
+        clamped.update(result.clamped)
+        assert ee_positions_from_joints(cmd, BASES)[arm, 2] >= TABLE - 1e-9
+    assert "workspace" in clamped
+    assert ee_positions_from_joints(cmd, BASES)[arm, 2] < TABLE + 0.03  # stopped just above
+    other = 1 - arm
+    assert np.array_equal(cmd[other * 7 : other * 7 + 7], Q0[other * 7 : other * 7 + 7])
+    # Moving back up is allowed at once.
+    up = lim.limit(Q0, cmd)
+    assert "workspace" not in up.clamped
+
+
+def test_limiter_lets_an_arm_outside_the_box_come_back() -> None:
+    lim = CommandLimiter(SafetyConfig(workspace_max_m=(0.8, 1.0, 0.25)), arms=2, T_world_base=BASES)
+    assert ee_positions_from_joints(Q0, BASES)[0, 2] > 0.25  # starts above the box
+    lower = Q0.copy()
+    lower[1] += 0.04  # shoulder forward: the gripper goes down, toward the box
+    assert "workspace" not in lim.limit(lower, Q0).clamped
+    higher = Q0.copy()
+    higher[1] -= 0.04
+    res = lim.limit(higher, Q0)
+    assert "workspace" in res.clamped and np.array_equal(res.command[:6], Q0[:6])
+
+
+@pytest.mark.parametrize("space", ["joint_pos", "ee_pose"])
+def test_chunk_into_the_table_is_refused(space: str) -> None:
+    refusals = RefusalLog()
+    gate = ChunkGate(SafetyConfig(max_ee_jump_m=0.5), BASES, refusals)
+    q_path = small_steps(step=0.0)
+    q_path[:, 7 + 2] += np.linspace(0.1, 0.8, 8)  # right elbow folds the gripper down
+    assert ee_positions_from_joints(q_path, BASES)[-1, 1, 2] < TABLE
+    if space == "joint_pos":
+        a = q_path
+    else:
+        T_base_ee = vx300s.forward_kinematics(q_path.reshape(8, 2, 7)[..., :6])
+        T_world_ee = np.einsum("aij,hajk->haik", BASES, T_base_ee)
+        grip = q_path.reshape(8, 2, 7)[..., 6]
+        a = np.stack([ee_action_from_pose(T_world_ee[h], grip[h]) for h in range(8)])
+    assert gate.admit(chunk(a, space), Q0) is None
+    assert refusals.snapshot() == {"workspace": 1}

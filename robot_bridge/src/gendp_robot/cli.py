@@ -216,7 +216,36 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def cmd_calibrate_grippers(args: argparse.Namespace) -> int:
+    from gendp_robot.gripper_calibration import calibrate_grippers, terminal_prompt
+
+    cfg = _config(args)
+    out = args.out or args.config
+    if out is None:
+        raise SystemExit("calibrate-grippers: give --out (or --config, which it updates)")
+    hw = _hardware(args, cfg)
+    rig = hw.arms()
+    rig.connect()
+    try:
+        new = calibrate_grippers(cfg, rig, args.prompt or terminal_prompt, args.sample_s)
+    finally:
+        rig.close()
+    new.dump(out)
+    for a in new.arms:
+        print(
+            f"{a.name}: puppet open {a.puppet_gripper.open_rad:.4f} closed "
+            f"{a.puppet_gripper.closed_rad:.4f} rad; leader "
+            + (
+                f"open {a.leader_gripper.open_rad:.4f} closed {a.leader_gripper.closed_rad:.4f} rad"
+                if a.leader is not None
+                else "none"
+            )
+        )
+    print(f"wrote {out}")
+    return 0
+
+
+def main(argv: list[str] | None = None, prompt=None) -> int:
     p = argparse.ArgumentParser(prog="gendp-robot", description=__doc__)
     p.add_argument("--config", type=Path, help="robot YAML (cameras, arms, safety)")
     p.add_argument("--fake", action="store_true", help="fake RealSense and Dynamixel")
@@ -257,7 +286,15 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--board", type=Path, help="board JSON (squares_x, squares_y, square_m, ...)")
     k.set_defaults(fn=cmd_calibrate)
 
+    g = sub.add_parser(
+        "calibrate-grippers", help="measure leader / puppet gripper open and closed angles"
+    )
+    g.add_argument("--out", type=Path, help="robot YAML to write (default: --config)")
+    g.add_argument("--sample-s", type=float, default=1.0)
+    g.set_defaults(fn=cmd_calibrate_grippers)
+
     args = p.parse_args(argv)
+    args.prompt = prompt
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

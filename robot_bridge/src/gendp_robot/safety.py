@@ -227,7 +227,7 @@ class CommandLimiter:
                 old = _box_violation(
                     ee_positions_from_joints(previous, self.T_world_base), self.box_lo, self.box_hi
                 )
-                hold = (new > 0) & (new >= old - 1e-9)
+                hold = (new > 0) & (new > old + 1e-9)  # outside and getting worse
                 if hold.any():
                     per_arm = cmd.reshape(self.arms, ARM_DIM)
                     prev_arm = np.asarray(previous).reshape(self.arms, ARM_DIM)
