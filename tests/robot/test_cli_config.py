@@ -49,3 +49,32 @@ def test_check_fake_prints_devices_settings_rates_and_jitter(tmp_path: Path, cap
     assert loop["ticks"] > 40 and loop["late_p99_ms"] >= loop["late_p50_ms"] >= 0
     assert all(c["frames"] > 10 for c in report["cameras"])
     assert {a["role"] for a in report["arms"]} == {"puppet", "leader"}
+
+
+def test_latency_timer_read_through_the_port_symlink(tmp_path: Path) -> None:
+    from gendp_robot.check import latency_fix, latency_timer_ms
+
+    dev = tmp_path / "dev"
+    dev.mkdir()
+    (dev / "ttyUSB3").write_text("")
+    (dev / "ttyDXL_puppet_left").symlink_to(dev / "ttyUSB3")
+    sysfs = tmp_path / "sys"
+    (sysfs / "ttyUSB3").mkdir(parents=True)
+    (sysfs / "ttyUSB3" / "latency_timer").write_text("16\n")
+    value, path = latency_timer_ms(str(dev / "ttyDXL_puppet_left"), sysfs)
+    assert value == 16 and path == sysfs / "ttyUSB3" / "latency_timer"
+    fix = latency_fix("/dev/ttyDXL_puppet_left", path, value)
+    assert f"echo 1 | sudo tee {path}" in fix and 'ATTR{device/latency_timer}="1"' in fix
+    assert latency_timer_ms(str(dev / "missing"), sysfs)[0] is None
+
+
+def test_fake_check_fails_on_default_ftdi_latency_and_reports_the_model(capsys) -> None:
+    assert cli.main(["--fake", "--fake-latency-timer-ms", "16", "check", "--seconds", "0.5"]) == 1
+    text = capsys.readouterr().out
+    assert "latency model: fake U2D2: 10.0 us per byte each way" in text
+    assert "FTDI latency timer 16 ms per reply" in text
+    assert "FAIL fake://puppet_left: FTDI latency timer is 16 ms" in text
+    assert "check: FAILED" in text
+    # 16 ms per read: puppet + leader reads of 2 arms take far more than the 20 ms tick
+    tick = float(text.split("tick time     p50 ")[1].split(" ms")[0])
+    assert tick > 20.0

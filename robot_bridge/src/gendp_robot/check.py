@@ -27,9 +27,63 @@ def measure_control_loop(rig, rate_hz: float, seconds: float) -> LoopTiming:
     return loop.timing()
 
 
-def run_check(hw: Hardware, seconds: float = 3.0, out_json: Path | None = None) -> dict:
+SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
+MAX_LATENCY_TIMER_MS = 1
+
+
+def latency_timer_ms(port: str, sysfs: Path = SYSFS_USB_SERIAL) -> tuple[int | None, Path]:
+    """The FTDI latency timer (ms) of a serial port (``/dev/ttyDXL_x`` symlinks resolved),
+    or None if the sysfs file does not exist (not an FTDI adapter, or no such port)."""
+    tty = Path(port).resolve().name
+    path = Path(sysfs) / tty / "latency_timer"
+    try:
+        return int(path.read_text().strip()), path
+    except (OSError, ValueError):
+        return None, path
+
+
+def latency_fix(port: str, path: Path, value: int) -> str:
+    return (
+        f"{port}: FTDI latency timer is {value} ms (> {MAX_LATENCY_TIMER_MS} ms): every read "
+        f"waits that long and two reads per tick miss the 20 ms control period. Fix now: "
+        f"`echo 1 | sudo tee {path}`; for good, ALOHA's udev rule: "
+        'SUBSYSTEM=="tty", ATTRS{serial}=="<U2D2 serial>", ATTR{device/latency_timer}="1", '
+        'SYMLINK+="ttyDXL_puppet_left" in /etc/udev/rules.d/99-fixed-interbotix-udev.rules'
+    )
+
+
+def check_latency_timers(hw: Hardware, sysfs: Path = SYSFS_USB_SERIAL) -> tuple[dict, list[str]]:
+    """Port -> latency timer (ms) and the failures (each with its fix)."""
+    timers: dict[str, float | None] = {}
+    failures = []
+    for a in hw.config.arms:
+        for chain in (a.puppet, a.leader):
+            if chain is None:
+                continue
+            if hw.fake_network is not None:
+                fake = hw.fake_network.chains[chain.port]
+                value, path = fake.latency_timer_ms, Path(f"<fake {chain.port}>")
+            else:
+                value, path = latency_timer_ms(chain.port, sysfs)
+            timers[chain.port] = value
+            if value is not None and value > MAX_LATENCY_TIMER_MS:
+                failures.append(latency_fix(chain.port, path, int(value)))
+    return timers, failures
+
+
+def run_check(
+    hw: Hardware,
+    seconds: float = 3.0,
+    out_json: Path | None = None,
+    sysfs: Path = SYSFS_USB_SERIAL,
+) -> dict:
     cfg = hw.config
-    report: dict = {"robot_id": cfg.robot_id, "cameras": [], "arms": []}
+    report: dict = {"robot_id": cfg.robot_id, "cameras": [], "arms": [], "failures": []}
+    timers, failures = check_latency_timers(hw, sysfs)
+    report["latency_timer_ms"] = timers
+    report["failures"] += failures
+    if hw.fake_network is not None:
+        report["bus_model"] = sorted({c.latency_model() for c in hw.fake_network.chains.values()})
     devices = {d.serial: d for d in hw.camera_driver.devices()}
     report["camera_devices"] = [asdict(d) for d in devices.values()]
     if hw.fake_network is None:
@@ -80,6 +134,15 @@ def run_check(hw: Hardware, seconds: float = 3.0, out_json: Path | None = None) 
 
 def format_report(report: dict) -> str:
     lines = [f"robot {report['robot_id']}", "serial ports: " + ", ".join(report["serial_ports"])]
+    for model in report.get("bus_model", []):
+        lines.append(f"latency model: {model}")
+    lines.append(
+        "latency timers: "
+        + ", ".join(
+            f"{p} {'?' if v is None else f'{v:g} ms'}"
+            for p, v in report["latency_timer_ms"].items()
+        )
+    )
     lines.append("cameras:")
     for c in report["cameras"]:
         s = c["settings"]
@@ -106,4 +169,7 @@ def format_report(report: dict) -> str:
         f"  period error  p50 {t['period_err_p50_ms']:.3f} ms  p99 {t['period_err_p99_ms']:.3f} ms"
     )
     lines.append(f"  tick time     p50 {t['tick_p50_ms']:.3f} ms  p99 {t['tick_p99_ms']:.3f} ms")
+    for f in report["failures"]:
+        lines.append(f"FAIL {f}")
+    lines.append("check: " + ("FAILED" if report["failures"] else "ok"))
     return "\n".join(lines)

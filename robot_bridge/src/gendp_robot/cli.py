@@ -26,7 +26,8 @@ def _hardware(args: argparse.Namespace, cfg: RobotConfig):
     from gendp_robot.hardware import fake_hardware, real_hardware
 
     if args.fake:
-        return fake_hardware(cfg, replay=getattr(args, "replay", None))
+        bus = {"latency_timer_ms": args.fake_latency_timer_ms}
+        return fake_hardware(cfg, replay=getattr(args, "replay", None), bus=bus)
     return real_hardware(cfg)
 
 
@@ -36,7 +37,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     cfg = _config(args)
     report = run_check(_hardware(args, cfg), seconds=args.seconds, out_json=args.json)
     print(format_report(report))
-    return 0
+    return 1 if report["failures"] else 0
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -249,6 +250,12 @@ def main(argv: list[str] | None = None, prompt=None) -> int:
     p = argparse.ArgumentParser(prog="gendp-robot", description=__doc__)
     p.add_argument("--config", type=Path, help="robot YAML (cameras, arms, safety)")
     p.add_argument("--fake", action="store_true", help="fake RealSense and Dynamixel")
+    p.add_argument(
+        "--fake-latency-timer-ms",
+        type=float,
+        default=1.0,
+        help="with --fake: the fake U2D2's FTDI latency timer (16 = an unconfigured adapter)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command", required=True)
 

@@ -116,8 +116,10 @@ def fake_hardware(
     replay: Path | None = None,
     replay_episode: int = 0,
     calibration: Calibration | None = None,
+    bus: dict | None = None,
 ) -> Hardware:
-    net = fake_network_for(config)
+    """``bus``: settings of every fake chain (``latency_timer_ms``, ``drop_probability``)."""
+    net = fake_network_for(config, **(bus or {}))
     cams = FakeRealSense(
         [c.serial for c in config.cameras], replay=replay, replay_episode=replay_episode
     )
