@@ -70,6 +70,19 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_replay_store(cfg: RobotConfig, store_path: Path) -> None:
+    from gendp_protocols.episodes import EpisodeStore
+
+    from gendp_robot.names import check_camera_names
+
+    episodes = EpisodeStore(store_path, mode="r").episodes()
+    if not episodes:
+        raise ValueError(f"--replay {store_path}: no finished episode in the store")
+    check_camera_names(
+        [c.name for c in cfg.cameras], list(episodes[0].cameras), f"store {store_path}"
+    )
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from gendp_client.policy_client import PolicyClient
     from gendp_client.session import SessionConfig, open_session
@@ -79,6 +92,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from gendp_robot.runner import PolicyRunner
 
     cfg = _config(args)
+    if args.replay is not None:
+        _check_replay_store(cfg, args.replay)
     hw = _hardware(args, cfg)
     estop = EStop()
     estop.install_signal_handlers()
@@ -306,7 +321,14 @@ def main(argv: list[str] | None = None, prompt=None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    return int(args.fn(args) or 0)
+    from gendp_robot.arms.arm import ServoSetupError
+    from gendp_robot.names import CameraNameMismatch
+
+    try:
+        return int(args.fn(args) or 0)
+    except (CameraNameMismatch, ServoSetupError) as e:
+        print(f"gendp-robot {args.command}: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

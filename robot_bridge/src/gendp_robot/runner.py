@@ -23,6 +23,7 @@ from gendp_robot.config import RobotConfig
 from gendp_robot.control_loop import LoopTiming
 from gendp_robot.estop import EStop
 from gendp_robot.executor import SafeExecutor
+from gendp_robot.names import check_camera_names
 from gendp_robot.observation import make_observation
 from gendp_robot.safety import ChunkGate, CommandLimiter, RefusalLog
 
@@ -111,8 +112,8 @@ class PolicyRunner:
 
     def _check_server(self, info: ServerInfo) -> None:
         ours = [c.name for c in self.config.cameras]
-        if info.cameras and sorted(info.cameras) != sorted(ours):
-            raise ValueError(f"server expects cameras {info.cameras}, this robot has {ours}")
+        if info.cameras:
+            check_camera_names(ours, list(info.cameras), f"server {info.server_id}")
         sizes = {(c.height, c.width) for c in self.config.cameras}
         if sizes != {tuple(info.image_size)}:
             raise ValueError(
