@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 import pytest
+from gendp_protocols.codec import encode
+from gendp_protocols.keys import Keys
 from gendp_protocols.messages import ActionChunk, Error, FieldsDebug, Observation
 from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
 from gendp_server.service.metrics import ServiceMetrics
@@ -148,3 +150,107 @@ def test_batch_window_waits_for_robots_about_to_send(pipeline, window_s, batches
     finally:
         worker.stop()
     assert pipe.policy_batches == batches
+
+
+class WireRecorder(Recorder):
+    """Delivers like the zenoh side: every chunk is encoded and its key built."""
+
+    def chunk(self, job: Job, chunk: ActionChunk) -> None:
+        Keys().actions(chunk.robot_id)
+        encode(chunk)
+        super().chunk(job, chunk)
+
+    def error(self, job: Job, error: Error) -> None:
+        encode(error)
+        super().error(job, error)
+
+
+@pytest.mark.parametrize(
+    "bad_robot, capture_time_ns, field",
+    [("bad", 2**64 - 1, "capture_time_ns"), ("*", None, "deliver")],
+)
+def test_ten_good_robots_get_their_chunks_beside_one_that_cannot_be_delivered(
+    pipeline, bad_robot, capture_time_ns, field
+) -> None:
+    """Issue 16 item 1: after the batched forward, chunk build, encode and key are isolated
+    per robot (these frames bypass the intake, which refuses both today)."""
+    pipe = Counting(pipeline)
+    reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
+    rec = WireRecorder()
+    metrics = ServiceMetrics("t")
+    for i in range(10):
+        reg.receive(FrameSource(f"good-{i}", seed=i).next(), time.time_ns(), 1.0)
+    reg.receive(FrameSource(bad_robot).next(capture_time_ns), time.time_ns(), 1.0)
+    worker = InferenceWorker(pipe, reg, rec, metrics, "t", 16, 0.05, 0.8, False)
+    worker.start()
+    try:
+        rec.wait(11)
+    finally:
+        worker.stop()
+    assert pipe.policy_batches[0] == 11  # one batch
+    assert sorted(c.robot_id for c in rec.chunks) == sorted(f"good-{i}" for i in range(10))
+    (err,) = rec.errors
+    assert (err.code, err.field, err.robot_id) == ("inference_failed", field, bad_robot)
+    assert metrics.counters()["inference_failures"] == 1
+    assert metrics.counters()["chunks_published"] == 10
+
+
+def test_a_frame_gone_stale_in_the_queue_is_answered_stale_not_served(pipeline) -> None:
+    """Issue 16 item 5: staleness is checked again when the worker takes a job."""
+    pipe = Counting(pipeline)
+    reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
+    rec = Recorder()
+    metrics = ServiceMetrics("t")
+    reg.receive(FrameSource("late").next(time.time_ns() - 2 * 10**9), time.time_ns(), 1.0)
+    reg.receive(FrameSource("fresh").next(), time.time_ns(), 1.0)
+    worker = InferenceWorker(pipe, reg, rec, metrics, "t", 8, 0.0, 0.8, False, max_obs_age_s=0.5)
+    worker.start()
+    try:
+        rec.wait(2)
+    finally:
+        worker.stop()
+    assert [c.robot_id for c in rec.chunks] == ["fresh"]
+    (err,) = rec.errors
+    assert (err.code, err.field, err.robot_id, err.seq) == ("stale", "capture_time_ns", "late", 0)
+    assert metrics.counters()["frames_dropped_stale"] == 1
+    assert pipe.fields_batches == [1]  # the stale frame's fields were never computed
+
+
+def test_served_frames_release_their_images_and_the_bytes_gauge_follows(pipeline) -> None:
+    reg = SessionRegistry(pipeline.spec.obs_horizon, pipeline.spec.obs_interval_s, 60)
+    rec = Recorder()
+    metrics = ServiceMetrics("t")
+    source = FrameSource("r")
+    reg.receive(source.next(), time.time_ns(), 1.0)
+    before = reg.session("r").history_bytes()
+    worker = InferenceWorker(pipeline, reg, rec, metrics, "t", 8, 0.0, 0.8, False)
+    worker.start()
+    try:
+        rec.wait(1)
+    finally:
+        worker.stop()
+    (frame,) = reg.session("r").ring
+    assert frame.obs is None and frame.features is not None
+    after = reg.session("r").history_bytes()
+    assert after < before / 10
+    gauge = metrics.registry.get_sample_value("gendp_history_bytes", {"robot_id": "r"})
+    assert gauge == after
+
+
+def test_take_pending_is_round_robin_across_robots() -> None:
+    reg = SessionRegistry(obs_horizon=2, obs_interval_s=0.1, idle_s=60)
+    sources = {r: FrameSource(r, image_size=(8, 8), n_cameras=1) for r in "abc"}
+    for r in "abc":
+        reg.receive(sources[r].next(), time.time_ns(), 0.0)
+    with reg.cond:
+        (first,) = reg.take_pending(1, set())
+    reg.release([first[0].robot_id])
+    # the served robot sends again at once; the two that waited go first anyway
+    reg.receive(sources[first[0].robot_id].next(), time.time_ns(), 0.0)
+    order = []
+    for _ in range(3):
+        with reg.cond:
+            ((s, _f),) = reg.take_pending(1, set())
+        order.append(s.robot_id)
+        reg.release([s.robot_id])
+    assert first[0].robot_id == "a" and order == ["b", "c", "a"]

@@ -43,6 +43,9 @@ class CheckpointPipeline:
             n_action_steps=p.n_action_steps,
             dt=p.dt,
             channels=tuple(fields.channels),
+            workspace_box=fields.config.workspace.bounds(),
+            workspace_frame=fields.config.frame,
+            base_arm=fields.config.base_arm,
         )
 
     @classmethod

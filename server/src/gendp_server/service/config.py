@@ -80,7 +80,18 @@ class ServerSettings(BaseSettings):
     this long so that one batched forward serves them (0: serve at once)."""
     max_obs_age_s: float = Field(default=0.5, gt=0)
     """Observations whose capture time is older than this on arrival are dropped."""
+    max_future_skew_s: float | None = Field(default=5.0, gt=0)
+    """A capture time more than this ahead of the server's clock is refused
+    (``invalid_field: capture_time_ns``); None accepts any."""
     max_message_bytes: int = Field(default=DEFAULT_MAX_BYTES, gt=0)
+    """Largest message, and the most its arrays may decode to together."""
+    max_robots: int | None = Field(default=256, ge=1)
+    """Robots tracked at once; a new robot id beyond this is refused with
+    ``resource_exhausted`` until an idle one expires (``session_idle_s``). None: no cap."""
+    history_max_frames: int = Field(default=64, ge=1)
+    """Most frames kept in one robot's history, whatever their timestamps."""
+    history_max_bytes: int | None = Field(default=256 * 1024 * 1024, gt=0)
+    """Most bytes one robot's history holds (images until featurized); None: no cap."""
     robots: list[str] | None = None
     """Robot ids allowed to connect; None allows any."""
     replicas: ReplicaSettings = Field(default_factory=ReplicaSettings)

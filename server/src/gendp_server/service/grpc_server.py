@@ -12,8 +12,12 @@ standard ``grpc.health.v1`` Health service from a thread pool, inside the
   ``infer_deadline_dropped``) and the call ends with ``DEADLINE_EXCEEDED``.
 - ``Stream`` (bidirectional): observations in, ``StreamReply`` (chunk or error) out. Accepted
   observations enter the robot's session exactly like zenoh ones (latest wins: an unserved
-  frame is replaced by a newer one); the worker's chunk for a frame goes back on the stream
-  the frame came from, so a robot's chunks return over the transport its observation used.
+  frame is replaced by a newer one); each frame carries its stream as ``reply_to``, so its
+  chunk goes back on the stream it came from. A stream the server ends because it stops
+  ends with ``UNAVAILABLE`` (reconnect), not ``OK``.
+
+Admission is the server's :class:`~gendp_server.service.intake.Intake`, as for zenoh; every
+handler turns every failure into a status with ``gendp-error-bin``.
 - Health: ``SERVING`` for ``""`` and ``gendp.v1.PolicyService`` only while the server state is
   ``ready``; ``NOT_SERVING`` while starting, warming and stopping.
 
@@ -31,13 +35,12 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
 from collections.abc import Iterator
 from concurrent import futures
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, NoReturn
 
 import grpc
-from gendp_protocols.errors import MALFORMED, NOT_READY, TOO_LARGE, ProtocolError
+from gendp_protocols.errors import INFERENCE_FAILED, MALFORMED, NOT_READY, STALE, ProtocolError
 from gendp_protocols.messages import ActionChunk, Error, FieldsDebug, Observation, ServerState
 from gendp_protocols.rpc import gendp_v1_pb2 as pb
 from gendp_protocols.rpc.convert import (
@@ -53,8 +56,8 @@ from gendp_server.service.grpc_security import (
     grpc_listen_host,
     server_credentials,
 )
+from gendp_server.service.intake import Admitted
 from gendp_server.service.logs import log_event
-from gendp_server.service.validation import check_observation
 from gendp_server.service.worker import Delivery, Job
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -67,19 +70,40 @@ log = logging.getLogger("gendp_server.service.grpc")
 SERVICE_NAME = "gendp.v1.PolicyService"
 ROBOT_ID_METADATA = "gendp-robot-id"
 _STREAM_END = object()
+_SERVER_STOPPING = object()
 
 
-class _PendingInfer:
-    """The reply slot of one unary ``Infer``: the worker fills it, the handler waits on it."""
+class _GrpcReply:
+    """Where the worker's result for a gRPC frame goes (``Job.reply`` / ``Frame.reply_to``)."""
+
+    def chunk(self, chunk: ActionChunk) -> None:
+        raise NotImplementedError
+
+    def error(self, error: Error) -> None:
+        raise NotImplementedError
+
+
+class _PendingInfer(_GrpcReply):
+    """The reply slot of one unary ``Infer``: the worker fills it, the handler waits on it.
+    The chunk is converted here, in the worker's isolated delivery step, so a chunk that
+    cannot be sent fails that robot alone with an Error."""
 
     def __init__(self) -> None:
         self.done = threading.Event()
-        self.chunk: ActionChunk | None = None
-        self.error: Error | None = None
+        self.reply: pb.ActionChunk | None = None
+        self.err: Error | None = None
+
+    def chunk(self, chunk: ActionChunk) -> None:
+        self.reply = chunk_to_pb(chunk)
+        self.done.set()
+
+    def error(self, error: Error) -> None:
+        self.err = error
+        self.done.set()
 
 
-class _StreamSink:
-    """One open ``Stream`` call: its outgoing replies and the frames it submitted."""
+class _StreamSink(_GrpcReply):
+    """One open ``Stream`` call: its outgoing replies."""
 
     def __init__(self) -> None:
         self.out: queue.Queue[Any] = queue.Queue()
@@ -88,6 +112,12 @@ class _StreamSink:
     def send(self, reply: pb.StreamReply) -> None:
         if self.open:
             self.out.put(reply)
+
+    def chunk(self, chunk: ActionChunk) -> None:
+        self.send(pb.StreamReply(chunk=chunk_to_pb(chunk)))
+
+    def error(self, error: Error) -> None:
+        self.send(pb.StreamReply(error=error_to_pb(error)))
 
 
 class GrpcFrontend:
@@ -110,9 +140,6 @@ class GrpcFrontend:
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)
         self._grpc.add_generic_rpc_handlers((self._handlers(),))
         self.port: int | None = None
-        # robot id -> (capture_time_ns, seq) -> stream that submitted that frame
-        self._origins: dict[str, dict[tuple[int, int], _StreamSink]] = {}
-        self._origin_order: dict[str, deque[tuple[int, int]]] = {}
         self._lock = threading.Lock()
         self._sinks: set[_StreamSink] = set()
         self._accepting = True
@@ -160,7 +187,7 @@ class GrpcFrontend:
         with self._lock:
             sinks = list(self._sinks)
         for s in sinks:
-            s.out.put(_STREAM_END)
+            s.out.put(_SERVER_STOPPING)
         self._grpc.stop(grace_s).wait(grace_s + 1)
 
     def delivery(self, zenoh_delivery: Delivery) -> Delivery:
@@ -185,96 +212,126 @@ class GrpcFrontend:
         return grpc.method_handlers_generic_handler(SERVICE_NAME, methods)
 
     def _get_info(self, request: pb.GetInfoRequest, context: grpc.ServicerContext) -> pb.ServerInfo:
-        return info_to_pb(self.server.info())
-
-    def _accept(
-        self,
-        payload: bytes,
-        metadata_robot: str | None,
-        context: grpc.ServicerContext | None = None,
-    ) -> tuple[Observation, float]:
-        """Parse, convert and check one observation; raises ProtocolError naming the field.
-
-        ``metadata_robot`` is the call's robot id (:meth:`IdentityGuard.robot_of_call`)."""
-        t = time.perf_counter()
-        srv = self.server
-        if srv.state != "ready" or not self._accepting or srv.worker is None:
-            raise ProtocolError("", f"server is {srv.state}", NOT_READY)
-        if len(payload) > self.max_bytes:
-            raise ProtocolError(
-                "payload", f"{len(payload)} bytes exceeds the limit of {self.max_bytes}", TOO_LARGE
+        try:
+            return info_to_pb(self.server.info())
+        except Exception as e:
+            log.exception("grpc_info_failed")
+            _abort(
+                context,
+                Error(
+                    code=INFERENCE_FAILED,
+                    message=f"server info failed: {type(e).__name__}: {e}",
+                    server_id=self.server.server_id,
+                ),
             )
+
+    def _decode(self, payload: bytes, max_bytes: int) -> Observation:
         try:
             msg = pb.Observation.FromString(payload)
         except DecodeError as e:
             raise ProtocolError("payload", f"not a gendp.v1.Observation: {e}", MALFORMED) from None
-        obs = observation_from_pb(msg, self.max_bytes)
-        if context is not None:
-            self.guard.check_observation_robot(context, metadata_robot, obs.robot_id)
-        st = srv.settings
-        check_observation(
-            obs,
-            srv.spec,
-            metadata_robot or obs.robot_id,
-            srv._allowed,
-            st.max_obs_age_s,
-            st.allow_nan_depth,
+        return observation_from_pb(msg, max_bytes)
+
+    def _admit(
+        self,
+        payload: bytes,
+        robot: str | None,
+        context: grpc.ServicerContext,
+        mode: Literal["stream", "request"],
+        reply_to: Any = None,
+    ) -> Admitted | Error:
+        """One observation through the server's intake (with this call's identity check)."""
+        received = time.time_ns()
+        srv = self.server
+        intake = srv.intake
+        self.server.metrics.count("grpc_frames_received")
+        if intake is None or not self._accepting:
+            return Error(
+                code=NOT_READY,
+                message=f"server is {srv.state}",
+                robot_id=robot or "",
+                server_id=srv.server_id,
+            )
+
+        def identity(obs: Observation) -> None:
+            self.guard.check_observation_robot(context, robot, obs.robot_id)
+
+        return intake.admit(
+            payload, robot, self._decode, mode, "grpc", reply_to, received, identity
         )
-        srv.claims.admit(obs.robot_id, "grpc")
-        return obs, (time.perf_counter() - t) * 1e3
 
-    def _reject(self, e: Exception, robot_id: str) -> Error:
-        if isinstance(e, ProtocolError):
-            if e.code == NOT_READY:
-                return self.server._error(NOT_READY, e.field, e.detail, robot_id, None)
-            return self.server._rejected(robot_id, e, None)
-        log.exception("grpc_observation_failed")
-        return self.server._error(MALFORMED, "payload", f"{type(e).__name__}: {e}", robot_id, None)
-
-    def _count_received(self) -> None:
-        m = self.server.metrics
-        m.frames_received.inc()
-        m.count("frames_received")
-        m.count("grpc_frames_received")
+    def _call_robot(self, context: grpc.ServicerContext) -> str | None:
+        """The call's robot id (metadata, bound to its certificate); aborts when refused."""
+        robot = _metadata_robot(context)
+        try:
+            return self.guard.robot_of_call(context, robot)
+        except ProtocolError as e:
+            srv = self.server
+            srv.metrics.frames_received.inc()
+            if srv.intake is not None:
+                _abort(context, srv.intake.refuse(robot or "", e))
+            _abort(context, Error(code=e.code, field=e.field, message=e.detail))
+        return None  # not reached: abort raises
 
     def _infer(self, payload: bytes, context: grpc.ServicerContext) -> pb.ActionChunk:
-        received = time.time_ns()
-        robot = _metadata_robot(context)
-        self._count_received()
-        srv = self.server
         try:
-            robot = self.guard.robot_of_call(context, robot)
-            obs, decode_ms = self._accept(payload, robot, context)
+            return self._infer_checked(payload, context)
         except Exception as e:
-            _abort(context, self._reject(e, robot or ""))
-        assert srv.registry is not None and srv.worker is not None
+            if _aborted(context):
+                raise
+            log.exception("grpc_infer_failed")
+            self.server.metrics.inference_failures.inc()
+            _abort(
+                context,
+                Error(
+                    code=INFERENCE_FAILED,
+                    field="",
+                    message=f"internal error: {type(e).__name__}: {e}",
+                    robot_id=_metadata_robot(context) or "",
+                    server_id=self.server.server_id,
+                ),
+            )
+            raise  # not reached
+
+    def _infer_checked(self, payload: bytes, context: grpc.ServicerContext) -> pb.ActionChunk:
+        robot = self._call_robot(context)
+        srv = self.server
+        result = self._admit(payload, robot, context, "request")
+        if isinstance(result, Error):
+            _abort(context, result)
+        assert isinstance(result, Admitted) and result.session is not None
+        assert result.frame is not None and srv.worker is not None
+        obs = result.obs
         remaining = context.time_remaining()
         if remaining is not None and remaining <= 0:
             self._deadline_dropped(obs, None)
-            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline passed before queueing")
-        session, frame, new_episode = srv.registry.add_request_frame(obs, received, decode_ms)
-        if new_episode:
-            srv._episode_started(obs)
+            _abort(context, self._deadline_error(obs, "deadline passed before queueing"))
         pending = _PendingInfer()
-        job = Job(session, frame, "request", reply=pending)
+        job = Job(result.session, result.frame, "request", reply=pending)
         srv.worker.submit_request(job)
         remaining = context.time_remaining()
         if not pending.done.wait(timeout=remaining):
             self._deadline_dropped(obs, job)
-            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline passed before the chunk")
-        if pending.error is not None:
-            _abort(context, pending.error)
-        assert pending.chunk is not None
-        return chunk_to_pb(pending.chunk)
+            _abort(context, self._deadline_error(obs, "deadline passed before the chunk"))
+        if pending.err is not None:
+            _abort(context, pending.err)
+        assert pending.reply is not None
+        return pending.reply
+
+    def _deadline_error(self, obs: Observation, message: str) -> Error:
+        return Error(
+            code=STALE,
+            field="capture_time_ns",
+            message=message,
+            robot_id=obs.robot_id,
+            seq=obs.seq,
+            server_id=self.server.server_id,
+        )
 
     def _deadline_dropped(self, obs: Observation, job: Job | None) -> None:
         srv = self.server
         if job is not None and srv.worker is not None and srv.registry is not None:
-            with srv.registry.cond:
-                try:
-                    srv.worker.requests.remove(job)
-                except ValueError:
-                    pass  # already being served; its chunk goes nowhere
+            srv.worker.cancel(job)  # False: already being served; its chunk goes nowhere
         srv.metrics.count("infer_deadline_dropped")
         log_event(
             log, "infer_deadline_dropped", logging.WARNING, robot_id=obs.robot_id, seq=obs.seq
@@ -283,21 +340,18 @@ class GrpcFrontend:
     def _stream(
         self, requests: Iterator[bytes], context: grpc.ServicerContext
     ) -> Iterator[pb.StreamReply]:
-        robot = _metadata_robot(context)
-        try:
-            robot = self.guard.robot_of_call(context, robot)
-        except ProtocolError as e:
-            _abort(context, self._reject(e, robot or ""))
+        robot = self._call_robot(context)
         sink = _StreamSink()
         with self._lock:
             self._sinks.add(sink)
         reader = threading.Thread(
             target=self._read_stream,
             args=(requests, sink, robot, context),
-            name=f"gendp-grpc-read-{robot or 'any'}",
+            name=f"gendp-grpc-read-{(robot or 'any')[:32]}",
             daemon=True,
         )
         reader.start()
+        stopping = False
         try:
             while context.is_active():
                 try:
@@ -306,36 +360,29 @@ class GrpcFrontend:
                     continue
                 if item is _STREAM_END:
                     break
+                if item is _SERVER_STOPPING:
+                    stopping = True
+                    break
                 yield item
         finally:
             sink.open = False
-            self._forget(sink)
+            with self._lock:
+                self._sinks.discard(sink)
+        if stopping:
+            context.abort(grpc.StatusCode.UNAVAILABLE, "server is stopping; reconnect")
 
     def _read_stream(
         self,
         requests: Iterator[bytes],
         sink: _StreamSink,
         robot: str | None,
-        context: grpc.ServicerContext | None = None,
+        context: grpc.ServicerContext,
     ) -> None:
-        srv = self.server
         try:
             for payload in requests:
-                received = time.time_ns()
-                self._count_received()
-                try:
-                    obs, decode_ms = self._accept(payload, robot, context)
-                except Exception as e:
-                    sink.send(pb.StreamReply(error=error_to_pb(self._reject(e, robot or ""))))
-                    continue
-                self._remember(obs, sink)
-                assert srv.registry is not None
-                superseded, new_episode = srv.registry.receive(obs, received, decode_ms)
-                if superseded:
-                    srv.metrics.frames_dropped.labels("superseded").inc()
-                    srv.metrics.count("frames_dropped_superseded")
-                if new_episode:
-                    srv._episode_started(obs)
+                result = self._admit(payload, robot, context, "stream", reply_to=sink)
+                if isinstance(result, Error):
+                    sink.error(result)
         except grpc.RpcError:
             pass  # the client went away
         except Exception:
@@ -343,55 +390,24 @@ class GrpcFrontend:
         finally:
             sink.out.put(_STREAM_END)
 
-    # ------------------------------------------------------------------ routing
-    def _remember(self, obs: Observation, sink: _StreamSink, keep: int = 64) -> None:
-        key = (obs.capture_time_ns, obs.seq)
-        with self._lock:
-            d = self._origins.setdefault(obs.robot_id, {})
-            order = self._origin_order.setdefault(obs.robot_id, deque())
-            d[key] = sink
-            order.append(key)
-            while len(order) > keep:
-                d.pop(order.popleft(), None)
-
-    def _forget(self, sink: _StreamSink) -> None:
-        with self._lock:
-            self._sinks.discard(sink)
-            for d in self._origins.values():
-                for k in [k for k, s in d.items() if s is sink]:
-                    del d[k]
-
-    def origin(self, robot_id: str, capture_time_ns: int, seq: int) -> _StreamSink | None:
-        """The open stream that sent this frame, or None (it came over zenoh)."""
-        with self._lock:
-            return self._origins.get(robot_id, {}).get((capture_time_ns, seq))
-
 
 class _RoutingDelivery:
-    """Sends each result back over the transport its observation came from."""
+    """Sends each result back over the transport its observation came from: a gRPC job's
+    ``reply`` answers it, anything else goes to zenoh."""
 
     def __init__(self, frontend: GrpcFrontend, zenoh: Delivery) -> None:
         self.frontend = frontend
         self.zenoh = zenoh
 
-    def _sink(self, job: Job) -> _StreamSink | None:
-        return self.frontend.origin(job.session.robot_id, job.frame.capture_time_ns, job.frame.seq)
-
     def chunk(self, job: Job, chunk: ActionChunk) -> None:
-        if isinstance(job.reply, _PendingInfer):
-            job.reply.chunk = chunk
-            job.reply.done.set()
-        elif job.mode == "stream" and (sink := self._sink(job)) is not None:
-            sink.send(pb.StreamReply(chunk=chunk_to_pb(chunk)))
+        if isinstance(job.reply, _GrpcReply):
+            job.reply.chunk(chunk)
         else:
             self.zenoh.chunk(job, chunk)
 
     def error(self, job: Job, error: Error) -> None:
-        if isinstance(job.reply, _PendingInfer):
-            job.reply.error = error
-            job.reply.done.set()
-        elif job.mode == "stream" and (sink := self._sink(job)) is not None:
-            sink.send(pb.StreamReply(error=error_to_pb(error)))
+        if isinstance(job.reply, _GrpcReply):
+            job.reply.error(error)
         else:
             self.zenoh.error(job, error)
 
@@ -406,6 +422,12 @@ def _metadata_robot(context: grpc.ServicerContext) -> str | None:
     return None
 
 
-def _abort(context: grpc.ServicerContext, error: Error) -> None:
+def _aborted(context: grpc.ServicerContext) -> bool:
+    """Whether the handler already ended the call with a status (``context.abort``)."""
+    code = getattr(context, "code", None)
+    return callable(code) and code() is not None
+
+
+def _abort(context: grpc.ServicerContext, error: Error) -> NoReturn:
     context.set_trailing_metadata(error_metadata(error))
     context.abort(status_of(error), error_details(error))

@@ -1,11 +1,24 @@
-"""Prometheus metrics of the service, and the plain counters the info reply carries."""
+"""Prometheus metrics of the service, and the plain counters the info reply carries.
+
+Every event is counted once, in Prometheus; :meth:`ServiceMetrics.counters` (the info
+reply's ``counters``) is read from the same registry: ``frames_rejected_invalid_field`` is
+``gendp_frames_rejected_total{reason="invalid_field"}``, ``chunks_published`` the sum over
+its labels, and an event counted with :meth:`ServiceMetrics.count` (``gendp_events_total``)
+appears under its own name.
+"""
 
 from __future__ import annotations
 
-import threading
 from collections import Counter as _Tally
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    ProcessCollector,
+    start_http_server,
+)
 
 _STAGE_BUCKETS = (
     0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1,
@@ -60,19 +73,42 @@ class ServiceMetrics:
             "gendp_ready", "1 when the server is ready", list(labels), registry=self.registry
         )
         self.ready.labels(**labels).set(0)
+        self.history_bytes = Gauge(
+            "gendp_history_bytes",
+            "Bytes held in a robot's observation history (images until featurized, features)",
+            ["robot_id"],
+            registry=self.registry,
+        )
+        self.events = Counter(
+            "gendp_events", "Other service events, by name", ["event"], registry=self.registry
+        )
+        ProcessCollector(registry=self.registry)  # process_resident_memory_bytes, cpu, fds
         self._labels = labels
-        self._tally: _Tally[str] = _Tally()
-        self._lock = threading.Lock()
         self.http_port: int | None = None
         self._http = None
 
     def count(self, name: str, n: int = 1) -> None:
-        with self._lock:
-            self._tally[name] += n
+        """Count an event that has no metric of its own (``gendp_events_total{event=name}``)."""
+        self.events.labels(name).inc(n)
 
     def counters(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._tally)
+        """Every counter of the registry by plain name (see the module docstring)."""
+        out: _Tally[str] = _Tally()
+        for metric in self.registry.collect():
+            if metric.type != "counter":
+                continue
+            base = metric.name.removeprefix("gendp_")
+            for sample in metric.samples:
+                if not sample.name.endswith("_total"):
+                    continue
+                values = [v for k, v in sample.labels.items() if k != "server_id"]
+                if base == "events":
+                    out[values[0]] += int(sample.value)
+                    continue
+                out[base] += int(sample.value)
+                if values:
+                    out["_".join([base, *values])] += int(sample.value)
+        return dict(out)
 
     def set_ready(self, ready: bool) -> None:
         self.ready.labels(**self._labels).set(1 if ready else 0)

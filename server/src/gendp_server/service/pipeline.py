@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from gendp_protocols.messages import Observation
+from gendp_protocols.messages import ACTION_SPACES, Observation
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,21 @@ class PipelineSpec:
     """Names of the semantic channels (reference descriptors)."""
     action_offset_s: float = 0.0
     """Time of the chunk's first action after the newest observation's capture time."""
+    workspace_box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    """((x0, y0, z0), (x1, y1, z1)) metres in ``workspace_frame``: where the fields' points
+    come from (None: not known, not checked)."""
+    workspace_frame: str = "world"
+    """``world``, or ``base`` (arm ``base_arm``'s ``proprio.T_world_base``)."""
+    base_arm: int = 0
+
+    @property
+    def n_arms(self) -> int | None:
+        """Arms the actions are for (action_dim / per-arm size), None when that does not
+        divide."""
+        per_arm = ACTION_SPACES.get(self.action_space)
+        if not per_arm or self.action_dim % per_arm:
+            return None
+        return self.action_dim // per_arm
 
     @property
     def chunk_horizon(self) -> int:

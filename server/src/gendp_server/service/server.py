@@ -7,10 +7,11 @@ liveliness token ``{prefix}/alive/servers/{id}`` (``ready``). :meth:`PolicyServe
 (``stopping``) stops intake, lets the worker finish the batch in progress, withdraws the
 token and closes the session.
 
-zenoh's callback threads only decode and check messages (a bad one is answered with an
-:class:`Error` naming its field, on the robot's ``errors`` key or as the query's error
-reply) and hand good ones to the sessions; the model runs in the
-:class:`~gendp_server.service.worker.InferenceWorker` thread.
+zenoh's callback threads hand each message to the
+:class:`~gendp_server.service.intake.Intake` (admission, the same for gRPC) and answer a
+refused one with its :class:`Error` (on the errors key of the robot the key names, or as
+the query's error reply; a key naming no valid robot is counted and logged); the model
+runs in the :class:`~gendp_server.service.worker.InferenceWorker` thread.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 import zenoh
 from gendp_client.session import open_session
 from gendp_protocols.codec import decode, encode
-from gendp_protocols.errors import MALFORMED, NOT_READY, STALE, ProtocolError
+from gendp_protocols.errors import ProtocolError
 from gendp_protocols.keys import Keys
 from gendp_protocols.messages import (
     ActionChunk,
@@ -37,13 +38,13 @@ from gendp_protocols.messages import (
     ServerState,
 )
 from gendp_server.service.config import ServerSettings
+from gendp_server.service.intake import Admitted, Intake, IntakeLimits
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import Pipeline, PipelineSpec
 from gendp_server.service.replicas import OwnedInferenceWorker, ReplicaSet
 from gendp_server.service.sessions import SessionRegistry
 from gendp_server.service.transport_claims import TransportClaims
-from gendp_server.service.validation import check_observation
 from gendp_server.service.worker import InferenceWorker, Job
 
 log = logging.getLogger("gendp_server.service")
@@ -70,7 +71,8 @@ class PolicyServer:
         self._stopped = False
         self.registry: SessionRegistry | None = None
         self.worker: InferenceWorker | None = None
-        self._allowed = set(settings.robots) if settings.robots is not None else None
+        self.intake: Intake | None = None
+        """Admission for every transport (built once the pipeline is loaded)."""
         self.claims = TransportClaims(settings.session_idle_s)
         """Which transport (zenoh or gRPC) holds each robot id: one at a time."""
         self.grpc: Any = None
@@ -169,7 +171,23 @@ class PolicyServer:
         self._set_state("warming")
         self._warm_up()
         spec = self.pipeline.spec
-        self.registry = SessionRegistry(spec.obs_horizon, spec.obs_interval_s, st.session_idle_s)
+        self.registry = SessionRegistry(
+            spec.obs_horizon,
+            spec.obs_interval_s,
+            st.session_idle_s,
+            max_robots=st.max_robots,
+            max_frames=st.history_max_frames,
+            max_bytes=st.history_max_bytes,
+        )
+        self.intake = Intake(
+            IntakeLimits.of(st),
+            spec,
+            self.registry,
+            self.metrics,
+            self.server_id,
+            is_open=lambda: self._state == "ready",
+            hooks=[self._claim],
+        )
         offset = st.action_offset_s if st.action_offset_s is not None else spec.action_offset_s
         expiry = st.chunk_expiry_s or spec.n_action_steps * spec.dt
         zenoh_delivery: Any = _ZenohDelivery(self)
@@ -193,6 +211,7 @@ class PolicyServer:
             expiry,
             st.debug_fields,
             batch_window_s=st.batch_window_s,
+            max_obs_age_s=st.max_obs_age_s,
         )
         self.worker.start()
         if st.streaming and self._session is not None:
@@ -290,120 +309,71 @@ class PolicyServer:
                 self._publishers[key] = pub
         pub.put(payload)
 
-    def _error(self, code: str, field: str, message: str, robot_id: str, seq: int | None) -> Error:
-        return Error(
-            code=code,
-            field=field,
-            message=message,
-            robot_id=robot_id,
-            seq=seq,
-            server_id=self.server_id,
-        )
+    def _claim(self, obs: Observation, transport: str) -> None:
+        self.claims.admit(obs.robot_id, transport)
 
-    def _rejected(self, robot_id: str, e: ProtocolError, obs: Observation | None) -> Error:
-        if e.code == STALE:
-            self.metrics.frames_dropped.labels("stale").inc()
-            self.metrics.count("frames_dropped_stale")
-        else:
-            self.metrics.frames_rejected.labels(e.code).inc()
-            self.metrics.count(f"frames_rejected_{e.code}")
-        log_event(
-            log,
-            "rejected",
-            logging.WARNING,
-            robot_id=robot_id,
-            code=e.code,
-            field=e.field,
-            detail=e.detail,
-        )
-        return self._error(e.code, e.field, e.detail, robot_id, obs.seq if obs else None)
+    def put_error(self, error: Error) -> None:
+        """Send ``error`` on its robot's errors key (never raises: zenoh callbacks use it)."""
+        if not error.robot_id:
+            return  # the key named no valid robot: counted and logged by the intake
+        try:
+            self.put(self.keys.errors(error.robot_id), encode(error))
+        except Exception:
+            log.exception("error_put_failed")
 
-    def _decode_checked(self, robot_id: str, payload: bytes) -> tuple[Observation, float]:
-        t = time.perf_counter()
-        obs = decode(payload, expect=Observation, max_bytes=self.settings.max_message_bytes)
-        check_observation(
-            obs,
-            self.spec,
-            robot_id,
-            self._allowed,
-            self.settings.max_obs_age_s,
-            self.settings.allow_nan_depth,
-        )
-        self.claims.admit(robot_id, "zenoh")
-        return obs, (time.perf_counter() - t) * 1e3
+    def _key_robot(self, key: str, what: str) -> str | None:
+        """The robot id the key names, or None when this replica leaves it to another."""
+        robot_id = self.keys.robot_id_of(key)
+        if self.replicas is not None and not self.replicas.accept(robot_id, what):
+            return None
+        return robot_id
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
         received = time.time_ns()
         try:
-            robot_id = self.keys.robot_id_of(str(sample.key_expr))
-        except ValueError:
-            return
-        if self.replicas is not None and not self.replicas.accept(robot_id, "obs"):
-            return
-        self.metrics.frames_received.inc()
-        self.metrics.count("frames_received")
-        if self._state != "ready":
-            return
-        try:
-            obs, decode_ms = self._decode_checked(robot_id, sample.payload.to_bytes())
-        except ProtocolError as e:
-            err = self._rejected(robot_id, e, None)
-            self.put(self.keys.errors(robot_id), encode(err))
-            return
-        except Exception as e:  # never raise into zenoh
+            robot_id = self._key_robot(str(sample.key_expr), "obs")
+            if robot_id is None or self.intake is None:
+                return
+            result = self.intake.admit(
+                sample.payload.to_bytes(), robot_id, _decode_obs, "stream", "zenoh", None, received
+            )
+            if isinstance(result, Error):
+                self.put_error(result)
+        except Exception:  # never raise into zenoh
             log.exception("obs_callback_failed")
-            err = self._error(MALFORMED, "payload", f"{type(e).__name__}: {e}", robot_id, None)
-            self.put(self.keys.errors(robot_id), encode(err))
-            return
-        self.metrics.stage_seconds.labels("decode").observe(decode_ms * 1e-3)
-        assert self.registry is not None
-        superseded, new_episode = self.registry.receive(obs, received, decode_ms)
-        if superseded:
-            self.metrics.frames_dropped.labels("superseded").inc()
-            self.metrics.count("frames_dropped_superseded")
-        if new_episode:
-            self._episode_started(obs)
-
-    def _episode_started(self, obs: Observation) -> None:
-        self.metrics.episodes.inc()
-        self.metrics.count("episodes")
-        assert self.registry is not None
-        self.metrics.sessions.set(len(self.registry))
-        log_event(log, "episode", robot_id=obs.robot_id, episode_id=obs.episode_id, seq=obs.seq)
 
     def _on_infer(self, query: zenoh.Query) -> None:
         received = time.time_ns()
         try:
-            robot_id = self.keys.robot_id_of(str(query.key_expr))
-        except ValueError:
-            return
-        if self.replicas is not None and not self.replicas.accept(robot_id, "infer"):
-            return  # the owner answers; dropping the query finalizes our part unanswered
-        self.metrics.frames_received.inc()
-        self.metrics.count("frames_received")
-        obs: Observation | None = None
-        try:
-            if self._state != "ready" or self.worker is None:
-                raise ProtocolError("", f"server is {self._state}", NOT_READY)
-            if query.payload is None:
-                raise ProtocolError("payload", "infer query carries no Observation", MALFORMED)
-            obs, decode_ms = self._decode_checked(robot_id, query.payload.to_bytes())
+            robot_id = self._key_robot(str(query.key_expr), "infer")
+            if robot_id is None:
+                return  # the owner answers; dropping the query finalizes our part unanswered
+            if self.intake is None or self.worker is None:
+                raise ProtocolError("", f"server is {self._state}", "not_ready")
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            result = self.intake.admit(
+                payload, robot_id, _decode_obs, "request", "zenoh", None, received
+            )
+            if isinstance(result, Error):
+                query.reply_err(encode(result))
+                return
+            self.worker.submit_request(_request_job(result, query))
         except ProtocolError as e:
-            query.reply_err(encode(self._rejected(robot_id, e, obs)))
-            return
+            _reply_err(
+                query,
+                Error(code=e.code, field=e.field, message=e.detail, server_id=self.server_id),
+            )
         except Exception as e:
             log.exception("infer_callback_failed")
-            query.reply_err(
-                encode(
-                    self._error(MALFORMED, "payload", f"{type(e).__name__}: {e}", robot_id, None)
-                )
+            _reply_err(
+                query,
+                Error(
+                    code="malformed",
+                    field="payload",
+                    message=f"{type(e).__name__}: {e}",
+                    server_id=self.server_id,
+                ),
             )
-            return
-        assert self.registry is not None
-        session, frame, new_episode = self.registry.add_request_frame(obs, received, decode_ms)
-        if new_episode:
-            self._episode_started(obs)
-        self.worker.submit_request(Job(session, frame, "request", reply=query))
 
     def _on_info(self, query: zenoh.Query) -> None:
         try:
@@ -434,6 +404,22 @@ class _ZenohDelivery:
 
     def fields(self, job: Job, debug: FieldsDebug) -> None:
         self.server.put(self.server.keys.fields(debug.robot_id), encode(debug))
+
+
+def _decode_obs(payload: bytes, max_bytes: int) -> Observation:
+    return decode(payload, expect=Observation, max_bytes=max_bytes)
+
+
+def _request_job(admitted: Admitted, reply: Any) -> Job:
+    assert admitted.session is not None and admitted.frame is not None
+    return Job(admitted.session, admitted.frame, "request", reply=reply)
+
+
+def _reply_err(query: zenoh.Query, error: Error) -> None:
+    try:
+        query.reply_err(encode(error))
+    except Exception:
+        log.exception("infer_reply_failed")
 
 
 def _undeclare(entity: Any) -> None:

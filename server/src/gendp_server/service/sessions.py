@@ -4,7 +4,13 @@ Every accepted observation enters its robot's ring of recent frames (enough to c
 policy's observation window); only the newest waits to be served (latest wins: a newer
 frame replaces an unserved one, which is counted as superseded). When a step is served,
 its history is sampled from the ring at the policy's observation interval; each frame's
-features are computed at most once and reused by later steps.
+features are computed at most once and reused by later steps (its images are released
+then).
+
+The ring is bounded whatever the timestamps say: frames further than the window from the
+newest arrival (older, or newer after a clock stepped back) leave it, and so do the oldest
+beyond ``max_frames`` or ``max_bytes``. At most ``max_robots`` robots have a session; a new
+robot id beyond that is refused with ``resource_exhausted`` until an idle one expires.
 """
 
 from __future__ import annotations
@@ -13,7 +19,9 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
+from gendp_protocols.errors import RESOURCE_EXHAUSTED, ProtocolError
 from gendp_protocols.messages import Observation
 from gendp_server.service.pipeline import FrameFeatures
 
@@ -28,6 +36,18 @@ class Frame:
     obs: Observation | None
     features: FrameFeatures | None = None
     decode_ms: float = 0.0
+    reply_to: Any = None
+    """Where this frame's chunk goes when it is not the robot's zenoh key (a gRPC stream)."""
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes this frame holds: its images until featurized, then its features."""
+        if self.obs is not None:
+            return sum(c.color.nbytes + c.depth.nbytes for c in self.obs.cameras)
+        f = self.features
+        if f is None:
+            return 0
+        return f.points.nbytes + f.semantic.nbytes + f.policy_input.nbytes
 
 
 @dataclass(eq=False)
@@ -43,7 +63,13 @@ class RobotSession:
     episodes: int = 1
     period_ns: float = 0.0
     """Smoothed time between this robot's observations (0 until the second one)."""
+    last_served_ns: int = 0
+    """When a step of this robot was last taken (round-robin order)."""
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def history_bytes(self) -> int:
+        with self.lock:
+            return sum(f.nbytes for f in self.ring)
 
     def expected_soon(self, now_ns: int, slack_ns: float) -> bool:
         """Whether this robot's next observation is due within ``slack_ns`` (it streams at a
@@ -83,25 +109,38 @@ class RobotSession:
 class SessionRegistry:
     """All robot sessions, and the condition the inference worker waits on."""
 
-    def __init__(self, obs_horizon: int, obs_interval_s: float, idle_s: float) -> None:
+    def __init__(
+        self,
+        obs_horizon: int,
+        obs_interval_s: float,
+        idle_s: float,
+        max_robots: int | None = None,
+        max_frames: int = 64,
+        max_bytes: int | None = None,
+    ) -> None:
         self.obs_horizon = obs_horizon
         self.obs_interval_s = obs_interval_s
         self.idle_ns = int(idle_s * 1e9)
         # keep a frame slightly older than the oldest history step
         self.window_ns = int(((obs_horizon - 1) * obs_interval_s + obs_interval_s) * 1e9)
+        self.max_robots = max_robots
+        self.max_frames = max(max_frames, obs_horizon)
+        self.max_bytes = max_bytes
         self.sessions: dict[str, RobotSession] = {}
         self.cond = threading.Condition()
 
-    def receive(self, obs: Observation, received_ns: int, decode_ms: float) -> tuple[bool, bool]:
-        """Add an accepted observation. Returns (superseded an unserved frame, new episode)."""
-        frame = Frame(obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms)
+    def receive(
+        self, obs: Observation, received_ns: int, decode_ms: float, reply_to: Any = None
+    ) -> tuple[bool, bool]:
+        """Add an accepted streamed observation (it becomes the robot's pending frame).
+        Returns (superseded an unserved frame, new episode). Raises
+        ProtocolError ``resource_exhausted`` for a new robot beyond ``max_robots``."""
+        frame = Frame(
+            obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms, reply_to=reply_to
+        )
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)
-            with session.lock:
-                session.ring.append(frame)
-                newest = max(f.capture_time_ns for f in session.ring)
-                while session.ring and session.ring[0].capture_time_ns < newest - self.window_ns:
-                    session.ring.popleft()
+            self._append(session, frame)
             superseded = session.pending is not None
             session.pending = frame
             self.cond.notify_all()
@@ -111,21 +150,42 @@ class SessionRegistry:
         self, obs: Observation, received_ns: int, decode_ms: float
     ) -> tuple[RobotSession, Frame, bool]:
         """Add the observation of an ``infer`` query to its robot's history (not pending).
-        Returns (session, frame, new episode)."""
+        Returns (session, frame, new episode); raises like :meth:`receive`."""
         frame = Frame(obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms)
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)
-            with session.lock:
-                session.ring.append(frame)
-                newest = max(f.capture_time_ns for f in session.ring)
-                while session.ring and session.ring[0].capture_time_ns < newest - self.window_ns:
-                    session.ring.popleft()
+            self._append(session, frame)
         return session, frame, new_episode
+
+    def _append(self, session: RobotSession, frame: Frame) -> None:
+        """Add ``frame`` (the newest arrival) and trim the ring to the window, the frame
+        count and the byte limit; ``frame`` itself always stays."""
+        t = frame.capture_time_ns
+        with session.lock:
+            kept = [f for f in session.ring if abs(f.capture_time_ns - t) <= self.window_ns]
+            kept.append(frame)
+            del kept[: max(0, len(kept) - self.max_frames)]
+            if self.max_bytes is not None:
+                sizes = [f.nbytes for f in kept]
+                total = sum(sizes)
+                drop = 0
+                while total > self.max_bytes and drop < len(kept) - 1:
+                    total -= sizes[drop]
+                    drop += 1
+                del kept[:drop]
+            session.ring = deque(kept)
 
     def _session_for(self, obs: Observation, now_ns: int) -> tuple[RobotSession, bool]:
         session = self.sessions.get(obs.robot_id)
         new_episode = False
         if session is None:
+            if self.max_robots is not None and len(self.sessions) >= self.max_robots:
+                raise ProtocolError(
+                    "robot_id",
+                    f"the server already tracks {self.max_robots} robots (max_robots); "
+                    "try again when an idle one has expired",
+                    RESOURCE_EXHAUSTED,
+                )
             session = RobotSession(obs.robot_id, obs.episode_id)
             self.sessions[obs.robot_id] = session
             new_episode = True
@@ -145,18 +205,21 @@ class SessionRegistry:
         return session, new_episode
 
     def take_pending(self, max_n: int, exclude: set[str]) -> list[tuple[RobotSession, Frame]]:
-        """Up to ``max_n`` pending frames of robots not busy, oldest wait first; call with
-        ``cond`` held. Marks those robots busy."""
+        """Up to ``max_n`` pending frames of robots not busy, round robin (the robot served
+        longest ago first, then the oldest wait); call with ``cond`` held. Marks those
+        robots busy."""
         ready = [
             s
             for s in self.sessions.values()
             if s.pending is not None and not s.busy and s.robot_id not in exclude
         ]
-        ready.sort(key=lambda s: s.pending.received_ns)  # type: ignore[union-attr]
+        ready.sort(key=lambda s: (s.last_served_ns, s.pending.received_ns))  # type: ignore[union-attr]
         out = []
+        now = time.time_ns()
         for s in ready[:max_n]:
             frame, s.pending = s.pending, None
             s.busy = True
+            s.last_served_ns = now
             out.append((s, frame))  # type: ignore[arg-type]
         return out
 

@@ -2,10 +2,13 @@
 
 zenoh's callback threads only decode, check and enqueue; everything that touches the
 model runs here. Each loop takes every robot that has something waiting (``infer``
-queries first, then the newest streamed frame of each robot, at most ``max_batch``),
-computes the fields of the frames that do not have them yet in one batch, runs one
-batched policy step and hands each robot its chunk. When a batch fails, its robots are
-retried one by one, so one robot's bad frame or failure never costs the others theirs.
+queries first, then the newest streamed frame of each robot, at most ``max_batch``, round
+robin: the robot served longest ago first), answers ``stale`` instead of serving a frame
+that has grown older than ``max_obs_age_s`` while it waited, computes the fields of the
+frames that do not have them yet in one batch, runs one batched policy step and hands each
+robot its chunk. When a batch fails, its robots are retried one by one; after the batched
+forward every robot's own steps (chunk build, encode, delivery) are isolated, so one
+robot's bad frame or failure never costs the others theirs.
 """
 
 from __future__ import annotations
@@ -18,12 +21,16 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
-from gendp_protocols.errors import INFERENCE_FAILED, NOT_READY
+from gendp_protocols.errors import INFERENCE_FAILED, NOT_READY, ProtocolError
 from gendp_protocols.messages import ActionChunk, Error, FieldsDebug
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import Pipeline, PipelineSpec
 from gendp_server.service.sessions import Frame, RobotSession, SessionRegistry
+from gendp_server.service.validation import check_stale
+
+INT64_MAX = 2**63 - 1
+"""Largest time a chunk may carry (msgpack and protobuf int64)."""
 
 log = logging.getLogger("gendp_server.service.worker")
 
@@ -34,7 +41,8 @@ class Job:
     frame: Frame
     mode: Literal["stream", "request"]
     reply: Any = None
-    """For requests: the zenoh query to answer."""
+    """For requests: the zenoh query (or gRPC reply slot) to answer; for streamed frames
+    the frame's ``reply_to`` (a gRPC stream) or None (the robot's zenoh keys)."""
     history: list[Frame] = field(default_factory=list)
     error: str | None = None
 
@@ -60,6 +68,7 @@ class InferenceWorker:
         chunk_expiry_s: float,
         debug_fields: bool,
         batch_window_s: float = 0.0,
+        max_obs_age_s: float | None = None,
     ) -> None:
         self.pipeline = pipeline
         self.batch_window_s = batch_window_s
@@ -72,7 +81,9 @@ class InferenceWorker:
         self.offset_ns = int(round(action_offset_s * 1e9))
         self.expiry_ns = int(round(chunk_expiry_s * 1e9))
         self.debug_fields = debug_fields
+        self.max_obs_age_s = max_obs_age_s
         self.requests: deque[Job] = deque()
+        self._stale: list[tuple[Job, ProtocolError]] = []
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="gendp-inference", daemon=True)
 
@@ -84,6 +95,15 @@ class InferenceWorker:
         with self.registry.cond:
             self.requests.append(job)
             self.registry.cond.notify_all()
+
+    def cancel(self, job: Job) -> bool:
+        """Withdraw a request not taken yet; False when it is already being served."""
+        with self.registry.cond:
+            try:
+                self.requests.remove(job)
+            except ValueError:
+                return False
+        return True
 
     def stop(self, timeout_s: float = 30.0) -> None:
         """Finish the batch in progress, answer waiting queries with ``not_ready``, stop."""
@@ -103,21 +123,62 @@ class InferenceWorker:
 
     # ------------------------------------------------------------------ loop
     def _take_jobs(self) -> list[Job]:
+        """Up to ``max_batch`` jobs, one per robot, requests first, each group round robin;
+        frames that went stale while waiting are set aside (``_stale``) to be answered.
+        Call with ``registry.cond`` held."""
         jobs: list[Job] = []
         robots: set[str] = set()
-        kept: deque[Job] = deque()
-        while self.requests and len(jobs) < self.max_batch:
-            job = self.requests.popleft()
+        now_ns = time.time_ns()
+        order = sorted(self.requests, key=lambda j: j.session.last_served_ns)  # stable
+        for job in order:
+            if len(jobs) >= self.max_batch:
+                break
             if job.session.robot_id in robots or job.session.busy:
-                kept.append(job)
+                continue
+            self.requests.remove(job)
+            if self._went_stale(job, now_ns):
                 continue
             job.session.busy = True
+            job.session.last_served_ns = now_ns
             robots.add(job.session.robot_id)
             jobs.append(job)
-        self.requests.extendleft(reversed(kept))
-        for session, frame in self.registry.take_pending(self.max_batch - len(jobs), robots):
-            jobs.append(Job(session, frame, "stream"))
+        while len(jobs) < self.max_batch:
+            taken = self.registry.take_pending(self.max_batch - len(jobs), robots)
+            if not taken:
+                break
+            for session, frame in taken:
+                robots.add(session.robot_id)
+                job = Job(session, frame, "stream", reply=frame.reply_to)
+                if self._went_stale(job, now_ns):
+                    session.busy = False
+                else:
+                    jobs.append(job)
         return jobs
+
+    def _went_stale(self, job: Job, now_ns: int) -> bool:
+        if self.max_obs_age_s is None:
+            return False
+        try:
+            check_stale(job.frame.capture_time_ns, self.max_obs_age_s, now_ns)
+        except ProtocolError as e:
+            self._stale.append((job, e))
+            return True
+        return False
+
+    def _answer_stale(self) -> None:
+        with self.registry.cond:
+            stale, self._stale = self._stale, []
+        for job, e in stale:
+            self.metrics.frames_dropped.labels("stale").inc()
+            log_event(
+                log,
+                "stale_when_taken",
+                logging.WARNING,
+                robot_id=job.session.robot_id,
+                seq=job.frame.seq,
+                detail=e.detail,
+            )
+            self._fail(job, e.code, e.field, e.detail)
 
     def _wait_for_batch(self) -> None:
         """With a batch window: when a frame is waiting and other robots that stream are
@@ -147,18 +208,24 @@ class InferenceWorker:
                 while not self._stop:
                     self._wait_for_batch()
                     jobs = self._take_jobs()
-                    if jobs:
+                    if jobs or self._stale:
                         break
                     self.registry.cond.wait(timeout=1.0)
                     if time.monotonic() - last_expire > 1.0:
                         break
-                if self._stop and not jobs:
-                    return
+                stopping = self._stop and not jobs
+            self._answer_stale()
+            if stopping:
+                return
             if time.monotonic() - last_expire > 1.0:
                 last_expire = time.monotonic()
                 gone = self.registry.expire_idle(time.time_ns())
                 for r in gone:
                     log_event(log, "session_expired", robot_id=r)
+                    try:
+                        self.metrics.history_bytes.remove(r)
+                    except KeyError:
+                        pass
                 self.metrics.sessions.set(len(self.registry))
             if not jobs:
                 continue
@@ -187,56 +254,73 @@ class InferenceWorker:
         self.metrics.batch_size.observe(len(live))
         self.metrics.stage_seconds.labels("fields").observe(t1 - t0)
         self.metrics.stage_seconds.labels("policy").observe(t2 - t1)
-        s = spec.obs_horizon - 1
+        timings = {"fields": fields_ms, "policy": policy_ms, "batch_size": float(len(live))}
+        for job in jobs:
+            self.metrics.history_bytes.labels(job.session.robot_id).set(job.session.history_bytes())
         for job, pred in zip(live, actions):
             if job.error is not None:
                 continue
-            frame = job.frame
-            queue_ms = (start_ns - frame.received_ns) * 1e-6
-            self.metrics.stage_seconds.labels("queue").observe(max(queue_ms, 0.0) * 1e-3)
-            start_time = frame.capture_time_ns + self.offset_ns
-            total_ms = (time.time_ns() - frame.received_ns) * 1e-6
-            chunk = ActionChunk(
-                robot_id=job.session.robot_id,
-                episode_id=job.session.episode_id,
-                obs_seq=frame.seq,
-                obs_capture_time_ns=frame.capture_time_ns,
-                start_time_ns=start_time,
-                dt=spec.dt,
-                actions=np.ascontiguousarray(pred[s:], dtype=np.float32),
-                action_space=spec.action_space,
-                expires_time_ns=start_time + self.expiry_ns,
-                server_id=self.server_id,
-                timings={
-                    "decode": frame.decode_ms,
-                    "queue": queue_ms,
-                    "fields": fields_ms,
-                    "policy": policy_ms,
-                    "batch_size": float(len(live)),
-                    "server_total": total_ms,
-                },
+            try:
+                self._deliver(job, pred, start_ns, timings)
+            except Exception as e:  # this robot's chunk only; the others still get theirs
+                field_name = e.field if isinstance(e, ProtocolError) else "deliver"
+                self._job_failed(job, "deliver", e, field_name)
+
+    def _deliver(
+        self, job: Job, pred: np.ndarray, start_ns: int, timings: dict[str, float]
+    ) -> None:
+        """Build, encode and send one robot's chunk (and its FieldsDebug)."""
+        spec = self.spec
+        s = spec.obs_horizon - 1
+        frame = job.frame
+        queue_ms = (start_ns - frame.received_ns) * 1e-6
+        self.metrics.stage_seconds.labels("queue").observe(max(queue_ms, 0.0) * 1e-3)
+        start_time = frame.capture_time_ns + self.offset_ns
+        if start_time + self.expiry_ns > INT64_MAX:
+            raise ProtocolError(
+                "capture_time_ns",
+                f"capture time {frame.capture_time_ns} puts the chunk's start and expiry "
+                "beyond int64 nanoseconds",
             )
-            tp = time.perf_counter()
-            self.delivery.chunk(job, chunk)
-            if self.debug_fields and frame.features is not None:
-                f = frame.features
-                self.delivery.fields(
-                    job,
-                    FieldsDebug(
-                        robot_id=job.session.robot_id,
-                        obs_seq=frame.seq,
-                        capture_time_ns=frame.capture_time_ns,
-                        points=np.ascontiguousarray(f.points, dtype=np.float32),
-                        semantic=np.ascontiguousarray(f.semantic, dtype=np.float32),
-                        channels=list(spec.channels),
-                    ),
-                )
-            self.metrics.stage_seconds.labels("publish").observe(time.perf_counter() - tp)
-            self.metrics.stage_seconds.labels("total").observe(
-                (time.time_ns() - frame.received_ns) * 1e-9
+        total_ms = (time.time_ns() - frame.received_ns) * 1e-6
+        chunk = ActionChunk(
+            robot_id=job.session.robot_id,
+            episode_id=job.session.episode_id,
+            obs_seq=frame.seq,
+            obs_capture_time_ns=frame.capture_time_ns,
+            start_time_ns=start_time,
+            dt=spec.dt,
+            actions=np.ascontiguousarray(pred[s:], dtype=np.float32),
+            action_space=spec.action_space,
+            expires_time_ns=start_time + self.expiry_ns,
+            server_id=self.server_id,
+            timings={
+                "decode": frame.decode_ms,
+                "queue": queue_ms,
+                **timings,
+                "server_total": total_ms,
+            },
+        )
+        tp = time.perf_counter()
+        self.delivery.chunk(job, chunk)
+        if self.debug_fields and frame.features is not None:
+            f = frame.features
+            self.delivery.fields(
+                job,
+                FieldsDebug(
+                    robot_id=job.session.robot_id,
+                    obs_seq=frame.seq,
+                    capture_time_ns=frame.capture_time_ns,
+                    points=np.ascontiguousarray(f.points, dtype=np.float32),
+                    semantic=np.ascontiguousarray(f.semantic, dtype=np.float32),
+                    channels=list(spec.channels),
+                ),
             )
-            self.metrics.chunks_published.labels(job.mode).inc()
-            self.metrics.count("chunks_published")
+        self.metrics.stage_seconds.labels("publish").observe(time.perf_counter() - tp)
+        self.metrics.stage_seconds.labels("total").observe(
+            (time.time_ns() - frame.received_ns) * 1e-9
+        )
+        self.metrics.chunks_published.labels(job.mode).inc()
 
     def _compute_fields(self, jobs: list[Job]) -> None:
         needed: list[Frame] = []
@@ -303,10 +387,9 @@ class InferenceWorker:
             raise RuntimeError("policy returned NaN or infinite actions")
         return out
 
-    def _job_failed(self, job: Job, stage: str, e: Exception) -> None:
+    def _job_failed(self, job: Job, stage: str, e: Exception, field_name: str = "") -> None:
         job.error = stage
         self.metrics.inference_failures.inc()
-        self.metrics.count("inference_failures")
         log_event(
             log,
             "inference_failed",
@@ -316,7 +399,12 @@ class InferenceWorker:
             stage=stage,
             error=f"{type(e).__name__}: {e}",
         )
-        self._fail(job, INFERENCE_FAILED, stage, f"{stage} failed: {type(e).__name__}: {e}")
+        self._fail(
+            job,
+            INFERENCE_FAILED,
+            field_name or stage,
+            f"{stage} failed: {type(e).__name__}: {e}",
+        )
 
     def _fail(self, job: Job, code: str, field_name: str, message: str) -> None:
         err = Error(
