@@ -15,7 +15,9 @@ Layout of ``--out``::
 Each leaf certificate has common name ``server-<id>`` / ``robot-<id>`` (zenoh's access control
 matches it, see :mod:`gendp_client.security`), subject alternative names ``localhost``,
 ``127.0.0.1`` and every ``--hosts`` entry, and both server and client usage, because a zenoh
-peer both listens and connects. Keys are ECDSA P-256 in PKCS#8 PEM, written with mode 0600.
+peer both listens and connects. The same files serve gRPC (``grpc:`` TLS settings of the
+server, ``GrpcPolicyClient(tls_root_ca=..., tls_certificate=..., tls_private_key=...)``): list
+the DNS names and IPs that robots dial for the server in ``--hosts``. Keys are ECDSA P-256 in PKCS#8 PEM, written with mode 0600.
 Needs the ``cryptography`` package (``pip install gendp-client[security]``).
 """
 
