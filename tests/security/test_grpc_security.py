@@ -239,3 +239,24 @@ def test_plaintext_grpc_beside_secured_zenoh_is_refused_at_start(
     assert failed and "grpc.insecure" in failed[0]["error"], proc.log_tail()
     assert [e["host"] for e in events if e.get("event") == "grpc_refused"] == ["0.0.0.0"]
     assert not any(e.get("event") == "ready" for e in events)
+
+
+def test_the_server_certificate_must_name_the_host_the_robot_dials(secure: SecureServer) -> None:
+    """gendp-certs puts localhost, 127.0.0.1 and --hosts in the SANs; gRPC checks them."""
+    files = secure.identity(f"robot-{OWN}")
+    creds = tls_channel_credentials(
+        files["tls_root_ca"], files["tls_certificate"], files["tls_private_key"]
+    )
+
+    def get_info(name: str) -> pb.ServerInfo:
+        opts = [("grpc.ssl_target_name_override", name)]
+        channel = grpc.secure_channel(secure.target, creds, options=opts)
+        try:
+            return pb_grpc.PolicyServiceStub(channel).GetInfo(pb.GetInfoRequest(), timeout=10)
+        finally:
+            channel.close()
+
+    assert get_info("localhost").server_id == SERVER
+    with pytest.raises(grpc.RpcError) as e:
+        get_info("gpu-9.lab")  # not among the server certificate's names
+    assert e.value.code() == grpc.StatusCode.UNAVAILABLE
