@@ -63,3 +63,51 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
     assert (out / "rollouts.gif").stat().st_size > 0
     md = (out / "success.md").read_text()
     assert "| strict | 1 | 0 | 0% | 0-79% |" in md and "| gendp_criterion | 1 |" in md
+
+
+def test_async_episode_runs_on_while_the_server_infers(
+    tmp_path: Path,
+    port: int,
+    server_factory,  # noqa: F811
+) -> None:
+    """Asynchronous eval against a real server: the sim does not wait (its first steps
+    hold, no chunk yet), frames are rendered only when due, chunks go through the
+    ActionScheduler on the simulated clock and steer the arm into the policy's box."""
+    from gendp_sim.rollout import run_async_policy_rollout
+    from gendp_sim.scene import CONTROL_DT
+
+    lo = np.concatenate([BOX_LO, TOP_DOWN_6D - 0.02, [0.0]])
+    hi = np.concatenate([BOX_HI, TOP_DOWN_6D + 0.02, [1.0]])
+    ckpt = make_checkpoint(
+        tmp_path / "ckpt", action_space="ee_pose", action_dim=10, action_limits=(lo, hi)
+    )
+    server_factory(ckpt, port)
+    env = SimEnv("insert_pencil", width=160, height=120, robot_id="sim-async")
+    with open_session(loopback(port)) as session:
+        client = PolicyClient(session, "sim-async", accept_action_spaces=["ee_pose"])
+        try:
+            info = client.connect(timeout_s=30)
+            result, stats = run_async_policy_rollout(
+                env, client, seed=0, split="train", real_time_factor=0.5, max_steps=60
+            )
+        finally:
+            client.close()
+    obs_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
+    assert result.steps == 60 and not result.ended_early
+    assert stats.observations == -(-60 // obs_steps)  # one frame per obs interval, no more
+    assert result.holds >= 1  # step 0 ran before any chunk could arrive
+    assert result.chunks >= 2 and result.holds < result.steps
+    assert len(stats.latency_ms) == result.chunks and min(stats.latency_ms) > 0
+    assert 0 < stats.sustained_rtf <= 0.5 * 1.2  # paced by the wall clock, never faster
+    ee = env.cell.arms[0].ee_pose()
+    assert np.all(ee[:3, 3] > BOX_LO - 0.03) and np.all(ee[:3, 3] < BOX_HI + 0.03), ee[:3, 3]
+
+    out = tmp_path / "async-report"
+    argv = ["eval", "--task", "insert_pencil", "--connect", f"tcp/127.0.0.1:{port}",
+            "--robot-id", "sim-async-cli", "--episodes", "1", "--max-steps", "20",
+            "--mode", "async", "--real-time-factor", "1.0", "--out", str(out)]  # fmt: skip
+    assert cli.main(argv) == 0
+    table = json.loads((out / "success.json").read_text())
+    assert table["mode"] == "async" and table["async"]["real_time_factor"] == 1.0
+    assert table["async"]["chunks"] >= 1 and table["async"]["latency_ms_median"] > 0
+    assert "Asynchronous: real-time factor 1" in (out / "success.md").read_text()

@@ -37,6 +37,17 @@ def _server_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--infer-timeout", type=float, default=30.0)
     p.add_argument("--scheduler", default="latest", choices=["latest", "ensemble"])
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes (default: task's)")
+    p.add_argument(
+        "--mode",
+        default="sync",
+        choices=["sync", "async"],
+        help="sync: the sim waits for each chunk; async: simulated time runs on at "
+        "--real-time-factor while the server infers",
+    )
+    p.add_argument("--real-time-factor", type=float, default=1.0, help="async: sim s per wall s")
+    p.add_argument(
+        "--expiry", type=float, default=1.0, help="async: hold on chunks older than this (s)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,7 +116,7 @@ def _collect(args: argparse.Namespace) -> int:
 
 def _rollouts(args: argparse.Namespace, policy: str) -> list:
     from gendp_sim.env import SimEnv
-    from gendp_sim.rollout import run_policy_rollout
+    from gendp_sim.rollout import run_async_policy_rollout, run_policy_rollout
 
     seeds = range(args.seed_start, args.seed_start + args.episodes)
     gif_every = getattr(args, "gif_every", 2)
@@ -126,16 +137,18 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
             h, w = info.image_size
             env = SimEnv(args.task, args.width or w, args.height or h, robot_id=args.robot_id)
             for i, s in enumerate(seeds):
-                r = run_policy_rollout(
-                    env,
-                    client,
-                    s,
-                    args.split,
-                    scheduler_mode=args.scheduler,
-                    infer_timeout_s=args.infer_timeout,
-                    record_every=gif_every if i < gif_eps else 0,
-                    max_steps=args.max_steps,
-                )
+                every = gif_every if i < gif_eps else 0
+                if args.mode == "async":
+                    r, stats = run_async_policy_rollout(
+                        env, client, s, args.split, args.real_time_factor, args.scheduler,
+                        args.expiry, every, args.max_steps,
+                    )  # fmt: skip
+                    args.async_stats.append(stats)
+                else:
+                    r = run_policy_rollout(
+                        env, client, s, args.split, args.scheduler, args.infer_timeout,
+                        every, args.max_steps,
+                    )  # fmt: skip
                 print(json.dumps(_episode_line(r)), flush=True)
                 results.append(r)
         finally:
@@ -194,10 +207,15 @@ def _expert_rollouts(args: argparse.Namespace, seeds: list[int], gif_every: int,
 
 
 def _report(args: argparse.Namespace, results: list, default_out: str | None) -> int:
-    from gendp_sim.evaluate import markdown_table, success_table, write_report
+    from gendp_sim.evaluate import async_summary, markdown_table, success_table, write_report
     from gendp_sim.tasks.base import split_name
 
     table = success_table(args.task, split_name(args.split), results)
+    table["mode"] = (
+        getattr(args, "mode", "sync") if getattr(args, "policy", "server") != "expert" else "expert"
+    )
+    if getattr(args, "async_stats", None):
+        table["async"] = async_summary(args.async_stats)
     out = args.out or default_out
     if out:
         paths = write_report(Path(out), table, results, getattr(args, "gif_episodes", 4))
@@ -209,6 +227,7 @@ def _report(args: argparse.Namespace, results: list, default_out: str | None) ->
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.async_stats = []
     if args.command == "collect":
         return _collect(args)
     if args.command == "gallery":

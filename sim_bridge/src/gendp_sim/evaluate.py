@@ -98,6 +98,22 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
     }
 
 
+def async_summary(stats: list) -> dict[str, Any]:
+    """Asynchronous episodes' timing: requested and sustained real-time factor, frame ->
+    chunk latency (median, p90 over every chunk), observations, late steps."""
+    lat = [x for s in stats for x in s.latency_ms]
+    pct = lambda q: float(np.percentile(lat, q)) if lat else float("nan")  # noqa: E731
+    return {
+        "real_time_factor": stats[0].real_time_factor,
+        "sustained_rtf_median": float(np.median([s.sustained_rtf for s in stats])),
+        "latency_ms_median": pct(50),
+        "latency_ms_p90": pct(90),
+        "chunks": len(lat),
+        "observations": int(sum(s.observations for s in stats)),
+        "late_steps": int(sum(s.late_steps for s in stats)),
+    }
+
+
 STRICT_CHECK = "strict: end state after release and settling (Task.success, judged twice)"
 GENDP_CHECK = "gendp_criterion: GenDP's get_reward thresholds, held at any step"
 
@@ -127,6 +143,12 @@ def markdown_table(table: dict[str, Any]) -> str:
     ]
     for name, row in table["milestones"].items():
         lines.append(f"| {name} " + format_rate(row))
+    if table.get("async"):
+        a = table["async"]
+        lines += ["", f"Asynchronous: real-time factor {a['real_time_factor']:g} requested, "
+                  f"{a['sustained_rtf_median']:.2f} sustained (median over episodes); frame -> "
+                  f"chunk latency median {a['latency_ms_median']:.0f} ms, p90 "
+                  f"{a['latency_ms_p90']:.0f} ms over {a['chunks']} chunks."]  # fmt: skip
     st = table["steps_to_success"]
     if st["n"]:
         lines += ["", f"Steps to success (strict, control steps of 40 ms): median "

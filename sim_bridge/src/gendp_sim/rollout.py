@@ -5,7 +5,8 @@ pauses while the server thinks. Every ``replan_steps`` control steps the bridge 
 an observation, asks the server (``PolicyClient.infer``) and schedules the chunk in an
 ``ActionScheduler``; each control step then executes ``scheduler.action_at(t)`` on a
 virtual clock that advances ``CONTROL_DT`` per step from the observation's capture
-time (which is the wall clock, so the server's freshness check holds).
+time (the wall clock when the rendered frame is ready, so the server's freshness check
+holds; see :func:`observe_now`).
 ``obs_interval_s`` of simulated time before each request one more observation is
 published (wall-clock stamped too), so the server has its ``obs_horizon`` history. ``None`` from the scheduler holds the arm.
 
@@ -20,6 +21,8 @@ steps on which the strict check held.
 
 from __future__ import annotations
 
+import logging
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -28,6 +31,8 @@ import numpy as np
 from gendp_sim.env import SimEnv
 from gendp_sim.scene import CONTROL_DT, SUBSTEPS
 from gendp_sim.tasks.base import EARLY_END_STEPS
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -97,6 +102,16 @@ class _EpisodeChecks:
         return result
 
 
+def observe_now(env: SimEnv):
+    """Render an observation and stamp it (and its camera frames) with the wall time
+    at which it is ready. The simulation does not move while it renders, so this is
+    the time of the state it shows; rendering (slow on CPU) never ages the frame."""
+    obs = env.observe()
+    t = time.time_ns()
+    cams = [c.model_copy(update={"capture_time_ns": t}) for c in obs.cameras]
+    return obs.model_copy(update={"capture_time_ns": t, "cameras": cams})
+
+
 def mosaic(obs) -> np.ndarray:
     """All camera colours of an observation side by side (H, W * N, 3)."""
     return np.concatenate([c.color for c in obs.cameras], axis=1)
@@ -156,12 +171,12 @@ def run_policy_rollout(
     ended_early = False
     while steps < limit and not ended_early:
         if info.obs_horizon > 1 and steps == 0:
-            client.publish(env.observe(capture_time_ns=time.time_ns()))
+            client.publish(observe_now(env))
             for _ in range(history_steps):
                 _hold_step(env)
                 steps += 1
-        t_wall = time.time_ns()
-        obs = env.observe(capture_time_ns=t_wall)
+        obs = observe_now(env)
+        t_wall = obs.capture_time_ns
         if record_every and (steps // replan_steps) % record_every == 0:
             frames.append(mosaic(obs))
         chunk = client.infer(obs, timeout_s=infer_timeout_s)
@@ -182,7 +197,7 @@ def run_policy_rollout(
                 ended_early = True
                 break
             if info.obs_horizon > 1 and k == replan_steps - history_steps:
-                client.publish(env.observe(capture_time_ns=time.time_ns()))
+                client.publish(observe_now(env))
     result = RolloutResult(
         seed, env.split, env.instance_index, False, steps, frames, holds, chunks,
         ended_early=ended_early,
@@ -194,3 +209,129 @@ def _hold_step(env: SimEnv) -> None:
     """One control step holding every arm's current targets."""
     env.cell.settle(SUBSTEPS)
     env.cell.step_count += 1
+
+
+@dataclass
+class AsyncStats:
+    """What an asynchronous episode measured (wall clock)."""
+
+    real_time_factor: float
+    """Requested: simulated seconds per wall second."""
+    sustained_rtf: float
+    """Achieved: simulated time over wall time of the episode (rendering can lag)."""
+    latency_ms: list[float] = field(default_factory=list)
+    """Frame -> chunk: wall time from an observation's capture to its chunk's arrival."""
+    observations: int = 0
+    late_steps: int = 0
+    """Control steps simulated after their due wall time (the sim fell behind)."""
+
+
+def run_async_policy_rollout(
+    env: SimEnv,
+    client,
+    seed: int,
+    split: str,
+    real_time_factor: float = 1.0,
+    scheduler_mode: str = "latest",
+    expiry_s: float | None = 1.0,
+    record_every: int = 0,
+    max_steps: int | None = None,
+) -> tuple[RolloutResult, AsyncStats]:
+    """One episode where the world does not wait for the server.
+
+    Control step k is simulated when wall time reaches ``t0 + k * CONTROL_DT /
+    real_time_factor``; an observation is rendered and published only when one is due
+    (every ``info.obs_interval_s`` of simulated time) and the bridge goes on at once.
+    Chunks arrive on zenoh's thread (``client.on_chunk``) and go into an
+    :class:`ActionScheduler` exactly as on the ALOHA bridge (mode, ``expiry_s``,
+    holds). The scheduler runs on the simulated clock: a chunk answering the frame
+    captured at simulated time s is re-stamped from s (its offsets kept), so a server
+    that takes L wall seconds costs ``L * real_time_factor`` simulated seconds, the
+    delay a robot running at that speed would see. Frames carry their wall capture time
+    (the server's freshness check applies as on a robot).
+    """
+    from gendp_client.scheduling import ActionScheduler, IncompatibleChunk
+
+    info = client.info
+    if info is None:
+        raise RuntimeError("run_async_policy_rollout: connect the PolicyClient first")
+    if real_time_factor <= 0:
+        raise ValueError(f"real_time_factor: {real_time_factor} must be positive")
+    env.reset(seed, split)
+    scheduler = ActionScheduler.for_server(info, mode=scheduler_mode, expiry_s=expiry_s)
+    obs_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
+    limit = max_steps or env.task.max_steps
+    stats = AsyncStats(real_time_factor, 0.0)
+    sent: dict[int, tuple[int, int]] = {}  # obs seq -> (wall capture ns, sim ns)
+    lock = threading.Lock()
+    chunks = [0]
+
+    def sim_ns(step: int) -> int:
+        return round(step * CONTROL_DT * 1e9)
+
+    def on_chunk(chunk) -> None:
+        arrived = time.time_ns()
+        with lock:
+            stamp = sent.get(chunk.obs_seq) if chunk.episode_id == env.episode_id else None
+        if stamp is None:
+            return  # another episode's, or not ours
+        wall_ns, s_ns = stamp
+        if chunk.obs_capture_time_ns != wall_ns:
+            return
+        stats.latency_ms.append((arrived - wall_ns) / 1e6)
+        shift = s_ns - wall_ns
+        expires = None if chunk.expires_time_ns is None else chunk.expires_time_ns + shift
+        rebased = chunk.model_copy(
+            update={
+                "obs_capture_time_ns": s_ns,
+                "start_time_ns": max(0, chunk.start_time_ns + shift),
+                "expires_time_ns": expires,
+            }
+        )
+        try:
+            scheduler.add(rebased)
+            chunks[0] += 1
+        except IncompatibleChunk:
+            log.warning("async rollout: refused an incompatible chunk")
+
+    previous = client.on_chunk
+    client.on_chunk = on_chunk
+    frames: list[np.ndarray] = []
+    holds = steps = 0
+    checks = _EpisodeChecks(env)
+    ended_early = False
+    t0 = time.monotonic()
+    try:
+        while steps < limit and not ended_early:
+            due = t0 + steps * CONTROL_DT / real_time_factor
+            lag = due - time.monotonic()
+            if lag > 0:
+                time.sleep(lag)
+            elif lag < -CONTROL_DT / real_time_factor:
+                stats.late_steps += 1
+            if steps % obs_steps == 0:
+                obs = observe_now(env)
+                wall = obs.capture_time_ns
+                with lock:
+                    sent[obs.seq] = (wall, sim_ns(steps))
+                client.publish(obs)
+                stats.observations += 1
+                if record_every and (steps // obs_steps) % record_every == 0:
+                    frames.append(mosaic(obs))
+            action = scheduler.action_at(sim_ns(steps))
+            if action is None:
+                holds += 1
+                _hold_step(env)
+            else:
+                env.step(action, info.action_space)
+            steps += 1
+            checks.update(steps)
+            ended_early = checks.may_end
+    finally:
+        client.on_chunk = previous
+    stats.sustained_rtf = steps * CONTROL_DT / max(time.monotonic() - t0, 1e-9)
+    result = RolloutResult(
+        seed, env.split, env.instance_index, False, steps, frames, holds, chunks[0],
+        ended_early=ended_early,
+    )  # fmt: skip
+    return checks.finish(result), stats
