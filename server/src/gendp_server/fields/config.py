@@ -87,6 +87,11 @@ class FieldsConfig(_Strict):
     pixel_stride: back-project every n-th pixel in each image direction (1 = all).
     surface_threshold_m: keep points whose fused depth difference is within this of a
     surface (GenDP: 5 mm); None turns the filter off.
+    surface_filter_oversample: the surface filter runs on evenly strided subsets of the
+    voxelized cloud until it has kept this many times ``num_points`` surface points (FPS
+    then samples from those, a uniform subsample of all surface points); None runs it on
+    every point (the reference behaviour, and what any value falls back to when the
+    cloud holds fewer surface points than that).
     mu_m: fusion truncation (D3Fields/GenDP: 0.02 m).
     normalization: ``count`` divides the weighted sum by the number of valid views
     (GenDP); ``weight_sum`` by the sum of the weights.
@@ -108,6 +113,7 @@ class FieldsConfig(_Strict):
     pixel_stride: int = Field(1, ge=1)
     voxel_size_m: float = Field(0.002, ge=0)
     surface_threshold_m: float | None = Field(0.005, gt=0)
+    surface_filter_oversample: int | None = Field(16, ge=1)
     mu_m: float = Field(0.02, gt=0)
     normalization: Literal["count", "weight_sum"] = "count"
     feature_sampling: Literal["gendp", "geometric"] = "gendp"

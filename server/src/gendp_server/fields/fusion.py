@@ -321,3 +321,38 @@ def fuse_colors(
     K = proj.weight.shape[2]
     taps = fusion_taps(proj, (H, W), (H, W), 1.0, "gendp", normalization)
     return (gather_sum(images.reshape(B * V * H * W, 3), taps) / 255.0).reshape(B, K, 3)
+
+
+def surface_distance(
+    points: torch.Tensor,
+    intrinsics: torch.Tensor,
+    T_camera_frame: torch.Tensor,
+    depth: torch.Tensor,
+    mu: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``fused_depth_difference`` and ``n_valid`` of one observation's points, lean.
+
+    The same numbers as ``project_and_weigh`` + ``fused_depth_difference`` without the
+    weights, pixel coordinates and (B, V, K, 3) layouts the surface filter does not need.
+    points: (N, 3); intrinsics: (V, 3, 3); T_camera_frame: (V, 4, 4); depth: (V, H, W)
+    metres, 0 or NaN = none. Returns dist (N,) and n_valid (N,) int64.
+    """
+    V, H, W = depth.shape
+    R = T_camera_frame[:, :3, :3]
+    t = T_camera_frame[:, :3, 3]
+    cam = torch.einsum("vij,kj->vik", R, points) + t[:, :, None]  # (V, 3, N)
+    x, y, z = cam.unbind(1)
+    safe_z = torch.where(z.abs() > _EPS, z, torch.full_like(z, _EPS))
+    u = intrinsics[:, 0, 0, None] * x / safe_z + intrinsics[:, 0, 2, None]
+    v = intrinsics[:, 1, 1, None] * y / safe_z + intrinsics[:, 1, 2, None]
+    ui = torch.round(u)
+    vi = torch.round(v)
+    inside = (ui >= 0) & (ui <= W - 1) & (vi >= 0) & (vi <= H - 1)  # False for NaN
+    flat = (vi.clamp(0, H - 1) * W + ui.clamp(0, W - 1)).long()
+    observed = torch.gather(depth.reshape(V, H * W), 1, flat)
+    dr = observed - z
+    # observed > 0 is False for NaN depth
+    valid = inside & (observed > 0) & (z > 0) & (dr > -mu)
+    n = valid.sum(dim=0)
+    s = torch.where(valid, dr.clamp(-mu, mu), torch.zeros_like(dr)).sum(dim=0)
+    return torch.where(n > 0, s / n.clamp(min=1), torch.full_like(s, mu)), n

@@ -49,6 +49,7 @@ class RayCache:
         self.device = device
         self.max_entries = max_entries
         self._cache: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._boxes: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def rays(
         self, K: np.ndarray, T_frame_camera: np.ndarray, height: int, width: int, stride: int
@@ -72,6 +73,32 @@ class RayCache:
             self._cache.pop(next(iter(self._cache)))
         self._cache[key] = value
         return value
+
+    def box_depths(
+        self,
+        K: np.ndarray,
+        T_frame_camera: np.ndarray,
+        height: int,
+        width: int,
+        stride: int,
+        low: np.ndarray,
+        high: np.ndarray,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``rays(...)`` plus :func:`ray_box_depths` of the box [low, high], cached."""
+        rays, origin = self.rays(K, T_frame_camera, height, width, stride)
+        key = (
+            np.asarray(K, dtype=np.float64).tobytes()
+            + np.asarray(T_frame_camera, dtype=np.float32).tobytes()
+            + np.array([height, width, stride]).tobytes()
+            + np.asarray([low, high], dtype=np.float64).tobytes()
+        )
+        hit = self._boxes.get(key)
+        if hit is None:
+            hit = ray_box_depths(rays, origin, low, high)
+            if len(self._boxes) >= self.max_entries:
+                self._boxes.pop(next(iter(self._boxes)))
+            self._boxes[key] = hit
+        return rays, origin, hit[0], hit[1]
 
 
 def backproject_and_crop(
@@ -98,6 +125,69 @@ def backproject_and_crop(
     return torch.stack([x[m], y[m], z[m]], dim=-1)
 
 
+def ray_box_depths(
+    rays: torch.Tensor, origin: torch.Tensor, low: np.ndarray, high: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per pixel, the depth interval in which ``origin + depth * ray`` is inside the box.
+
+    rays: (3, h, w), origin: (3,) as from :class:`RayCache` (ray z = 1 in the camera, so
+    the ray parameter is the depth). Returns (d_min, d_max) (h, w) float32, widened by a
+    relative 1e-4 + 1 mm so that it never drops a point the exact box test keeps; d_min
+    is > 0, and d_min > d_max for rays that miss the box.
+    """
+    r = rays.double().cpu().numpy().reshape(3, -1)
+    o = origin.double().cpu().numpy()
+    t_lo = np.zeros(r.shape[1])
+    t_hi = np.full(r.shape[1], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for a in range(3):
+            t1 = (float(low[a]) - o[a]) / r[a]
+            t2 = (float(high[a]) - o[a]) / r[a]
+            parallel = r[a] == 0
+            inside = float(low[a]) <= o[a] <= float(high[a])
+            near = np.where(parallel, -np.inf if inside else np.inf, np.minimum(t1, t2))
+            far = np.where(parallel, np.inf if inside else -np.inf, np.maximum(t1, t2))
+            t_lo = np.maximum(t_lo, near)
+            t_hi = np.minimum(t_hi, far)
+    d_min = np.maximum(t_lo * (1 - 1e-4) - 1e-3, 1e-9)
+    d_max = t_hi * (1 + 1e-4) + 1e-3
+    d_max = np.where(t_hi >= t_lo, d_max, 0.0)  # missed: empty interval
+    shape = rays.shape[1:]
+    return (
+        torch.from_numpy(d_min.reshape(shape).astype(np.float32)).to(rays.device),
+        torch.from_numpy(np.minimum(d_max, 1e30).reshape(shape).astype(np.float32)).to(rays.device),
+    )
+
+
+def backproject_and_crop_interval(
+    depth_m: torch.Tensor,
+    rays: torch.Tensor,
+    origin: torch.Tensor,
+    d_min: torch.Tensor,
+    d_max: torch.Tensor,
+    low: np.ndarray,
+    high: np.ndarray,
+    stride: int = 1,
+) -> torch.Tensor:
+    """:func:`backproject_and_crop` that back-projects only the pixels whose depth lies in
+    the ray's box interval (:func:`ray_box_depths`), then applies the exact box test to
+    those few: the same points, in the same order, for a fraction of the work.
+    """
+    d = depth_m[::stride, ::stride]
+    m = (d >= d_min) & (d <= d_max)
+    idx = m.reshape(-1).nonzero().squeeze(1)
+    dd = d.reshape(-1)[idx]
+    planes = rays.reshape(3, -1)
+    x = torch.addcmul(origin[0], dd, planes[0][idx])
+    y = torch.addcmul(origin[1], dd, planes[1][idx])
+    z = torch.addcmul(origin[2], dd, planes[2][idx])
+    k = dd > 0
+    for c, lo, hi in ((x, low[0], high[0]), (y, low[1], high[1]), (z, low[2], high[2])):
+        k &= c >= float(lo)
+        k &= c <= float(hi)
+    return torch.stack([x[k], y[k], z[k]], dim=-1)
+
+
 def crop_to_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Boolean mask (N,) of the points inside [low, high] (inclusive). points: (N, 3)."""
     return np.all((points >= low) & (points <= high), axis=1)
@@ -110,11 +200,28 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin: np.ndarray) 
     """
     if voxel_size <= 0 or len(points) == 0:
         return np.arange(len(points))
-    q = np.floor((points - origin) / np.float32(voxel_size)).astype(np.int64)
-    q -= q.min(axis=0)
-    dims = q.max(axis=0) + 1
-    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    _, first = np.unique(key, return_index=True)
+    qf = np.floor((points - origin) / np.float32(voxel_size))  # (N, 3) whole numbers
+    # per-column reductions: numpy's axis-0 reduction of an (N, 3) array is several
+    # times slower than three contiguous-stride ones
+    q = [qf[:, a] - qf[:, a].min() for a in range(3)]
+    dims = np.array([int(c.max()) + 1 for c in q], dtype=np.int64)
+    key = (q[0].astype(np.int64) * dims[1] + q[1].astype(np.int64)) * dims[2] + q[2].astype(
+        np.int64
+    )
+    # np.unique(key, return_index=True) needs a stable argsort; sorting key * N + index
+    # (an unstable, SIMD sort of plain integers) orders the same way and is several
+    # times faster. The voxel count times N stays far below 2**63 for any real cloud.
+    n = len(points)
+    if float(np.prod(dims.astype(np.float64))) * n >= 2.0**62:
+        _, first = np.unique(key, return_index=True)
+        first.sort()
+        return first
+    order = np.sort(key * n + np.arange(n))
+    sorted_key = order // n
+    start = np.empty(n, dtype=bool)
+    start[0] = True
+    np.not_equal(sorted_key[1:], sorted_key[:-1], out=start[1:])
+    first = order[start] % n
     first.sort()
     return first
 

@@ -23,9 +23,9 @@ from gendp_server.fields.fusion import (
     fuse_colors,
     fuse_descriptors,
     fuse_features,
-    fused_depth_difference,
     project_and_weigh,
     sample_features,
+    surface_distance,
 )
 from gendp_server.fields.references import ReferenceDescriptors
 from gendp_server.fields.semantic import semantic_fields
@@ -173,23 +173,32 @@ class FieldsPipeline:
         )
 
     def scene_points(
-        self, obs: Observation, views: _Views, T_frame_world: np.ndarray
+        self,
+        obs: Observation,
+        views: _Views,
+        T_frame_world: np.ndarray,
+        needed: int | None = None,
     ) -> np.ndarray:
         """Back-project, crop, voxel-downsample, drop robot points, keep surface points.
 
-        Returns (N, 3) float32 in the output frame (before FPS).
+        ``needed``: how many points FPS will pick (the surface filter's oversampling is
+        relative to it; None filters every point). Returns (N, 3) float32 in the output
+        frame (before FPS).
         """
         cfg = self.config
         clouds = []
         for v, cam in enumerate(obs.cameras):
             T_fc = T_frame_world @ cam.T_world_camera.astype(np.float64)
             H, W = cam.image_size
-            rays, origin = self._rays.rays(cam.K, T_fc, H, W, cfg.pixel_stride)
-            pts_v = geometry.backproject_and_crop(
-                views.depth[v], rays, origin, self._lo, self._hi, cfg.pixel_stride
+            rays, origin, d_min, d_max = self._rays.box_depths(
+                cam.K, T_fc, H, W, cfg.pixel_stride, self._lo, self._hi
             )
-            clouds.append(pts_v.cpu().numpy())
-        pts = np.concatenate(clouds)
+            clouds.append(
+                geometry.backproject_and_crop_interval(
+                    views.depth[v], rays, origin, d_min, d_max, self._lo, self._hi, cfg.pixel_stride
+                )
+            )
+        pts = torch.cat(clouds).cpu().numpy()
         pts = pts[geometry.voxel_downsample(pts, cfg.voxel_size_m, self._lo)]
         if cfg.remove_robot_radius_m is not None and len(pts):
             rob = robot_points.robot_surface_points_world(obs.proprio)
@@ -198,17 +207,9 @@ class FieldsPipeline:
             )
             pts = pts[~robot_points.robot_points_mask(pts, rob, cfg.remove_robot_radius_m)]
         if cfg.surface_threshold_m is not None and len(pts):
-            p = torch.from_numpy(pts).to(self.device)[None]
-            proj = project_and_weigh(
-                p,
-                views.intrinsics[None],
-                views.T_camera_frame[None],
-                views.depth[None],
-                cfg.mu_m,
-            )
-            dist = fused_depth_difference(proj, cfg.mu_m)[0]
-            keep = (dist.abs() <= cfg.surface_threshold_m) & (proj.n_valid[0] > 0)
-            pts = pts[keep.cpu().numpy()]
+            over = cfg.surface_filter_oversample
+            target = None if over is None or needed is None else over * needed
+            pts = pts[self._surface_points(pts, views, target)]
         if len(pts) == 0:
             raise EmptyPointCloud(
                 f"workspace: no depth point of observation {obs.robot_id}/{obs.seq} is inside "
@@ -216,6 +217,52 @@ class FieldsPipeline:
                 "the camera poses (T_world_camera), depth units and FieldsConfig.workspace"
             )
         return pts
+
+    def _surface_points(self, pts: np.ndarray, views: _Views, target: int | None) -> np.ndarray:
+        """Sorted indices of the points within ``surface_threshold_m`` of the surface.
+
+        With a ``target``, the filter runs over interleaved strided subsets of ``pts``
+        (``pts[j::S]``, each a uniform subsample) until ``target`` points are kept, then
+        stops: the result is a uniform subsample of every surface point. It falls back to
+        all subsets (the exact set) when the cloud holds fewer surface points than that.
+        """
+        cfg = self.config
+        thr = float(cfg.surface_threshold_m)  # type: ignore[arg-type]
+        p_all = torch.from_numpy(pts).to(self.device)
+
+        def kept(idx: np.ndarray | None) -> np.ndarray:
+            p = p_all if idx is None else p_all[torch.from_numpy(idx).to(self.device)]
+            dist, n_valid = surface_distance(
+                p, views.intrinsics, views.T_camera_frame, views.depth, cfg.mu_m
+            )
+            k = ((dist.abs() <= thr) & (n_valid > 0)).cpu().numpy()
+            return np.flatnonzero(k) if idx is None else idx[k]
+
+        n = len(pts)
+        if target is None or n <= 2 * target:
+            return kept(None)
+        n_subsets = n // target
+        parts: list[np.ndarray] = []
+        n_kept = n_done = done = 0
+        take = 1
+        while done < n_subsets:
+            idx = np.concatenate(
+                [np.arange(j, n, n_subsets) for j in range(done, min(done + take, n_subsets))]
+            )
+            parts.append(kept(idx))
+            done += take
+            n_kept += len(parts[-1])
+            n_done += len(idx)
+            if n_kept >= target:
+                break
+            # enough further subsets for the target at the rate seen so far (+10 %)
+            rate = n_kept / n_done
+            take = (
+                n_subsets
+                if rate == 0
+                else int(np.ceil(1.1 * (target - n_kept) / (rate * n / n_subsets)))
+            )
+        return np.sort(np.concatenate(parts))
 
     # ---- main entry -----------------------------------------------------------------
     @torch.inference_mode()
@@ -249,7 +296,10 @@ class FieldsPipeline:
         t0 = time.perf_counter()
         frames = [self.frame_from_world(o) for o in observations]
         views = [self._views(o, T) for o, T in zip(observations, frames)]
-        clouds = [self.scene_points(o, v, T) for o, v, T in zip(observations, views, frames)]
+        clouds = [
+            self.scene_points(o, v, T, cfg.num_points)
+            for o, v, T in zip(observations, views, frames)
+        ]
         timings["geometry"] = _ms(t0)
 
         t0 = time.perf_counter()
