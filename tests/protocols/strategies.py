@@ -104,7 +104,7 @@ def action_chunks(draw) -> ActionChunk:
         dt=draw(st.floats(1e-4, 10, **finite)),
         actions=draw(float_arrays((draw(st.integers(1, 32)), d), "float32")),
         action_space=space,
-        expires_time_ns=draw(st.none() | times),
+        expires_time_ns=draw(st.none() | st.integers(min_value=1, max_value=2**63 - 1)),
         server_id=draw(st.just("") | ids),
         timings=draw(st.dictionaries(ids, st.floats(0, 1e4, **finite), max_size=4)),
     )

@@ -197,7 +197,9 @@ class ActionChunk(_Message):
     dt: float = Field(gt=0, allow_inf_nan=False)
     actions: np.ndarray
     action_space: str
-    expires_time_ns: int | None = None
+    # > 0: protobuf has no presence for scalars, so 0 there means "none"; an expiry
+    # at the epoch would turn into "never expires" over gRPC.
+    expires_time_ns: int | None = Field(default=None, gt=0)
     server_id: str = ""
     timings: dict[str, float] = Field(default_factory=dict)
 
