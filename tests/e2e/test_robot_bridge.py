@@ -100,6 +100,46 @@ def test_run_command_with_fake_hardware(server: ServerProcess, tmp_path: Path, c
     assert "control loop: " in out and "start jitter p50" in out
 
 
+def test_stalled_camera_holds_the_arms_until_it_is_back(server: ServerProcess) -> None:
+    cfg = bridge_config()
+    cfg.robot_id = "aloha-stall"
+    session = None
+    hw = fake_hardware(cfg, calibration=calibration(cfg))
+    rig, cams = hw.arms(), hw.cameras()
+    rig.connect(leaders=False)
+    cams.start()
+    try:
+        session = open_session(loopback(server.port))
+        client = PolicyClient(session, cfg.robot_id, accept_action_spaces=["joint_pos", "ee_pose"])
+        runner = PolicyRunner(cfg, rig, cams, client, hw.T_world_base(), EStop())
+        th = threading.Thread(target=lambda: runner.run(30.0, 60.0), daemon=True)
+        th.start()
+        assert wait_for(
+            lambda: runner.executor is not None and runner.executor.executed_ticks > 20, 60.0
+        ), server.log_tail()
+        hw.fake_cameras.opened[cfg.cameras[1].serial].unplugged = True
+        assert wait_for(lambda: runner.executor.paused == "camera_stale", 5.0)
+        sent = runner.observations
+        time.sleep(1.0)
+        assert runner.observations == sent  # nothing sent from a stalled camera
+        assert runner.executor.refusals.snapshot().get("hold_camera_stale", 0) > 10
+        held = runner.executor.command.copy()
+        time.sleep(0.3)
+        assert np.array_equal(runner.executor.command, held)  # holding still
+        hw.fake_cameras.opened[cfg.cameras[1].serial].unplugged = False
+        assert wait_for(lambda: runner.executor.paused is None, 15.0)
+        assert cams.captures[1].reconnects >= 1
+        assert wait_for(lambda: runner.observations > sent, 5.0)
+        runner.estop.trigger_hard("test over")
+        th.join(30.0)
+        client.close()
+    finally:
+        cams.stop()
+        rig.close()
+        if session is not None:
+            session.close()
+
+
 def test_run_against_server_then_server_lost_holds(server: ServerProcess) -> None:
     """Runs last in this module: it kills the server."""
     cfg = bridge_config()

@@ -110,6 +110,8 @@ def run_check(
                     "frames": st.frames,
                     "dropped": st.dropped,
                     "latency_ms_p50": round(st.latency_ms_p50, 2),
+                    "frame_age_ms": round(st.frame_age_ms, 1),
+                    "reconnects": st.reconnects,
                     "settings": st.settings,
                     "K": np.round(cap.intrinsics.K, 2).tolist(),
                 }
@@ -148,8 +150,9 @@ def format_report(report: dict) -> str:
         s = c["settings"]
         lines.append(
             f"  {c['name']:<10} {c['serial']:<14} {c['device']:<30} {c['requested']:<12} "
-            f"measured {c['rate_hz']:6.2f} Hz, {c['dropped']} dropped, latency p50 "
-            f"{c['latency_ms_p50']} ms"
+            f"measured {c['rate_hz']:6.2f} fps, frame age {c['frame_age_ms']} ms, "
+            f"{c['dropped']} dropped, latency p50 {c['latency_ms_p50']} ms, "
+            f"{c['reconnects']} reconnects"
         )
         lines.append("      " + ", ".join(f"{k}={v}" for k, v in s.items()))
     lines.append("arms:")

@@ -18,7 +18,7 @@ from gendp_client.scheduling import ActionScheduler
 from gendp_protocols.messages import ServerInfo
 
 from gendp_robot.arms.rig import ArmRig
-from gendp_robot.cameras.capture import CameraRig
+from gendp_robot.cameras.capture import CameraRig, StaleCameraError
 from gendp_robot.config import RobotConfig
 from gendp_robot.control_loop import LoopTiming
 from gendp_robot.estop import EStop
@@ -101,6 +101,7 @@ class PolicyRunner:
         self.observations = 0
         self.chunks_received = 0
         self.server_errors = 0
+        self.stale_camera_skips = 0
 
     def _on_chunk(self, chunk) -> None:
         self.chunks_received += 1
@@ -155,7 +156,20 @@ class PolicyRunner:
             while self.executor.running and not self.estop.triggered:
                 if t_end is not None and time.monotonic() >= t_end:
                     break
-                frames = self.cameras.frames()
+                try:
+                    frames = self.cameras.frames()
+                except StaleCameraError as e:
+                    # No observation from a stalled camera: the arms hold until it is back.
+                    if self.executor.paused is None:
+                        log.error("%s: not sending observations, holding the arms", e)
+                    self.executor.paused = "camera_stale"
+                    self.stale_camera_skips += 1
+                    next_t += interval
+                    time.sleep(max(next_t - time.monotonic(), 0.0))
+                    continue
+                if self.executor.paused == "camera_stale":
+                    log.warning("cameras fresh again: sending observations")
+                    self.executor.paused = None
                 t_cap = max(f.capture_time_ns for f in frames)
                 q = self.executor.state_at(t_cap)
                 obs = make_observation(

@@ -28,7 +28,7 @@ from gendp_protocols.episodes import EpisodeStore, EpisodeWriter
 
 from gendp_robot.arms.bus import DynamixelError
 from gendp_robot.arms.rig import ArmRig
-from gendp_robot.cameras.capture import CameraRig
+from gendp_robot.cameras.capture import CameraRig, StaleCameraError
 from gendp_robot.config import START_POSE_RAD, RobotConfig
 from gendp_robot.control_loop import RateLoop
 from gendp_robot.estop import EStop
@@ -292,6 +292,11 @@ class TeleopRecorder:
                 self.summary.out_of_range.append(problem)
                 self.discard_episode()
                 return True
+            try:
+                frames = self.cameras.frames()
+            except StaleCameraError as e:
+                self.refusals.clamp("camera_stale", f"not recording this step: {e}")
+                return True
             # On time, not on tick count: a skipped (overrun) tick must not drop a frame.
             self._next_record_ns += self._record_period_ns
             if self._next_record_ns <= t_ns:
@@ -302,7 +307,7 @@ class TeleopRecorder:
                 self.config.robot_id,
                 self._episode_id,
                 self._seq,
-                self.cameras.frames(),
+                frames,
                 puppet,
                 self.T_world_base,
                 demo_action=action,

@@ -1,9 +1,17 @@
-"""One capture thread per camera, keeping only the latest frame, stamped on the host clock."""
+"""One capture thread per camera, keeping only the latest frame, stamped on the host clock.
+
+Camera health: a capture error or ``reconnect_after_timeouts`` timeouts in a row restart
+the device (stop, start, settings again), retried every ``reconnect_backoff_s`` until it
+comes back. ``CameraRig.frames()`` refuses a frame older than the camera's
+``max_frame_age_s`` (:class:`StaleCameraError` naming the camera and serial): an unplugged
+camera does not keep feeding its last image into observations.
+"""
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -17,6 +25,18 @@ from gendp_robot.config import CameraConfig
 log = logging.getLogger(__name__)
 
 
+class StaleCameraError(RuntimeError):
+    """A camera's newest frame is too old (stalled, unplugged, reconnecting)."""
+
+    def __init__(self, stale: list[tuple[str, str, float]]) -> None:
+        self.stale = stale  # (name, serial, age s)
+        super().__init__(
+            "; ".join(
+                f"camera {n} (serial {s}): newest frame {age:.2f} s old" for n, s, age in stale
+            )
+        )
+
+
 @dataclass
 class CaptureStats:
     frames: int
@@ -24,6 +44,8 @@ class CaptureStats:
     dropped: int  # frame-number gaps
     latency_ms_p50: float  # host receive - estimated capture
     settings: dict[str, float | str]
+    frame_age_ms: float = float("nan")  # now - newest frame's capture time
+    reconnects: int = 0
 
 
 class CameraCapture:
@@ -58,6 +80,9 @@ class CameraCapture:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
+        self.reconnects = 0
+        self.reconnect_after_timeouts = 2
+        self.reconnect_backoff_s = 1.0
 
     def start(self) -> None:
         self.device.start()
@@ -67,17 +92,45 @@ class CameraCapture:
         self._thread = threading.Thread(target=self._run, name=f"capture-{self.name}", daemon=True)
         self._thread.start()
 
+    def _reconnect(self, why: str) -> None:
+        """Restart the device until it streams again (or the capture is stopped)."""
+        log.error("camera %s (serial %s): %s; reconnecting", self.name, self.config.serial, why)
+        while not self._stop.is_set():
+            try:
+                self.device.stop()
+            except Exception:  # noqa: BLE001 - a vanished device may fail to stop
+                pass
+            try:
+                self.device.start()
+                self.settings = self.device.apply_settings(self.config)
+            except Exception as e:  # noqa: BLE001 - not back yet
+                self.error = e
+                self._stop.wait(self.reconnect_backoff_s)
+                continue
+            self.error = None
+            self.reconnects += 1
+            self._clock = ClockOffsetEstimator()  # a restarted device may reset its clock
+            self._last_number = None
+            log.warning("camera %s (serial %s): reconnected", self.name, self.config.serial)
+            return
+
     def _run(self) -> None:
+        timeouts = 0
         while not self._stop.is_set():
             try:
                 raw = self.device.wait_frames(timeout_s=1.0)
             except TimeoutError as e:
+                timeouts += 1
                 log.warning("camera %s: %s", self.name, e)
+                if timeouts >= self.reconnect_after_timeouts:
+                    self._reconnect(f"{timeouts} timeouts in a row")
+                    timeouts = 0
                 continue
-            except Exception as e:  # noqa: BLE001 - reported through .error and latest()
+            except Exception as e:  # noqa: BLE001 - a USB error: restart the device
                 self.error = e
-                log.exception("camera %s: capture failed", self.name)
-                return
+                self._reconnect(f"capture failed ({e})")
+                continue
+            timeouts = 0
             if raw.domain == "hardware_clock":
                 t_ns = self._clock.update(raw.timestamp_ms, raw.host_receive_ns)
             else:
@@ -101,10 +154,15 @@ class CameraCapture:
                 self._new.notify_all()
 
     def latest(self) -> CameraFrame | None:
-        if self.error is not None:
-            raise RuntimeError(f"camera {self.name} stopped: {self.error}") from self.error
         with self._lock:
             return self._latest
+
+    def frame_age_s(self, now_ns: int | None = None) -> float:
+        with self._lock:
+            if self._latest is None:
+                return float("inf")
+            t = self._latest.capture_time_ns
+        return ((time.time_ns() if now_ns is None else now_ns) - t) * 1e-9
 
     def wait_first(self, timeout_s: float = 5.0) -> CameraFrame:
         with self._new:
@@ -123,6 +181,12 @@ class CameraCapture:
                 dropped=self._dropped,
                 latency_ms_p50=float(np.median(lat) * 1e-6) if len(lat) else float("nan"),
                 settings=dict(self.settings),
+                frame_age_ms=(
+                    (time.time_ns() - self._latest.capture_time_ns) * 1e-6
+                    if self._latest is not None
+                    else float("nan")
+                ),
+                reconnects=self.reconnects,
             )
 
     def stop(self) -> None:
@@ -155,8 +219,19 @@ class CameraRig:
         for c in self.captures:
             c.wait_first(timeout_s)
 
-    def frames(self) -> list[CameraFrame]:
+    def frames(self, check_age: bool = True) -> list[CameraFrame]:
+        """The newest frame of each camera; raises :class:`StaleCameraError` if one is older
+        than its ``max_frame_age_s`` (or missing)."""
         out = [c.latest() for c in self.captures]
+        if check_age:
+            now = time.time_ns()
+            stale = [
+                (c.name, c.config.serial, c.frame_age_s(now))
+                for c in self.captures
+                if c.frame_age_s(now) > c.config.max_frame_age_s
+            ]
+            if stale:
+                raise StaleCameraError(stale)
         missing = [c.name for c, f in zip(self.captures, out) if f is None]
         if missing:
             raise RuntimeError(f"no frame yet from cameras {missing}")

@@ -43,27 +43,44 @@ class RealSenseDevice:
         self._depth_scale = float(depth_sensor.get_depth_scale())
 
     def _sensors(self):
+        """(colour options sensor, depth sensor, rs). A D405 has no separate RGB sensor:
+        its colour options (exposure, gain, white balance) live on the depth module."""
         rs = _rs()
         dev = self._profile.get_device()
-        return dev.first_color_sensor(), dev.first_depth_sensor(), rs
+        depth = dev.first_depth_sensor()
+        name = dev.get_info(rs.camera_info.name) if dev.supports(rs.camera_info.name) else ""
+        if "D405" in name:
+            return depth, depth, rs
+        try:
+            color = dev.first_color_sensor()
+        except RuntimeError:
+            color = depth  # no colour sensor on this model
+        return color, depth, rs
 
     def apply_settings(self, config: CameraConfig) -> dict[str, float | str]:
         color, depth, rs = self._sensors()
-        for sensor in (color, depth):
+        for sensor in {id(color): color, id(depth): depth}.values():
             # Our own offset estimate maps the raw hardware clock to the host clock.
             if sensor.supports(rs.option.global_time_enabled):
                 sensor.set_option(rs.option.global_time_enabled, 0)
         color.set_option(rs.option.enable_auto_exposure, 0)
-        color.set_option(rs.option.enable_auto_white_balance, 0)
+        if color.supports(rs.option.enable_auto_white_balance):
+            color.set_option(rs.option.enable_auto_white_balance, 0)
         color.set_option(rs.option.exposure, config.color.exposure)
         color.set_option(rs.option.gain, config.color.gain)
-        color.set_option(rs.option.white_balance, config.color.white_balance)
-        depth.set_option(rs.option.visual_preset, _PRESETS[config.depth.visual_preset])
-        preset = int(depth.get_option(rs.option.visual_preset))
+        has_wb = color.supports(rs.option.white_balance)
+        if has_wb:
+            color.set_option(rs.option.white_balance, config.color.white_balance)
+        preset = -1
+        if depth.supports(rs.option.visual_preset):
+            depth.set_option(rs.option.visual_preset, _PRESETS[config.depth.visual_preset])
+            preset = int(depth.get_option(rs.option.visual_preset))
         return {
             "color.exposure": color.get_option(rs.option.exposure),
             "color.gain": color.get_option(rs.option.gain),
-            "color.white_balance": color.get_option(rs.option.white_balance),
+            "color.white_balance": (
+                color.get_option(rs.option.white_balance) if has_wb else "unsupported"
+            ),
             "color.auto_exposure": color.get_option(rs.option.enable_auto_exposure),
             "depth.visual_preset": {v: k for k, v in _PRESETS.items()}.get(preset, str(preset)),
             "depth.scale_m": self._depth_scale,

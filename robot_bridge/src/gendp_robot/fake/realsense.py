@@ -121,8 +121,11 @@ class FakeRealSenseDevice:
         self._t0_ns: int | None = None
         self._next = 0
         self._streaming = threading.Event()
+        self.unplugged = False  # fault injection: no frames, start() fails
 
     def start(self) -> None:
+        if self.unplugged:
+            raise RuntimeError(f"camera {self.serial}: no device connected")
         self._t0_ns = time.time_ns()
         self._next = 0
         self._streaming.set()
@@ -149,6 +152,9 @@ class FakeRealSenseDevice:
         if not self._streaming.is_set():
             raise RuntimeError(f"camera {self.serial}: wait_frames before start")
         deadline = time.monotonic() + timeout_s
+        if self.unplugged:
+            time.sleep(timeout_s)
+            raise TimeoutError(f"camera {self.serial}: no frames in {timeout_s} s")
         now = time.time_ns()
         # Newest frame already exposed (queue of one): skip frames the consumer missed.
         latest = max(self._next, int((now - self._t0_ns) * self.config.fps // 1e9))
