@@ -173,19 +173,14 @@ def backproject_and_crop_interval(
     the ray's box interval (:func:`ray_box_depths`), then applies the exact box test to
     those few: the same points, in the same order, for a fraction of the work.
     """
-    d = depth_m[::stride, ::stride]
-    m = (d >= d_min) & (d <= d_max)
-    idx = m.reshape(-1).nonzero().squeeze(1)
-    dd = d.reshape(-1)[idx]
-    planes = rays.reshape(3, -1)
-    x = torch.addcmul(origin[0], dd, planes[0][idx])
-    y = torch.addcmul(origin[1], dd, planes[1][idx])
-    z = torch.addcmul(origin[2], dd, planes[2][idx])
-    k = dd > 0
-    for c, lo, hi in ((x, low[0], high[0]), (y, low[1], high[1]), (z, low[2], high[2])):
-        k &= c >= float(lo)
-        k &= c <= float(hi)
-    return torch.stack([x[k], y[k], z[k]], dim=-1)
+    d = depth_m[::stride, ::stride].reshape(-1)
+    idx = ((d >= d_min.reshape(-1)) & (d <= d_max.reshape(-1))).nonzero().squeeze(1)
+    dd = d[idx]
+    pts = torch.addcmul(origin[:, None], rays.reshape(3, -1).index_select(1, idx), dd)  # (3, n)
+    lo = torch.as_tensor(np.asarray(low, dtype=np.float32), device=pts.device)[:, None]
+    hi = torch.as_tensor(np.asarray(high, dtype=np.float32), device=pts.device)[:, None]
+    keep = (dd > 0) & ((pts >= lo) & (pts <= hi)).all(dim=0)
+    return pts.index_select(1, keep.nonzero().squeeze(1)).T.contiguous()
 
 
 def crop_to_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
