@@ -191,7 +191,7 @@ def main() -> int:
     hw = tuple(int(v) for v in args.image.lower().split("x"))
     assert len(hw) == 2
 
-    from gendp_server.policy import create_random_checkpoint
+    from gendp_server.policy.testing import create_random_checkpoint
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_serve_"))
     from gendp_server.fields import FieldsConfig

@@ -39,7 +39,7 @@ def make_checkpoint(
     **kwargs: Any,
 ) -> Path:
     """A random-weight ``tiny`` checkpoint (rgb backbone, K=64) for these cameras."""
-    from gendp_server.policy import create_random_checkpoint
+    from gendp_server.policy.testing import create_random_checkpoint
 
     return create_random_checkpoint(
         out_dir, preset="tiny", cameras=cameras, image_size=image_size, **kwargs

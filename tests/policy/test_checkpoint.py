@@ -9,12 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from gendp_server.policy import (
-    CheckpointError,
-    create_random_checkpoint,
-    load_checkpoint,
-)
+from gendp_server.policy import CheckpointError, load_checkpoint
 from gendp_server.policy.summary import describe_checkpoint
+from gendp_server.policy.testing import create_random_checkpoint
 
 CAMERAS = ["front", "left", "right", "top"]
 

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from gendp_server.policy import create_random_checkpoint, load_checkpoint
+from gendp_server.policy import load_checkpoint
+from gendp_server.policy.testing import create_random_checkpoint
 
 
 @pytest.mark.parametrize("preset", ["tiny"])

@@ -1,11 +1,11 @@
-"""Policy networks: point-cloud encoders, ConditionalUnet1D, diffusion sampling, checkpoints."""
+"""Policy networks: point-cloud encoders, ConditionalUnet1D, diffusion sampling, checkpoints.
+
+Random-weight checkpoints for tests and benchmarks: `gendp_server.policy.testing`.
+"""
 
 from gendp_server.policy.checkpoint import (
     CheckpointConfig,
     CheckpointError,
-    LoadedPolicy,
-    create_random_checkpoint,
-    load_checkpoint,
     read_checkpoint_config,
     save_checkpoint,
 )
@@ -19,6 +19,7 @@ from gendp_server.policy.config import (
     preset_config,
 )
 from gendp_server.policy.diffusion import DiffusionPolicy
+from gendp_server.policy.loaded import LoadedPolicy, load_checkpoint
 from gendp_server.policy.normalizer import LinearNormalizer
 
 __all__ = [
@@ -33,7 +34,6 @@ __all__ = [
     "PointNet2EncoderConfig",
     "PolicyConfig",
     "UnetConfig",
-    "create_random_checkpoint",
     "load_checkpoint",
     "preset_config",
     "read_checkpoint_config",

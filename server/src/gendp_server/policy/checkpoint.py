@@ -8,9 +8,10 @@ Layout::
                                 space, cameras, image size, fields config, reference names,
                                 normalizer, sha256 of both weight files, dataset/code hashes
 
-`load_checkpoint` verifies the sha256 of every weight file, the config schema, and that
-the weights match the architecture key by key, and raises `CheckpointError` naming the
-file and what is wrong.
+This module is the format: the schema, hashing, atomic writes and checked reads.
+`gendp_server.policy.loaded.load_checkpoint` builds a `LoadedPolicy` from it;
+`gendp_server.policy.testing.create_random_checkpoint` makes random-weight ones.
+Every read raises `CheckpointError` naming the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from gendp_server.policy.config import ActionSpace, PolicyConfig, preset_config
+from gendp_server.fields.config import FieldsConfig
+from gendp_server.policy.config import PolicyConfig
 from gendp_server.policy.diffusion import DiffusionPolicy
-from gendp_server.policy.normalizer import LinearNormalizer
 
 FORMAT = "gendp-policy-checkpoint"
 FORMAT_VERSION = 1
@@ -123,7 +124,8 @@ def code_hash() -> str:
     return h.hexdigest()[:16]
 
 
-def _fields_dict(fields: Any) -> dict[str, Any] | None:
+def fields_as_dict(fields: FieldsConfig | Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The JSON form of a `FieldsConfig` (or of a dict of its settings) for ``config.json``."""
     if fields is None:
         return None
     if isinstance(fields, BaseModel):
@@ -133,19 +135,14 @@ def _fields_dict(fields: Any) -> dict[str, Any] | None:
     raise TypeError(f"fields: expected a FieldsConfig or dict, got {type(fields).__name__}")
 
 
-def validate_fields_config(fields: dict[str, Any] | None) -> Any:
-    """A `FieldsConfig` built from ``fields`` when `gendp_server.fields` is importable
-    (raising `ValueError` naming the bad setting), else the dict itself."""
+def validate_fields_config(fields: Mapping[str, Any] | None) -> FieldsConfig | None:
+    """The `FieldsConfig` stored as ``fields`` (raises `ValueError` naming the bad setting)."""
     if fields is None:
         return None
     try:
-        from gendp_server.fields.config import FieldsConfig
-    except ImportError:
-        return fields
-    try:
-        return FieldsConfig.model_validate(fields)
+        return FieldsConfig.model_validate(dict(fields))
     except ValidationError as e:
-        raise ValueError(f"fields: {_format_validation(e)}") from e
+        raise ValueError(f"fields: {format_validation_error(e)}") from e
 
 
 def as_references(references: Any) -> tuple[list[str], np.ndarray] | None:
@@ -179,14 +176,15 @@ def as_references(references: Any) -> tuple[list[str], np.ndarray] | None:
     return names, np.ascontiguousarray(arr)
 
 
-def _reference_metadata(references: Any) -> dict[str, Any] | None:
+def reference_metadata(references: Any) -> dict[str, Any] | None:
     meta = getattr(references, "metadata", None)
     if callable(meta):
         return json.loads(json.dumps(meta()))
     return None
 
 
-def _format_validation(e: ValidationError) -> str:
+def format_validation_error(e: ValidationError) -> str:
+    """Pydantic errors as one line: ``loc: message; ...``."""
     return "; ".join(
         f"{'.'.join(str(x) for x in err['loc']) or '(root)'}: {err['msg']}" for err in e.errors()
     )
@@ -209,7 +207,7 @@ def save_checkpoint(
     *,
     cameras: Iterable[str],
     image_size: tuple[int, int],
-    fields: Any = None,
+    fields: FieldsConfig | Mapping[str, Any] | None = None,
     references: Any = None,
     dataset_hash: str | None = None,
     training: dict[str, Any] | None = None,
@@ -227,7 +225,7 @@ def save_checkpoint(
     refs = as_references(references)
     if refs is not None:
         names, arr = refs
-        ref_meta = _reference_metadata(references)
+        ref_meta = reference_metadata(references)
         tmp = out / (REFERENCES_FILE + ".tmp")
         save_file(
             {"descriptors": torch.from_numpy(arr)},
@@ -244,7 +242,7 @@ def save_checkpoint(
         )
     elif (out / REFERENCES_FILE).exists():
         (out / REFERENCES_FILE).unlink()
-    fields_dict = _fields_dict(fields)
+    fields_dict = fields_as_dict(fields)
     validate_fields_config(fields_dict)
     cfg = CheckpointConfig(
         policy=model.config,
@@ -261,86 +259,6 @@ def save_checkpoint(
     )
     _atomic_write_bytes(out / CONFIG_FILE, cfg.model_dump_json(indent=2).encode())
     return out
-
-
-class LoadedPolicy:
-    """A checkpoint ready for inference.
-
-    ``predict(point_inputs (B, To, K, 3+M)) -> (B, H, D) float32`` in data units (the full
-    chunk; executed actions are ``[obs_horizon-1, obs_horizon-1+n_action_steps)``).
-    Sampling noise comes from a generator seeded at load time, so a fresh load gives a
-    reproducible sequence of chunks.
-    """
-
-    def __init__(
-        self,
-        config: CheckpointConfig,
-        model: DiffusionPolicy,
-        device: torch.device,
-        references: tuple[list[str], np.ndarray] | None,
-        path: Path,
-        seed: int = 0,
-    ) -> None:
-        self.config = config
-        self.model = model
-        self.device = device
-        self.path = path
-        self.reference_names: list[str] = references[0] if references else []
-        self.references: np.ndarray | None = references[1] if references else None
-        """(M, C) float32 reference descriptors, row i for ``reference_names[i]``."""
-        self.generator = torch.Generator(device=device).manual_seed(seed)
-
-    policy_config = property(lambda self: self.config.policy)
-    action_space: ActionSpace = property(lambda self: self.config.policy.action_space)  # type: ignore[assignment]
-    action_dim: int = property(lambda self: self.config.policy.action_dim)  # type: ignore[assignment]
-    horizon: int = property(lambda self: self.config.policy.horizon)  # type: ignore[assignment]
-    obs_horizon: int = property(lambda self: self.config.policy.obs_horizon)  # type: ignore[assignment]
-    n_action_steps: int = property(lambda self: self.config.policy.n_action_steps)  # type: ignore[assignment]
-    num_points: int = property(lambda self: self.config.policy.num_points)  # type: ignore[assignment]
-    dt: float = property(lambda self: self.config.policy.dt)  # type: ignore[assignment]
-    obs_interval_s: float = property(lambda self: self.config.policy.obs_interval_s)  # type: ignore[assignment]
-    cameras: list[str] = property(lambda self: self.config.cameras)  # type: ignore[assignment]
-    image_size: tuple[int, int] = property(lambda self: self.config.image_size)  # type: ignore[assignment]
-
-    @property
-    def num_inference_steps(self) -> int:
-        return self.model.num_inference_steps
-
-    def set_num_inference_steps(self, n: int) -> None:
-        self.model.set_num_inference_steps(n)
-
-    def reference_descriptors(self) -> Any:
-        """`gendp_server.fields.references.ReferenceDescriptors` of this checkpoint, or None."""
-        if self.references is None or self.config.references is None:
-            return None
-        from gendp_server.fields.references import FORMAT_VERSION, ReferenceDescriptors
-
-        info = self.config.references
-        meta = dict(info.metadata or {})
-        meta.setdefault("format_version", FORMAT_VERSION)
-        meta["names"] = list(self.reference_names)
-        meta.setdefault("descriptor_space", info.descriptor_space)
-        return ReferenceDescriptors.from_metadata(meta, self.references)
-
-    def fields_config(self) -> Any:
-        """`FieldsConfig` (when `gendp_server.fields` is importable) or the stored dict."""
-        return validate_fields_config(self.config.fields)
-
-    def predict(
-        self,
-        point_inputs: torch.Tensor | np.ndarray,
-        generator: torch.Generator | None = None,
-    ) -> np.ndarray:
-        """``(B, To, K, 3+M)`` -> ``(B, H, D)`` float32 actions in data units."""
-        x = torch.as_tensor(point_inputs, dtype=torch.float32).to(self.device)
-        with torch.inference_mode():
-            out = self.model.predict_actions(x, generator or self.generator)
-        return out.float().cpu().numpy()
-
-    def executed(self, chunk: np.ndarray) -> np.ndarray:
-        """The executed part ``(..., n_action_steps, D)`` of a full chunk ``(..., H, D)``."""
-        s = self.obs_horizon - 1
-        return chunk[..., s : s + self.n_action_steps, :]
 
 
 def read_checkpoint_config(path: str | os.PathLike[str]) -> CheckpointConfig:
@@ -368,10 +286,11 @@ def read_checkpoint_config(path: str | os.PathLike[str]) -> CheckpointConfig:
     try:
         return CheckpointConfig.model_validate(raw)
     except ValidationError as e:
-        raise CheckpointError(cfg_path, _format_validation(e)) from e
+        raise CheckpointError(cfg_path, format_validation_error(e)) from e
 
 
-def _read_safetensors(path: Path, expect_sha256: str) -> tuple[dict[str, torch.Tensor], dict]:
+def read_safetensors(path: Path, expect_sha256: str) -> tuple[dict[str, torch.Tensor], dict]:
+    """Tensors and metadata of ``path`` after checking its sha256 against ``config.json``."""
     if not path.is_file():
         raise CheckpointError(path, "file is missing")
     actual = sha256_file(path)
@@ -387,168 +306,3 @@ def _read_safetensors(path: Path, expect_sha256: str) -> tuple[dict[str, torch.T
             return {k: f.get_tensor(k) for k in f.keys()}, meta
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(path, f"not a readable safetensors file: {e}") from e
-
-
-def load_checkpoint(
-    path: str | os.PathLike[str],
-    device: str | torch.device = "cpu",
-    num_inference_steps: int | None = None,
-    seed: int = 0,
-    backend: Literal["torch", "onnx"] = "torch",
-    onnx_dir: str | os.PathLike[str] | None = None,
-) -> LoadedPolicy:
-    """Load a checkpoint directory for inference (EMA weights, eval mode, on ``device``).
-
-    ``backend="onnx"`` (CPU only) runs the denoiser (and the DP3 encoder) in ONNX Runtime,
-    exported on first use into ``onnx_dir`` (default ``DIR/onnx``, or a per-user cache
-    directory when the checkpoint is read-only) and reused while ``model_sha256`` matches.
-    """
-    d = Path(path)
-    cfg = read_checkpoint_config(d)
-    state, meta = _read_safetensors(d / MODEL_FILE, cfg.model_sha256)
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(d / MODEL_FILE, f"metadata format={meta.get('format')!r}")
-    try:
-        normalizer = LinearNormalizer.from_dict(cfg.normalizer)
-        model = DiffusionPolicy(cfg.policy, normalizer)
-    except (ValueError, KeyError) as e:
-        raise CheckpointError(d / CONFIG_FILE, f"normalizer/policy: {e}") from e
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    wrong = sorted(
-        f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}"
-        for k, v in expected.items()
-        if k in state and state[k].shape != v.shape
-    )
-    if missing or unexpected or wrong:
-        parts = []
-        if missing:
-            parts.append(f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}")
-        if unexpected:
-            parts.append(f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}")
-        if wrong:
-            parts.append(f"shape mismatch {wrong[:5]}")
-        raise CheckpointError(
-            d / MODEL_FILE,
-            "weights do not match the architecture in config.json: " + "; ".join(parts),
-        )
-    model.load_state_dict(state, strict=True)
-    refs = None
-    if cfg.references is not None:
-        ref_state, ref_meta = _read_safetensors(d / cfg.references.file, cfg.references.sha256)
-        arr = ref_state.get("descriptors")
-        if arr is None or tuple(arr.shape) != (len(cfg.references.names), cfg.references.dim):
-            raise CheckpointError(
-                d / cfg.references.file,
-                f"descriptors shape {None if arr is None else tuple(arr.shape)} != "
-                f"({len(cfg.references.names)}, {cfg.references.dim})",
-            )
-        refs = (list(cfg.references.names), arr.float().numpy())
-    try:
-        validate_fields_config(cfg.fields)
-    except ValueError as e:
-        raise CheckpointError(d / CONFIG_FILE, str(e)) from e
-    dev = torch.device(device)
-    model.to(dev).eval()
-    if backend == "onnx":
-        if dev.type != "cpu":
-            raise ValueError(f"backend='onnx' runs on the CPU only, device={dev}")
-        from gendp_server.policy.onnx_runtime import export_onnx, onnx_export_matches, use_onnx
-
-        target = Path(onnx_dir) if onnx_dir is not None else d / "onnx"
-        if onnx_dir is None and not os.access(d, os.W_OK):
-            target = Path.home() / ".cache" / "gendp" / "onnx" / cfg.model_sha256[:16]
-        if not onnx_export_matches(target, cfg.model_sha256):
-            export_onnx(model, target, cfg.model_sha256)
-        use_onnx(model, target, threads=torch.get_num_threads())
-    elif backend != "torch":
-        raise ValueError(f"backend: {backend!r} is not 'torch' or 'onnx'")
-    if num_inference_steps is not None:
-        try:
-            model.set_num_inference_steps(num_inference_steps)
-        except ValueError as e:
-            raise ValueError(f"num_inference_steps: {e}") from e
-    return LoadedPolicy(cfg, model, dev, refs, d, seed=seed)
-
-
-DEFAULT_ACTION_LIMITS: dict[str, tuple[list[float], list[float]]] = {
-    # per arm: 6 joints (rad) around the zero pose, then the normalized gripper
-    "joint_pos": ([-0.3] * 6 + [0.0], [0.3] * 6 + [1.0]),
-    # per arm: xyz (m) in a 0.6 m box, 6D rotation, gripper
-    "ee_pose": ([-0.3, -0.3, 0.0] + [-1.0] * 6 + [0.0], [0.3, 0.3, 0.6] + [1.0] * 6 + [1.0]),
-}
-
-
-def create_random_checkpoint(
-    out_dir: str | os.PathLike[str],
-    preset: str = "tiny",
-    action_space: ActionSpace = "joint_pos",
-    action_dim: int = 14,
-    cameras: Iterable[str] = ("cam_0", "cam_1", "cam_2", "cam_3"),
-    image_size: tuple[int, int] = (480, 640),
-    num_points: int | None = None,
-    fields: Any = None,
-    references: Any = None,
-    seed: int = 0,
-    num_fields: int | None = None,
-    reference_dim: int | None = None,
-    action_limits: tuple[np.ndarray, np.ndarray] | None = None,
-    **policy_overrides: Any,
-) -> Path:
-    """A random-weight checkpoint of ``preset`` for tests, the server and the bridges.
-
-    ``num_fields`` (M) defaults to the number of references, else 2. ``fields`` defaults
-    to ``FieldsConfig(num_points=K)`` (the weight-free ``rgb`` backbone); without
-    ``references``, M random unit descriptors in that backbone's space (``reference_dim``
-    defaults to its feature dim: 3 for rgb, else 384) are stored. The
-    normalizer spans ``action_limits`` (min (D,), max (D,)), by default a small range
-    per arm (`DEFAULT_ACTION_LIMITS`), so random actions stay modest.
-    """
-    refs = as_references(references)
-    m = num_fields if num_fields is not None else (len(refs[0]) if refs else 2)
-    overrides: dict[str, Any] = dict(policy_overrides)
-    overrides.update(action_space=action_space, action_dim=action_dim, num_fields=m)
-    if num_points is not None:
-        overrides["num_points"] = num_points
-    try:
-        config = preset_config(preset, **overrides)
-    except ValidationError as e:
-        raise ValueError(_format_validation(e)) from e
-    if action_limits is None:
-        lo, hi = DEFAULT_ACTION_LIMITS[action_space]
-        arms = config.num_arms
-        action_limits = (np.array(lo * arms), np.array(hi * arms))
-    normalizer = LinearNormalizer(*action_limits)
-    torch.manual_seed(seed)
-    model = DiffusionPolicy(config, normalizer)
-    if fields is None:
-        try:
-            from gendp_server.fields.config import FieldsConfig
-
-            fields = FieldsConfig(num_points=config.num_points)
-        except ImportError:
-            fields = None
-    fields_dict = _fields_dict(fields)
-    if references is None and m > 0:
-        space = ((fields_dict or {}).get("backbone") or {}).get("kind", "random")
-        dim = reference_dim or (3 if space == "rgb" else 384)
-        gen = torch.Generator().manual_seed(seed)
-        vecs = torch.randn(m, dim, generator=gen)
-        vecs = (vecs / vecs.norm(dim=-1, keepdim=True)).numpy()
-        names = [f"reference_{i}" for i in range(m)]
-        try:
-            from gendp_server.fields.references import ReferenceDescriptors
-
-            references = ReferenceDescriptors(names=names, descriptors=vecs, descriptor_space=space)
-        except ImportError:
-            references = (names, vecs)
-    return save_checkpoint(
-        out_dir,
-        model,
-        cameras=cameras,
-        image_size=image_size,
-        fields=fields_dict,
-        references=references,
-        training={"random_weights": True, "preset": preset, "seed": seed},
-    )

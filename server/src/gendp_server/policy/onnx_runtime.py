@@ -111,3 +111,23 @@ def use_onnx(model: DiffusionPolicy, onnx_dir: Path, threads: int | None = None)
         model.encoder = _OrtModule(onnx_dir / "encoder.onnx", ["points"], threads)
         model.encoder.out_dim = out_dim
     return model
+
+
+def attach_onnx(
+    model: DiffusionPolicy,
+    checkpoint_dir: Path,
+    model_sha256: str,
+    onnx_dir: str | os.PathLike[str] | None = None,
+) -> DiffusionPolicy:
+    """Run ``model``'s denoiser (and DP3 encoder) in ONNX Runtime on the CPU.
+
+    The export is made on first use into ``onnx_dir`` (default ``checkpoint_dir/onnx``, or
+    a per-user cache directory when the checkpoint is read-only) and reused while its
+    ``model_sha256`` matches.
+    """
+    target = Path(onnx_dir) if onnx_dir is not None else checkpoint_dir / "onnx"
+    if onnx_dir is None and not os.access(checkpoint_dir, os.W_OK):
+        target = Path.home() / ".cache" / "gendp" / "onnx" / model_sha256[:16]
+    if not onnx_export_matches(target, model_sha256):
+        export_onnx(model, target, model_sha256)
+    return use_onnx(model, target, threads=torch.get_num_threads())

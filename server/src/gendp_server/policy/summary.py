@@ -8,10 +8,10 @@ from pathlib import Path
 from gendp_server.policy.checkpoint import (
     MODEL_FILE,
     CheckpointError,
-    load_checkpoint,
     read_checkpoint_config,
     sha256_file,
 )
+from gendp_server.policy.loaded import load_checkpoint
 
 
 def _count(module: object) -> str:

@@ -22,7 +22,7 @@ def _inspect(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="gendp-train inspect", description="print a checkpoint")
     ap.add_argument("checkpoint", type=Path)
     args = ap.parse_args(argv)
-    from gendp_server.policy.checkpoint import load_checkpoint
+    from gendp_server.policy.loaded import load_checkpoint
 
     try:
         print(describe_checkpoint(args.checkpoint))

@@ -1,0 +1,191 @@
+"""A checkpoint loaded for inference: `load_checkpoint` -> `LoadedPolicy`."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from gendp_server.fields.config import FieldsConfig
+from gendp_server.fields.references import FORMAT_VERSION as REFERENCES_FORMAT_VERSION
+from gendp_server.fields.references import ReferenceDescriptors
+from gendp_server.policy.checkpoint import (
+    CONFIG_FILE,
+    FORMAT,
+    MODEL_FILE,
+    CheckpointConfig,
+    CheckpointError,
+    read_checkpoint_config,
+    read_safetensors,
+    validate_fields_config,
+)
+from gendp_server.policy.config import ActionSpace, PolicyConfig
+from gendp_server.policy.diffusion import DiffusionPolicy
+from gendp_server.policy.normalizer import LinearNormalizer
+from gendp_server.policy.onnx_runtime import attach_onnx
+
+
+class LoadedPolicy:
+    """A checkpoint ready for inference.
+
+    ``predict(point_inputs (B, To, K, 3+M)) -> (B, H, D) float32`` in data units (the full
+    chunk; executed actions are ``[obs_horizon-1, obs_horizon-1+n_action_steps)``).
+    Sampling noise comes from a generator seeded at load time, so a fresh load gives a
+    reproducible sequence of chunks. The policy's sizes (``action_dim``, ``horizon``, ...)
+    are copied from ``config.policy`` at load time.
+    """
+
+    def __init__(
+        self,
+        config: CheckpointConfig,
+        model: DiffusionPolicy,
+        device: torch.device,
+        references: tuple[list[str], np.ndarray] | None,
+        path: Path,
+        seed: int = 0,
+    ) -> None:
+        self.config = config
+        self.model = model
+        self.device = device
+        self.path = path
+        self.reference_names: list[str] = references[0] if references else []
+        self.references: np.ndarray | None = references[1] if references else None
+        """(M, C) float32 reference descriptors, row i for ``reference_names[i]``."""
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+        p = config.policy
+        self.policy_config: PolicyConfig = p
+        self.action_space: ActionSpace = p.action_space
+        self.action_dim: int = p.action_dim
+        self.horizon: int = p.horizon
+        self.obs_horizon: int = p.obs_horizon
+        self.n_action_steps: int = p.n_action_steps
+        self.num_points: int = p.num_points
+        self.dt: float = p.dt
+        self.obs_interval_s: float = p.obs_interval_s
+        self.cameras: list[str] = list(config.cameras)
+        self.image_size: tuple[int, int] = (int(config.image_size[0]), int(config.image_size[1]))
+
+    @property
+    def num_inference_steps(self) -> int:
+        return self.model.num_inference_steps
+
+    def set_num_inference_steps(self, n: int) -> None:
+        self.model.set_num_inference_steps(n)
+
+    def reference_descriptors(self) -> ReferenceDescriptors | None:
+        """The checkpoint's reference descriptors with their metadata, or None."""
+        if self.references is None or self.config.references is None:
+            return None
+        info = self.config.references
+        meta = dict(info.metadata or {})
+        meta.setdefault("format_version", REFERENCES_FORMAT_VERSION)
+        meta["names"] = list(self.reference_names)
+        meta.setdefault("descriptor_space", info.descriptor_space)
+        return ReferenceDescriptors.from_metadata(meta, self.references)
+
+    def fields_config(self) -> FieldsConfig | None:
+        """The fields settings the training inputs were made with (None when not stored)."""
+        return validate_fields_config(self.config.fields)
+
+    def predict(
+        self,
+        point_inputs: torch.Tensor | np.ndarray,
+        generator: torch.Generator | None = None,
+    ) -> np.ndarray:
+        """``(B, To, K, 3+M)`` -> ``(B, H, D)`` float32 actions in data units."""
+        x = torch.as_tensor(point_inputs, dtype=torch.float32).to(self.device)
+        with torch.inference_mode():
+            out = self.model.predict_actions(x, generator or self.generator)
+        return out.float().cpu().numpy()
+
+    def executed(self, chunk: np.ndarray) -> np.ndarray:
+        """The executed part ``(..., n_action_steps, D)`` of a full chunk ``(..., H, D)``."""
+        s = self.obs_horizon - 1
+        return chunk[..., s : s + self.n_action_steps, :]
+
+
+def _check_weights(path: Path, model: DiffusionPolicy, state: dict[str, torch.Tensor]) -> None:
+    """Raise `CheckpointError` unless ``state`` has exactly the keys and shapes of ``model``."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = sorted(
+        f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state and state[k].shape != v.shape
+    )
+    parts = []
+    if missing:
+        parts.append(f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}")
+    if unexpected:
+        parts.append(f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}")
+    if wrong:
+        parts.append(f"shape mismatch {wrong[:5]}")
+    if parts:
+        raise CheckpointError(
+            path, "weights do not match the architecture in config.json: " + "; ".join(parts)
+        )
+
+
+def _read_references(d: Path, cfg: CheckpointConfig) -> tuple[list[str], np.ndarray] | None:
+    if cfg.references is None:
+        return None
+    info = cfg.references
+    state, _ = read_safetensors(d / info.file, info.sha256)
+    arr = state.get("descriptors")
+    if arr is None or tuple(arr.shape) != (len(info.names), info.dim):
+        raise CheckpointError(
+            d / info.file,
+            f"descriptors shape {None if arr is None else tuple(arr.shape)} != "
+            f"({len(info.names)}, {info.dim})",
+        )
+    return list(info.names), arr.float().numpy()
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str],
+    device: str | torch.device = "cpu",
+    num_inference_steps: int | None = None,
+    seed: int = 0,
+    backend: Literal["torch", "onnx"] = "torch",
+    onnx_dir: str | os.PathLike[str] | None = None,
+) -> LoadedPolicy:
+    """Load a checkpoint directory for inference (EMA weights, eval mode, on ``device``).
+
+    Verifies the sha256 of every weight file, the config schema and that the weights match
+    the architecture key by key. ``backend="onnx"`` (CPU only) runs the denoiser (and the
+    DP3 encoder) in ONNX Runtime (`gendp_server.policy.onnx_runtime.attach_onnx`).
+    """
+    if backend not in ("torch", "onnx"):
+        raise ValueError(f"backend: {backend!r} is not 'torch' or 'onnx'")
+    d = Path(path)
+    cfg = read_checkpoint_config(d)
+    state, meta = read_safetensors(d / MODEL_FILE, cfg.model_sha256)
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(d / MODEL_FILE, f"metadata format={meta.get('format')!r}")
+    try:
+        model = DiffusionPolicy(cfg.policy, LinearNormalizer.from_dict(cfg.normalizer))
+    except (ValueError, KeyError) as e:
+        raise CheckpointError(d / CONFIG_FILE, f"normalizer/policy: {e}") from e
+    _check_weights(d / MODEL_FILE, model, state)
+    model.load_state_dict(state, strict=True)
+    refs = _read_references(d, cfg)
+    try:
+        validate_fields_config(cfg.fields)
+    except ValueError as e:
+        raise CheckpointError(d / CONFIG_FILE, str(e)) from e
+    dev = torch.device(device)
+    model.to(dev).eval()
+    if backend == "onnx":
+        if dev.type != "cpu":
+            raise ValueError(f"backend='onnx' runs on the CPU only, device={dev}")
+        attach_onnx(model, d, cfg.model_sha256, onnx_dir)
+    if num_inference_steps is not None:
+        try:
+            model.set_num_inference_steps(num_inference_steps)
+        except ValueError as e:
+            raise ValueError(f"num_inference_steps: {e}") from e
+    return LoadedPolicy(cfg, model, dev, refs, d, seed=seed)
