@@ -2,13 +2,19 @@
 
     .venv/bin/python bench/fields.py [--device cpu|cuda] [--reps 20] [--reps-vit 4] [--reps-large 1]
         [--backbones rgb dinov2-small dinov2-large] [--points 1000 4000]
+        [--feature-dim 3 384 1024] [--fusion-runs 30] [--fusion-points 4000]
 
 Per backbone and K: median and p90 (ms) of every pipeline stage (geometry = back-project
 + crop + voxel + surface filter; fps; backbone; fusion; semantic) and of
 geometry + fps + fusion (the target: <= 40 ms for K = 4000 on 2 CPU cores). DINOv2 models
-have random weights of the real size (ViT-S/14, ViT-L/14 at 336x448, fp16 on CUDA). In
-the same run the per-view loop fusion of ``bench/naive_fusion.py`` is timed on the same
-points and feature maps, and the speedup of the vectorized fusion is reported.
+have random weights of the real size (ViT-S/14, ViT-L/14 at 336x448, fp16 on CUDA).
+
+Fusion table, per feature dim C (3: rgb maps at 640x480; 384, 1024: random 24x32 maps,
+GenDP's ViT patch grid), V = 4 and K = 4000 scene points: the reference fusion
+(``sample_features`` + ``fuse_descriptors``), the default gather-sum (``fuse_features``)
+and the numpy per-view loop of ``bench/naive_fusion.py``, each timed ``--fusion-runs``
+times in one interleaved loop on the same inputs; speedup = reference median / gather
+median; targets (issue 17): C = 384 <= 8 ms, C = 1024 <= 15 ms median on 2 CPU cores.
 Writes reports/bench/fields.json.
 """
 
@@ -38,6 +44,7 @@ from gendp_server.fields import (  # noqa: E402
 from gendp_server.fields.backbones import BackboneConfig, sha256_state_dict  # noqa: E402
 from gendp_server.fields.fusion import (  # noqa: E402
     fuse_descriptors,
+    fuse_features,
     project_and_weigh,
     sample_features,
 )
@@ -88,51 +95,121 @@ def make_pipeline(name: str, k: int, device: str, backbone) -> FieldsPipeline:
     return FieldsPipeline(cfg, refs, device=device, backbone=backbone)
 
 
-def time_fusion(
-    pipe: FieldsPipeline, obs, out, feats: torch.Tensor, reps: int
-) -> tuple[dict, dict, float]:
-    """Vectorized vs naive fusion on the same points and feature maps; max |difference|.
+FUSION_TARGETS_MS = {384: 8.0, 1024: 15.0}
+"""Issue 17's fusion targets on 2 CPU cores (V = 4, K = 4000): median ms per feature dim."""
 
-    out: a FieldsOutput of ``obs`` (its points); feats: (V, C, h, w) of ``obs``'s images.
+
+def fusion_inputs(obs, points: np.ndarray, C: int, device: str):
+    """Views of ``obs``, the (1, K, 3) points and (1, V, C, h, w) feature maps of dim ``C``.
+
+    C = 3: the rgb backbone's full-resolution colour maps (prescale 1). Otherwise random
+    24x32 maps, GenDP's ViT-L/14 patch grid at 336x448 (prescale 0.5), in the
+    channels-last memory the ViT produces.
     """
+    pipe = FieldsPipeline(FieldsConfig(), backbone=RgbBackbone(device), device=device)
     views = pipe._views(obs, np.eye(4))
-    pts = torch.from_numpy(out.points).to(pipe.device)[None]
-    cfg = pipe.config
-    hw = tuple(views.depth.shape[-2:])
+    pts = torch.from_numpy(points).to(pipe.device)[None]
+    V = views.depth.shape[0]
+    if C == 3:
+        images = torch.from_numpy(views.images)
+        return views, pts, pipe.backbone.extract(images)[None], 1.0
+    gen = torch.Generator().manual_seed(C)
+    feats = torch.randn(V, 24, 32, C, generator=gen).permute(0, 3, 1, 2).to(pipe.device)
+    return views, pts, feats[None], 0.5
 
-    def ours() -> torch.Tensor:
-        proj = project_and_weigh(
-            pts, views.intrinsics[None], views.T_camera_frame[None], views.depth[None], cfg.mu_m
+
+def time_fusion_dims(obs, points: np.ndarray, dims: list[int], runs: int, device: str) -> list:
+    """Reference (sample every view + sum), gather-sum and the numpy per-view loop, per C.
+
+    The three are timed in the same loop (one run of each per iteration, so they see the
+    same machine load), over ``runs`` iterations, on the same points and feature maps;
+    each includes the projection (``project_and_weigh``), like GenDP's ``Fusion.eval``.
+    """
+    return [time_fusion(obs, points, C, runs, device) for C in dims]
+
+
+def time_fusion(obs, points: np.ndarray, C: int, runs: int, device: str) -> dict:
+    mu = FieldsConfig().mu_m
+    views, pts, feats, prescale = fusion_inputs(obs, points, C, device)
+    hw = tuple(views.depth.shape[-2:])
+    sync = torch.cuda.synchronize if device.startswith("cuda") else lambda: None
+
+    def project():
+        return project_and_weigh(
+            pts, views.intrinsics[None], views.T_camera_frame[None], views.depth[None], mu
         )
-        f = sample_features(feats[None], proj.uv, hw, pipe.backbone.sampling_prescale, "gendp")
-        r = fuse_descriptors(proj, f, "count")
-        if pipe.device.type == "cuda":
-            torch.cuda.synchronize()
+
+    def reference() -> torch.Tensor:
+        proj = project()
+        r = fuse_descriptors(proj, sample_features(feats, proj.uv, hw, prescale, "gendp"))
+        sync()
         return r
 
-    args = (
-        out.points,
+    def gather() -> torch.Tensor:
+        r = fuse_features(project(), feats, hw, prescale, "gendp")
+        sync()
+        return r
+
+    naive_args = (
+        points,
         views.intrinsics.cpu().numpy(),
         views.T_camera_frame.cpu().numpy(),
         views.depth.cpu().numpy(),
-        feats.float().cpu().numpy(),
-        cfg.mu_m,
-        pipe.backbone.sampling_prescale,
+        feats[0].float().cpu().numpy(),
+        mu,
+        prescale,
     )
-    t_ours, t_naive = [], []
+    fns = {"reference": reference, "gather": gather, "naive": lambda: naive_fuse(*naive_args)}
+    times: dict[str, list[float]] = {k: [] for k in fns}
     with torch.inference_mode():
-        ref = ours()
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            ours()
-            t_ours.append((time.perf_counter() - t0) * 1e3)
-        naive = naive_fuse(*args)
-        for _ in range(max(1, reps // 2)):
-            t0 = time.perf_counter()
-            naive_fuse(*args)
-            t_naive.append((time.perf_counter() - t0) * 1e3)
-    diff = float(np.abs(ref[0].float().cpu().numpy() - naive).max())
-    return stats(t_ours), stats(t_naive), diff
+        outs = {k: f() for k, f in fns.items()}  # warm-up
+        for _ in tqdm(range(runs), desc=f"fusion C={C}", leave=False):
+            for k, f in fns.items():
+                t0 = time.perf_counter()
+                f()
+                times[k].append((time.perf_counter() - t0) * 1e3)
+    ref = outs["reference"][0].float().cpu().numpy()
+    st = {k: stats(v) for k, v in times.items()}
+    target = FUSION_TARGETS_MS.get(C)
+    return {
+        "feature_dim": C,
+        "feature_hw": list(feats.shape[-2:]),
+        "K": int(points.shape[0]),
+        "views": int(feats.shape[1]),
+        "runs": runs,
+        "fusion_reference": st["reference"],
+        "fusion_gather": st["gather"],
+        "fusion_naive_loop": st["naive"],
+        "speedup_gather_over_reference": st["reference"]["median_ms"] / st["gather"]["median_ms"],
+        "max_abs_difference_gather": float(np.abs(outs["gather"][0].cpu().numpy() - ref).max()),
+        "max_abs_difference_naive": float(np.abs(outs["naive"] - ref).max()),
+        "target_median_ms": target,
+        "target_met": None if target is None else st["gather"]["median_ms"] <= target,
+    }
+
+
+def fusion_table(rows: list[dict]) -> str:
+    lines = [
+        f"{'C':>5} {'h x w':>9} {'reference':>15} {'gather':>15} {'naive loop':>15} "
+        f"{'speedup':>8} {'max|diff|':>9} {'target':>7} {'met':>4}"
+    ]
+    for r in rows:
+        t = r["target_median_ms"]
+        lines.append(
+            f"{r['feature_dim']:>5} {'x'.join(map(str, r['feature_hw'])):>9} "
+            + " ".join(
+                f"{r[k]['median_ms']:>7.1f}/{r[k]['p90_ms']:<7.1f}"
+                for k in ("fusion_reference", "fusion_gather", "fusion_naive_loop")
+            )
+            + f" {r['speedup_gather_over_reference']:>7.1f}x"
+            + f" {r['max_abs_difference_gather']:>9.1e}"
+            + (
+                f" {t:>7.0f} {'yes' if r['target_met'] else 'no':>4}"
+                if t
+                else f" {'-':>7} {'-':>4}"
+            )
+        )
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -141,8 +218,22 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--reps-vit", type=int, default=4, help="repetitions for dinov2-small/base")
     ap.add_argument("--reps-large", type=int, default=1, help="repetitions for dinov2-large")
-    ap.add_argument("--backbones", nargs="+", default=["rgb", "dinov2-small", "dinov2-large"])
+    ap.add_argument(
+        "--backbones",
+        nargs="*",
+        default=["rgb", "dinov2-small", "dinov2-large"],
+        help="pipelines whose stages are timed (none: only the fusion table)",
+    )
     ap.add_argument("--points", type=int, nargs="+", default=[1000, 4000])
+    ap.add_argument(
+        "--feature-dim",
+        type=int,
+        nargs="*",
+        default=[3, 384, 1024],
+        help="fusion table: descriptor sizes (3 = rgb at full resolution, else 24x32 maps)",
+    )
+    ap.add_argument("--fusion-runs", type=int, default=30, help="runs per fusion row (>= 30)")
+    ap.add_argument("--fusion-points", type=int, default=4000, help="K of the fusion table")
     ap.add_argument("--out", default="reports/bench/fields.json")
     ap.add_argument(
         "--threads", type=int, default=0, help="torch intra-op threads (0 = torch default)"
@@ -157,8 +248,6 @@ def main() -> None:
     for name in args.backbones:
         backbone = RgbBackbone(args.device) if name == "rgb" else random_dinov2(name, args.device)
         reps = args.reps if name == "rgb" else args.reps_large if "large" in name else args.reps_vit
-        with torch.inference_mode():
-            feats = backbone.extract(torch.from_numpy(np.stack([c.color for c in obs.cameras])))
         for k in args.points:
             pipe = make_pipeline(name, k, args.device, backbone)
             if "large" not in name or args.device != "cpu":
@@ -171,15 +260,11 @@ def main() -> None:
                 for s in STAGES:
                     per_stage[s].append(t[s])
                 per_stage["geometry+fps+fusion"].append(t["geometry"] + t["fps"] + t["fusion"])
-            fusion_ours, fusion_naive, diff = time_fusion(pipe, obs, out, feats, max(reps, 5))
             entry = {
                 "backbone": name,
                 "K": k,
+                "fusion": pipe.fusion,
                 "stages": {s: stats(v) for s, v in per_stage.items()},
-                "fusion_vectorized": fusion_ours,
-                "fusion_naive_loop": fusion_naive,
-                "fusion_speedup": fusion_naive["median_ms"] / fusion_ours["median_ms"],
-                "fusion_max_abs_difference": diff,
             }
             results.append(entry)
             st = entry["stages"]
@@ -187,20 +272,33 @@ def main() -> None:
                 f"{name:<13} {k:>5} "
                 + " ".join(f"{st[s]['median_ms']:>7.1f}/{st[s]['p90_ms']:<7.1f}" for s in STAGES)
                 + f" {st['geometry+fps+fusion']['median_ms']:>7.1f}/{st['geometry+fps+fusion']['p90_ms']:<7.1f}"
-                + f" {fusion_naive['median_ms']:>8.1f} {entry['fusion_speedup']:>6.1f}x"
             )
         del backbone
+    fusion_rows = []
+    if args.feature_dim:
+        with torch.inference_mode():
+            pts = FieldsPipeline(FieldsConfig(num_points=args.fusion_points), device=args.device)
+            points = pts.compute([obs])[0].points
+        fusion_rows = time_fusion_dims(obs, points, args.feature_dim, args.fusion_runs, args.device)
     header = (
         f"{'backbone':<13} {'K':>5} "
         + " ".join(f"{s:>15}" for s in STAGES)
-        + f" {'geo+fps+fuse':>15} {'naive':>8} {'speedup':>7}"
+        + f" {'geo+fps+fuse':>15}"
     )
     print(
         f"\nfields, 4 x 640x480, device={args.device}, ms median/p90, torch threads "
         f"{torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f}"
     )
-    print(header)
-    print("\n".join(rows))
+    if rows:
+        print(header)
+        print("\n".join(rows))
+    if fusion_rows:
+        print(
+            f"\nfusion (project + fuse), V = 4, K = {args.fusion_points}, "
+            f"{args.fusion_runs} runs of each in one loop, ms median/p90; speedup = reference "
+            "median / gather median; max|diff| = gather vs reference"
+        )
+        print(fusion_table(fusion_rows))
     report = {
         "benchmark": "fields",
         "device": args.device,
@@ -211,6 +309,7 @@ def main() -> None:
         "cameras": len(obs.cameras),
         "image_hw": list(obs.cameras[0].image_size),
         "results": results,
+        "fusion_by_feature_dim": fusion_rows,
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
