@@ -11,6 +11,7 @@ from gendp_robot.calibration import (
     BoardConfig,
     Calibration,
     base_from_touch_points,
+    default_arm_bases,
     detect_board,
     estimate_camera_pose,
     look_at,
@@ -84,3 +85,84 @@ def test_calibrate_command_against_fake_cameras(tmp_path: Path, monkeypatch) -> 
         assert (tmp_path / "calibration_detections" / f"{name}.png").stat().st_size > 1000
     assert set(cal.arm_bases) == {"left", "right"}
     assert cal.T_world_base(["left", "right"]).shape == (2, 4, 4)
+
+
+def _touch_setup(tmp_path: Path, monkeypatch, miss_m: float = 0.0):
+    """Fake cameras seeing the board, fake arms whose true bases differ from the default
+    placement, and an operator who drives each leader until the puppet's tip is on the
+    asked point (``miss_m`` off on the third point)."""
+    from gendp_protocols.robot import vx300s
+    from gendp_robot.arms import control_table as ct
+    from gendp_robot.hardware import FAKE_START_RAD
+    from gendp_robot.runner import wait_for
+
+    cfg = fake_config(num_cameras=2)
+    board = BoardConfig()
+    K = default_intrinsics().K
+    truth = {c.name: look_at(*POSES[i]) for i, c in enumerate(cfg.cameras)}
+    scenes = {c.serial: BoardScene(board, K, truth[c.name], c.width, c.height) for c in cfg.cameras}
+    driver = FakeRealSense([c.serial for c in cfg.cameras], scenes=scenes)
+    net = fake_network_for(cfg)
+    hw = Hardware(cfg, driver, net.port_factory, None, fake_network=net, fake_cameras=driver)
+    monkeypatch.setattr(cli, "_hardware", lambda args, c: hw)
+    bases = default_arm_bases(["left", "right"])
+    true_bases = {}
+    for k, (name, T) in enumerate(bases.items()):
+        yaw = np.radians(2.0 if k == 0 else -1.5)
+        dT = np.eye(4)
+        dT[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        dT[:3, 3] = [0.01, -0.006, 0.0] if k == 0 else [-0.008, 0.004, 0.0]
+        true_bases[name] = dT @ T
+
+    def operator(arm_name: str, k: int, p_world: np.ndarray) -> None:
+        a = next(x for x in cfg.arms if x.name == arm_name)
+        T_base_world = np.linalg.inv(true_bases[arm_name])
+        p = T_base_world[:3, :3] @ p_world + T_base_world[:3, 3]
+        if k == 2:
+            p = p - np.array([miss_m, 0.0, 0.0])  # short of the corner
+        target = np.eye(4)
+        target[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # gripper x pointing down
+        target[:3, 3] = p
+        q, ok = vx300s.inverse_kinematics(target, FAKE_START_RAD)
+        assert ok
+        ticks = ct.rad_to_ticks(q)
+        leader = net.chains[a.leader.port].servos
+        for i, t in zip(a.leader.ids[:6], ticks):
+            leader[i].hand = lambda _t, t=float(t): t
+        puppet = net.chains[a.puppet.port].servos
+        assert wait_for(
+            lambda: all(abs(puppet[i].position - t) <= 1 for i, t in zip(a.puppet.ids[:6], ticks)),
+            10.0,
+        )
+
+    return cfg, true_bases, operator
+
+
+def test_calibrate_touch_points_measures_arm_bases(tmp_path: Path, monkeypatch, capsys) -> None:
+    cfg, true_bases, operator = _touch_setup(tmp_path, monkeypatch)
+    out = tmp_path / "calibration.yaml"
+    assert (
+        cli.main(["--fake", "calibrate", "--out", str(out), "--touch-points", "4"], prompt=operator)
+        == 0
+    )
+    cal = Calibration.load(out)
+    for name, T_true in true_bases.items():
+        T = np.asarray(cal.arm_bases[name])
+        # Servo ticks (1.5 mrad) on coplanar points ~0.5 m from the base: a few mm at the base.
+        assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.006
+        assert rotation_error_deg(T[:3, :3], T_true[:3, :3]) < 0.5
+    assert "residual" in capsys.readouterr().out
+
+
+def test_calibrate_touch_points_refuses_a_bad_fit(tmp_path: Path, monkeypatch, capsys) -> None:
+    cfg, true_bases, operator = _touch_setup(tmp_path, monkeypatch, miss_m=0.03)
+    out = tmp_path / "calibration.yaml"
+    assert (
+        cli.main(["--fake", "calibrate", "--out", str(out), "--touch-points", "4"], prompt=operator)
+        == 1
+    )
+    text = capsys.readouterr().out
+    assert "left: base refused, touch residual" in text
+    cal = Calibration.load(out)
+    default = default_arm_bases(["left", "right"])
+    assert np.allclose(cal.arm_bases["left"], default["left"])  # not the bad fit

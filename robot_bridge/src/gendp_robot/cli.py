@@ -227,9 +227,45 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     names = [a.name for a in cfg.arms]
     bases = previous.arm_bases if previous and previous.arm_bases else None
     cal.arm_bases = bases or {k: v.tolist() for k, v in default_arm_bases(names).items()}
+    if args.touch_points:
+        failed += _touch_arm_bases(args, cfg, hw, board_cfg, T_world_board, cal)
     cal.save(out)
     print(f"wrote {out} and detection images in {png_dir}")
     return 1 if failed else 0
+
+
+def _touch_arm_bases(args, cfg, hw, board_cfg, T_world_board, cal) -> list[str]:
+    """Measured arm bases into ``cal.arm_bases``; the arms whose residual is too large."""
+    from gendp_robot.touch_calibration import (
+        LeaderMirror,
+        board_touch_points,
+        terminal_touch_prompt,
+        touch_arm_base,
+    )
+
+    points = board_touch_points(board_cfg, T_world_board, args.touch_points)
+    prompt = args.prompt or terminal_touch_prompt
+    refused = []
+    rig = hw.arms()
+    rig.connect()
+    try:
+        with LeaderMirror(cfg, rig):
+            for i, a in enumerate(cfg.arms):
+                res = touch_arm_base(rig, i, a.name, points, prompt, args.tip_offset_m)
+                mm = res.residual_m * 1000
+                if mm > args.max_residual_mm:
+                    refused.append(a.name)
+                    print(
+                        f"{a.name}: base refused, touch residual {mm:.1f} mm > "
+                        f"{args.max_residual_mm} mm (kept the previous base; touch again, "
+                        "tip exactly on each corner)"
+                    )
+                    continue
+                cal.arm_bases[a.name] = res.T_world_base.tolist()
+                print(f"{a.name}: base from {len(points)} touch points, residual {mm:.1f} mm")
+    finally:
+        rig.close()
+    return refused
 
 
 def cmd_calibrate_grippers(args: argparse.Namespace) -> int:
@@ -306,6 +342,14 @@ def main(argv: list[str] | None = None, prompt=None) -> int:
     k = sub.add_parser("calibrate", help="ChArUco camera extrinsics")
     k.add_argument("--out", type=Path)
     k.add_argument("--board", type=Path, help="board JSON (squares_x, squares_y, square_m, ...)")
+    k.add_argument(
+        "--touch-points",
+        type=int,
+        default=0,
+        help="also measure each arm's base: touch this many board corners (3..8) with the tip",
+    )
+    k.add_argument("--tip-offset-m", type=float, default=0.0, help="tip beyond the pad middle")
+    k.add_argument("--max-residual-mm", type=float, default=5.0)
     k.set_defaults(fn=cmd_calibrate)
 
     g = sub.add_parser(
