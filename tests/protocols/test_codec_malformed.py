@@ -10,7 +10,7 @@ import msgpack
 import numpy as np
 import pytest
 from gendp_protocols import RAW, ActionChunk, Observation, ProtocolError, decode, encode
-from gendp_protocols.codec import COMPRESSED, _encode_array
+from gendp_protocols.codec import COMPRESSED, encode_array
 from gendp_protocols.errors import INVALID_FIELD, MALFORMED, TOO_LARGE, UNKNOWN_TYPE, VERSION
 from gendp_protocols.messages import Error, FieldsDebug, ServerInfo
 from gendp_protocols.synthetic import synthetic_observation
@@ -31,7 +31,7 @@ def chunk_body() -> dict[str, Any]:
 
 
 def arr(a: np.ndarray, codec: str = "raw") -> dict[str, Any]:
-    d = _encode_array(a, codec, COMPRESSED)
+    d = encode_array(a, codec, COMPRESSED)
     d["data"] = bytes(d["data"])
     return d
 

@@ -40,7 +40,7 @@ from gendp_protocols.messages import (
     PROTOCOL_MAJOR,
     PROTOCOL_VERSION,
     CameraFrame,
-    _Message,
+    WireMessage,
 )
 
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
@@ -51,7 +51,7 @@ ARRAY_CODECS = ("raw", "jpeg", "zstd", "lz4")
 MAX_ARRAYS = 128
 """Most arrays one message may carry (an observation has 4 per camera and 4 of proprio)."""
 
-M = TypeVar("M", bound=_Message)
+M = TypeVar("M", bound=WireMessage)
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ RAW = Compression()
 COMPRESSED = Compression(color="jpeg", depth="zstd")
 
 
-def _encode_array(a: np.ndarray, codec: str = "raw", opts: Compression = RAW) -> dict[str, Any]:
+def encode_array(a: np.ndarray, codec: str = "raw", opts: Compression = RAW) -> dict[str, Any]:
     """One array as its wire map (``data`` may be a memoryview of ``a`` for ``raw``)."""
     a = np.ascontiguousarray(a)
     if a.dtype.byteorder == ">":
@@ -151,7 +151,7 @@ class DecodeBudget:
             )
 
 
-def _decode_array(
+def decode_array(
     d: dict[str, Any], path: str, max_bytes: int, budget: DecodeBudget | None = None
 ) -> np.ndarray:
     """A wire map back to an array; every failure is a ProtocolError naming ``path``.
@@ -224,15 +224,15 @@ def _decode_array(
 
 def _to_wire(value: Any, opts: Compression) -> Any:
     if isinstance(value, np.ndarray):
-        return _encode_array(value)
+        return encode_array(value)
     if isinstance(value, CameraFrame):
         out: dict[str, Any] = {}
         for k in type(value).model_fields:
             v = getattr(value, k)
             if k == "color":
-                out[k] = _encode_array(v, opts.color, opts)
+                out[k] = encode_array(v, opts.color, opts)
             elif k == "depth":
-                out[k] = _encode_array(v, opts.depth, opts)
+                out[k] = encode_array(v, opts.depth, opts)
             else:
                 out[k] = _to_wire(v, opts)
         return out
@@ -277,7 +277,7 @@ def _from_wire(
         budget = DecodeBudget(max_bytes)
     if isinstance(value, dict):
         if "__nd__" in value:
-            return _decode_array(value, path, max_bytes, budget)
+            return decode_array(value, path, max_bytes, budget)
         if model is not None:
             out = {}
             for name, info in model.model_fields.items():
@@ -324,7 +324,7 @@ def validation_error(e: pydantic.ValidationError) -> ProtocolError:
     return ProtocolError(path, msg, INVALID_FIELD)
 
 
-def encode(msg: _Message, compression: Compression = RAW) -> bytes:
+def encode(msg: WireMessage, compression: Compression = RAW) -> bytes:
     """Encode a top-level message to bytes (colour/depth compressed per ``compression``)."""
     if not msg.TYPE:
         raise TypeError(f"{type(msg).__name__} is not a top-level message")
@@ -336,7 +336,7 @@ def encode(msg: _Message, compression: Compression = RAW) -> bytes:
 
 def decode(
     buf: bytes | bytearray | memoryview,
-    expect: type[M] | tuple[type[_Message], ...] | None = None,
+    expect: type[M] | tuple[type[WireMessage], ...] | None = None,
     max_bytes: int = DEFAULT_MAX_BYTES,
 ) -> Any:
     """Decode and validate a message. Raises :class:`ProtocolError` naming the field.
@@ -381,7 +381,7 @@ def decode(
 def _decode_map(
     raw: dict[Any, Any],
     version: str,
-    expect: type[_Message] | tuple[type[_Message], ...] | None,
+    expect: type[WireMessage] | tuple[type[WireMessage], ...] | None,
     max_bytes: int,
 ) -> Any:
     type_name = raw.pop("type", None)

@@ -48,14 +48,16 @@ def check_array(
     return value
 
 
-class _Message(BaseModel):
+class WireMessage(BaseModel):
+    """Base of every protocol message: ``TYPE`` is its name on the wire."""
+
     model_config = ConfigDict(
         arbitrary_types_allowed=True, extra="ignore", validate_assignment=False
     )
     TYPE: ClassVar[str] = ""
 
 
-class CameraFrame(_Message):
+class CameraFrame(WireMessage):
     """One RGBD view.
 
     color: (H, W, 3) uint8 RGB. depth: (H, W) uint16 millimetres or float32 metres,
@@ -113,7 +115,7 @@ class CameraFrame(_Message):
         return np.nan_to_num(self.depth, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-class Proprio(_Message):
+class Proprio(WireMessage):
     """Robot state at capture time.
 
     joint_pos: (J,) radians (ALOHA: 14 = per arm 6 joints + normalized gripper).
@@ -143,7 +145,7 @@ class Proprio(_Message):
         return None if v is None else check_array(v, _FLOAT, (None,), finite=True)
 
 
-class Observation(_Message):
+class Observation(WireMessage):
     """Bridge -> server, on ``{prefix}/robots/{robot_id}/obs`` (or the ``infer`` query).
 
     ``seq`` increases by one per observation within a bridge run; ``capture_time_ns``
@@ -180,7 +182,7 @@ class Observation(_Message):
         raise KeyError(name)
 
 
-class ActionChunk(_Message):
+class ActionChunk(WireMessage):
     """Server -> bridge, on ``{prefix}/robots/{robot_id}/actions``.
 
     actions: (H, D) float32; action ``i`` is meant for ``start_time_ns + i * dt * 1e9``.
@@ -229,7 +231,7 @@ class ActionChunk(_Message):
         return self.start_time_ns + round(i * self.dt * 1e9)
 
 
-class ServerInfo(_Message):
+class ServerInfo(WireMessage):
     """Reply of the ``{prefix}/servers/{server_id}/info`` queryable."""
 
     TYPE: ClassVar[str] = "ServerInfo"
@@ -251,7 +253,7 @@ class ServerInfo(_Message):
     started_time_ns: int = 0
 
 
-class Error(_Message):
+class Error(WireMessage):
     """Server -> bridge on ``{prefix}/robots/{robot_id}/errors`` or as a query's error reply."""
 
     TYPE: ClassVar[str] = "Error"
@@ -263,7 +265,7 @@ class Error(_Message):
     server_id: str = ""
 
 
-class FieldsDebug(_Message):
+class FieldsDebug(WireMessage):
     """Server -> viewers on ``{prefix}/robots/{robot_id}/fields``: what a chunk was computed from.
 
     points: (K, 3) float32 world frame; semantic: (K, M) float32 in [0, 1].
@@ -288,7 +290,7 @@ class FieldsDebug(_Message):
         return check_array(v, ("float32",), (None, None))
 
 
-MESSAGE_TYPES: dict[str, type[_Message]] = {
+MESSAGE_TYPES: dict[str, type[WireMessage]] = {
     m.TYPE: m for m in (Observation, ActionChunk, ServerInfo, Error, FieldsDebug)
 }
 Message = Observation | ActionChunk | ServerInfo | Error | FieldsDebug

@@ -12,8 +12,8 @@ from gendp_protocols.codec import (
     RAW,
     Compression,
     DecodeBudget,
-    _decode_array,
-    _encode_array,
+    decode_array,
+    encode_array,
     validation_error,
 )
 from gendp_protocols.errors import VERSION, ProtocolError
@@ -29,7 +29,7 @@ from gendp_protocols.rpc import gendp_v1_pb2 as pb
 
 
 def array_to_pb(a: np.ndarray, codec: str = "raw", opts: Compression = RAW) -> pb.NdArray:
-    d = _encode_array(a, codec, opts)
+    d = encode_array(a, codec, opts)
     return pb.NdArray(dtype=d["dtype"], shape=d["shape"], data=bytes(d["data"]), codec=codec)
 
 
@@ -40,7 +40,7 @@ def array_from_pb(
     budget: DecodeBudget | None = None,
 ) -> np.ndarray:
     d = {"__nd__": m.codec or "raw", "dtype": m.dtype, "shape": list(m.shape), "data": m.data}
-    return _decode_array(d, path, max_bytes, budget)
+    return decode_array(d, path, max_bytes, budget)
 
 
 def _opt(
@@ -202,46 +202,18 @@ def error_from_pb(m: pb.Error) -> Error:
 
 
 def info_to_pb(i: ServerInfo) -> pb.ServerInfo:
-    return pb.ServerInfo(
-        protocol_version=i.protocol_version,
-        server_id=i.server_id,
-        state=i.state,
-        policy_name=i.policy_name,
-        checkpoint_hash=i.checkpoint_hash,
-        cameras=list(i.cameras),
-        image_height=i.image_size[0],
-        image_width=i.image_size[1],
-        action_space=i.action_space,
-        action_dim=i.action_dim,
-        obs_horizon=i.obs_horizon,
-        obs_interval_s=i.obs_interval_s,
-        action_horizon=i.action_horizon,
-        chunk_horizon=i.chunk_horizon,
-        dt=i.dt,
-        counters=dict(i.counters),
-        started_time_ns=i.started_time_ns,
-    )
+    """Every `ServerInfo` field under its own name, ``image_size`` as height and width."""
+    h, w = i.image_size
+    return pb.ServerInfo(**i.model_dump(exclude={"image_size"}), image_height=h, image_width=w)
 
 
 def info_from_pb(m: pb.ServerInfo) -> ServerInfo:
-    return _validate(
-        ServerInfo,
-        {
-            "protocol_version": m.protocol_version,
-            "server_id": m.server_id,
-            "state": m.state,
-            "policy_name": m.policy_name,
-            "checkpoint_hash": m.checkpoint_hash,
-            "cameras": list(m.cameras),
-            "image_size": (m.image_height, m.image_width),
-            "action_space": m.action_space,
-            "action_dim": m.action_dim,
-            "obs_horizon": m.obs_horizon,
-            "obs_interval_s": m.obs_interval_s,
-            "action_horizon": m.action_horizon,
-            "chunk_horizon": m.chunk_horizon,
-            "dt": m.dt,
-            "counters": dict(m.counters),
-            "started_time_ns": m.started_time_ns,
-        },
+    body: dict[str, Any] = {
+        name: getattr(m, name) for name in ServerInfo.model_fields if name != "image_size"
+    }
+    body.update(
+        cameras=list(m.cameras),
+        counters=dict(m.counters),
+        image_size=(m.image_height, m.image_width),
     )
+    return _validate(ServerInfo, body)
