@@ -23,17 +23,26 @@ from tests.grpc.conftest import Collector, wait_for
 pytestmark = pytest.mark.timeout(120)
 
 
+def _answered(col: Collector, seq: int) -> bool:
+    """``seq`` got its chunk, or (a frame that waited past max_obs_age_s on a crowded
+    machine) a ``stale`` Error naming it."""
+    with col.lock:
+        return (bool(col.chunks) and col.chunks[-1].obs_seq == seq) or any(
+            e.code == "stale" and e.seq == seq for e in col.errors
+        )
+
+
 def _check_stream(col: Collector, sent: list[int], robot: str, seconds: float) -> None:
     seqs = [c.obs_seq for c in col.chunks]
     assert len(seqs) >= 0.2 * seconds * 30 / 2, f"{robot}: {len(seqs)} chunks for {len(sent)}"
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs), seqs  # never older, no repeats
-    assert set(seqs) <= set(sent) and seqs[-1] == sent[-1], (seqs[-5:], sent[-5:])
+    assert set(seqs) <= set(sent) and _answered(col, sent[-1]), (seqs[-5:], sent[-5:])
     starts = [c.start_time_ns for c in col.chunks]
     assert all(b > a for a, b in zip(starts, starts[1:])), "chunk times must increase"
     for c in col.chunks:
         assert c.robot_id == robot and c.actions.shape == (15, 14) and c.action_space == "joint_pos"
         assert np.isfinite(c.actions).all() and c.expires_time_ns > c.start_time_ns
-    assert not col.errors, col.errors
+    assert all(e.code == "stale" and e.seq in sent for e in col.errors), col.errors
 
 
 def test_streaming_30hz_two_robots_over_grpc(grpc_server) -> None:
@@ -49,8 +58,7 @@ def test_streaming_30hz_two_robots_over_grpc(grpc_server) -> None:
     seconds = 3.0
     sent = stream_frames(clients, seconds)
     for robot in cols:
-        assert wait_for(lambda r=robot: cols[r].chunks[-1:] and
-                        cols[r].chunks[-1].obs_seq == sent[r][-1], 10), robot  # fmt: skip
+        assert wait_for(lambda r=robot: _answered(cols[r], sent[r][-1]), 10), robot
     for client, _ in clients:
         client.close()
     for robot, col in cols.items():

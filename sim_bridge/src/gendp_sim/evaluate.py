@@ -80,6 +80,7 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
             for i, v in sorted(per.items())
         },
         "seeds_failed": [r.seed for r in results if not r.success],
+        "infer_retries": int(sum(r.infer_retries for r in results)),
         "per_episode": [
             {
                 "seed": r.seed,
@@ -91,6 +92,7 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
                 "ended_early": r.ended_early,
                 "chunks": r.chunks,
                 "holds": r.holds,
+                "infer_retries": r.infer_retries,
                 "milestones": list(r.milestones),
             }
             for r in results

@@ -55,6 +55,13 @@ class RolloutResult:
     """First control step of the final run of strict-check steps (None: no success)."""
     ended_early: bool = False
     """The episode ended before its step limit because the strict check held at rest."""
+    infer_retries: int = 0
+    """Requests answered ``stale`` or timed out and asked again (see :data:`INFER_RETRIES`)."""
+
+
+INFER_RETRIES = 3
+"""A ``stale`` reply or a timeout (a crowded server) is retried this many times per
+request, with a freshly rendered observation, before the episode fails."""
 
 
 class _EpisodeChecks:
@@ -166,7 +173,7 @@ def run_policy_rollout(
     history_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
     limit = max_steps or env.task.max_steps
     frames: list[np.ndarray] = []
-    holds = chunks = steps = 0
+    holds = chunks = steps = retries = 0
     checks = _EpisodeChecks(env)
     ended_early = False
     while steps < limit and not ended_early:
@@ -179,7 +186,10 @@ def run_policy_rollout(
         t_wall = obs.capture_time_ns
         if record_every and (steps // replan_steps) % record_every == 0:
             frames.append(mosaic(obs))
-        chunk = client.infer(obs, timeout_s=infer_timeout_s)
+        chunk, retried = _infer_retrying(env, client, obs, infer_timeout_s)
+        retries += retried
+        if retried:
+            t_wall = chunk.obs_capture_time_ns
         scheduler.add(chunk)
         chunks += 1
         for k in range(1, replan_steps + 1):
@@ -200,9 +210,26 @@ def run_policy_rollout(
                 client.publish(observe_now(env))
     result = RolloutResult(
         seed, env.split, env.instance_index, False, steps, frames, holds, chunks,
-        ended_early=ended_early,
+        ended_early=ended_early, infer_retries=retries,
     )  # fmt: skip
     return checks.finish(result)
+
+
+def _infer_retrying(env: SimEnv, client, obs, timeout_s: float):
+    """``client.infer(obs)``; a ``stale`` reply or a timeout is asked again with a fresh
+    observation, at most :data:`INFER_RETRIES` times. Returns (chunk, retries)."""
+    from gendp_client.policy_client import ServerError
+
+    for attempt in range(INFER_RETRIES + 1):
+        try:
+            return client.infer(obs, timeout_s=timeout_s), attempt
+        except (ServerError, TimeoutError) as e:
+            stale = isinstance(e, TimeoutError) or e.error.code == "stale"
+            if not stale or attempt == INFER_RETRIES:
+                raise
+            log.warning("infer retry %d after %s", attempt + 1, e)
+            obs = observe_now(env)
+    raise AssertionError("not reached")
 
 
 def _hold_step(env: SimEnv) -> None:
