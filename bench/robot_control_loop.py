@@ -27,9 +27,15 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=4.0)
     p.add_argument("--rate", type=float, default=50.0)
     p.add_argument("--out", type=Path, default=Path("reports/bench/robot_control_loop.json"))
+    p.add_argument(
+        "--latency-timer-ms",
+        type=float,
+        default=1.0,
+        help="the fake U2D2's FTDI latency timer (1 = ALOHA's udev rule, 16 = Linux default)",
+    )
     args = p.parse_args()
     cfg = fake_config(num_cameras=2, num_arms=2)
-    hw = fake_hardware(cfg)
+    hw = fake_hardware(cfg, bus={"latency_timer_ms": args.latency_timer_ms})
     cams, rig = hw.cameras(), hw.arms()
     cams.start()
     rig.connect(leaders=False)
