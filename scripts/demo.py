@@ -155,10 +155,12 @@ def reference_picks(task: str, width: int, height: int, out: Path) -> dict[str, 
         s = t.instance.sharpener
         mid = s.hole_half + (s.outer_half - s.hole_half) / 2
         points["sharpener"] = (entity_pose(t.sharpener) @ np.array([mid, 0.0, s.height, 1.0]))[:3]
-    else:
-        for name in ("mug", "tree"):
-            if hasattr(t, name):
-                points[name] = entity_pose(getattr(t, name))[:3, 3]
+    else:  # the handle's outer side and the branch's middle (what the policy must align)
+        m = t.instance.mug
+        handle = np.array([m.radius + m.handle_reach, 0.0, m.height / 2, 1.0])
+        points["mug_handle"] = (entity_pose(t.mug) @ handle)[:3]
+        a, b = t.instance.tree.branch_segment()
+        points["branch"] = (entity_pose(t.tree) @ np.append((a + b) / 2, 1.0))[:3]
     import cv2
 
     picks: dict[str, dict[str, list[list[float]]]] = {n: {} for n in points}
@@ -274,12 +276,21 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=ROOT / "reports" / "demo")
+    ap.add_argument("--out", type=Path, default=None, help="default reports/demo/TASK")
     ap.add_argument("--fresh", action="store_true", help="recollect and retrain")
+    ap.add_argument(
+        "--async-episodes",
+        type=int,
+        default=10,
+        help="asynchronous eval episodes (seen split, same seeds as the first synchronous "
+        "ones; 0 skips it)",
+    )
+    ap.add_argument("--async-rtf", type=float, default=1.0, help="async eval real-time factor")
     args = ap.parse_args()
 
     t_start = time.monotonic()
-    out: Path = args.out.resolve()
+    async_table: dict[str, Any] | None = None
+    out: Path = (args.out or ROOT / "reports" / "demo" / args.task).resolve()
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -386,6 +397,17 @@ def main() -> int:
             split: json.loads((out / f"eval-{split}" / "success.json").read_text())
             for split in cmds
         }
+        # 5b. asynchronous eval (seen): the sim runs on while the server infers
+        if args.async_episodes:
+            async_cmd = {
+                "async": [str(BIN / "gendp-sim"), "eval", "--task", args.task, "--split", "seen",
+                          "--episodes", str(args.async_episodes), "--seed-start", "1000",
+                          "--robot-id", "sim-async", "--connect", f"tcp/127.0.0.1:{port}",
+                          "--mode", "async", "--real-time-factor", str(args.async_rtf),
+                          "--gif-episodes", "0", "--out", str(out / "eval-async")]
+            }  # fmt: skip
+            run_concurrently(async_cmd, out, "eval-async", timings, env)
+            async_table = json.loads((out / "eval-async" / "success.json").read_text())
         latency = scrape_latency(metrics_port)
     finally:
         server.send_signal(signal.SIGTERM)
@@ -405,11 +427,23 @@ def main() -> int:
     )  # fmt: skip
     has_latency = plot_latency(latency, out / "latency.png")
     total = time.monotonic() - t_start
-    write_report(out, args, backbone_note, tables, latency, has_latency, timings, total)
+    write_report(
+        out, args, backbone_note, tables, latency, has_latency, timings, total, async_table
+    )
     log(f"report: {out / 'REPORT.md'} (total {total / 60:.1f} min)")
     for split, t in tables.items():
-        log(f"success {split}: {100 * t['success_rate']:.0f}% of {t['episodes']}")
+        g = t["gendp_criterion"]["rate"]
+        log(
+            f"success {split}: strict {100 * t['success_rate']:.0f}% of {t['episodes']}, "
+            f"gendp_criterion {100 * g:.0f}%"
+        )
     return 0
+
+
+TARGETS = {
+    "insert_pencil": "strict at least 80% seen and 60% unseen",
+    "hang_mug": "strict at least 60% seen and 40% unseen",
+}
 
 
 def write_report(
@@ -421,7 +455,10 @@ def write_report(
     has_latency: bool,
     timings: dict[str, float],
     total: float,
+    async_table: dict[str, Any] | None = None,
 ) -> None:
+    from gendp_sim.evaluate import GENDP_CHECK, STRICT_CHECK, format_rate, rate_row
+
     rel = lambda p: os.path.relpath(p, out)  # noqa: E731
     lines = [
         f"# GenDP demo: {args.task}",
@@ -433,23 +470,54 @@ def write_report(
         "",
         "## Success",
         "",
-        "| split | episodes | success |",
-        "| --- | ---: | ---: |",
+        f"Check: {STRICT_CHECK}; beside it {GENDP_CHECK}. Episodes run to their step "
+        "limit (or end once the strict check has held at rest for a second). Rates with "
+        "their Wilson 95% interval.",
+        "",
+        "| split | check | n | successes | rate | Wilson 95% |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
     ]
     for split, t in tables.items():
-        lines.append(f"| {split} | {t['episodes']} | {100 * t['success_rate']:.0f}% |")
-    lines += ["", "Targets (issue 9): at least 80% seen and 60% unseen on insert_pencil.", ""]
-    names = [m for t in tables.values() for m in t.get("milestones", {})]
-    names = list(dict.fromkeys(names))
+        lines.append(f"| {split} | strict " + format_rate(t["success"]))
+        lines.append(f"| {split} | gendp_criterion " + format_rate(t["gendp_criterion"]))
+    lines += ["", f"Targets (issue 15, rgb stand-in on these CPUs): {TARGETS[args.task]}.", ""]
+    for split, t in tables.items():
+        st = t["steps_to_success"]
+        if st["n"]:
+            lines.append(
+                f"- steps to success ({split}): median {st['median']:.0f}, max {st['max']} "
+                f"control steps of 40 ms, over {st['n']} successes"
+            )
+    lines.append("")
+    if async_table:
+        a, seen = async_table["async"], tables.get("seen")
+        lines += ["## Asynchronous evaluation (seen)", "",
+                  f"Simulated time runs at a real-time factor of {a['real_time_factor']:g} "
+                  f"while the server infers (sustained {a['sustained_rtf_median']:.2f}); frames "
+                  f"are rendered when due and executed through ActionScheduler. Frame -> chunk "
+                  f"latency: median {a['latency_ms_median']:.0f} ms, p90 "
+                  f"{a['latency_ms_p90']:.0f} ms over {a['chunks']} chunks.", "",
+                  "| mode | check | n | successes | rate | Wilson 95% |",
+                  "| --- | --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+        k = async_table["episodes"]
+        if seen:  # the synchronous figure over the same seeds
+            sync_eps = seen["per_episode"][:k]
+            for name, key in (("strict", "success"), ("gendp_criterion", "gendp_criterion")):
+                row = rate_row([e[key] for e in sync_eps])
+                lines.append(f"| sync (same {k} seeds) | {name} " + format_rate(row))
+        lines.append("| async | strict " + format_rate(async_table["success"]))
+        lines.append("| async | gendp_criterion " + format_rate(async_table["gendp_criterion"]))
+        lines.append("")
+    names = list(dict.fromkeys(m for t in tables.values() for m in t.get("milestones", {})))
     if names:
-        lines += ["Where episodes stop: the share of episodes that reached each milestone "
-                  "on the way to success.", "",
-                  "| split | " + " | ".join(names) + " |",
-                  "| --- |" + " ---: |" * len(names)]  # fmt: skip
+        lines += ["Where episodes stop: the episodes that reached each milestone (at any "
+                  "step) on the way to success.", "",
+                  "| split | milestone | n | successes | rate | Wilson 95% |",
+                  "| --- | --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
         for split, t in tables.items():
-            ms = t.get("milestones", {})
-            cells = [f"{100 * ms[m]:.0f}%" if m in ms else "" for m in names]
-            lines.append(f"| {split} | " + " | ".join(cells) + " |")
+            for m in names:
+                if m in t["milestones"]:
+                    lines.append(f"| {split} | {m} " + format_rate(t["milestones"][m]))
         lines.append("")
     for split in tables:
         gif = out / f"eval-{split}" / "rollouts.gif"
@@ -474,7 +542,14 @@ def write_report(
     (out / "REPORT.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(
         json.dumps(
-            {"tables": tables, "latency": latency, "timings": timings, "total_s": total}, indent=2
+            {
+                "tables": tables,
+                "async": async_table,
+                "latency": latency,
+                "timings": timings,
+                "total_s": total,
+            },
+            indent=2,
         )
     )
 

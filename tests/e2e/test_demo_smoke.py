@@ -19,7 +19,7 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         "--episodes", "2", "--eval-episodes", "1", "--train-steps", "6",
         "--train-minutes", "2", "--width", "160", "--height", "120",
         "--num-points", "128", "--gripper-points", "16", "--workers", "1",
-        "--out", str(out),
+        "--async-episodes", "1", "--out", str(out),
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -27,16 +27,23 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     assert set(summary["tables"]) == {"seen", "unseen"}
     for table in summary["tables"].values():
         assert table["episodes"] == 1
-        assert set(table["milestones"]) == {"lifted", "upright", "in_hole"}
+        assert set(table["milestones"]) == {"lifted", "upright", "in_hole", "released"}
+        assert table["check"].startswith("strict")
+        assert table["success"]["n"] == 1 and len(table["success"]["ci95"]) == 2
         assert len(table["per_episode"]) == 1
     assert summary["latency"]["policy"]["count"] >= 2  # chunks really came from the server
+    assert summary["async"]["mode"] == "async" and summary["async"]["episodes"] == 1
+    assert summary["async"]["async"]["chunks"] >= 1
     report = (out / "REPORT.md").read_text()
     backbone = next(line for line in report.splitlines() if line.startswith("- backbone:"))
     if "**rgb** backbone" in backbone:  # no weights here: said plainly, never the full method
         assert "not available" in backbone and "not the full GenDP method" in backbone
     else:
         assert backbone.startswith("- backbone: DINOv2 weights `"), backbone
-    for needle in ("## Success", "| seen | 1 |", "| unseen | 1 |", "Where episodes stop",
+    for needle in ("## Success", "| seen | strict | 1 |", "| unseen | gendp_criterion | 1 |",
+                   "Wilson 95%", "Where episodes stop", "| seen | released | 1 |",
+                   "## Asynchronous evaluation (seen)", "| sync (same 1 seeds) | strict | 1 |",
+                   "| async | strict | 1 |",
                    "loss_curve.png", "## Latency", "## Wall time per step"):  # fmt: skip
         assert needle in report, needle
     assert (out / "eval-seen" / "rollouts.gif").stat().st_size > 0
