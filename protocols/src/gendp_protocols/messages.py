@@ -251,6 +251,11 @@ class ServerInfo(WireMessage):
     dt: float = Field(default=0.1, gt=0, allow_inf_nan=False)
     counters: dict[str, int] = Field(default_factory=dict)
     started_time_ns: int = 0
+    workspace_box: list[float] = Field(default_factory=list)
+    """(x0, y0, z0, x1, y1, z1) metres in ``workspace_frame``: an observation is served only
+    when some depth point lands inside (empty: not known). Added in 1.0 as optional."""
+    workspace_frame: str = ""
+    """``world``, or ``base`` (the base of the arm the checkpoint names)."""
 
 
 class Error(WireMessage):

@@ -214,6 +214,7 @@ def info_from_pb(m: pb.ServerInfo) -> ServerInfo:
     body.update(
         cameras=list(m.cameras),
         counters=dict(m.counters),
+        workspace_box=list(m.workspace_box),
         image_size=(m.image_height, m.image_width),
     )
     return _validate(ServerInfo, body)

@@ -121,6 +121,8 @@ class PolicyServer:
                 action_horizon=s.n_action_steps,
                 chunk_horizon=s.chunk_horizon,
                 dt=s.dt,
+                workspace_box=[v for corner in s.workspace_box or () for v in corner],
+                workspace_frame=s.workspace_frame if s.workspace_box else "",
             )
         return ServerInfo(**base)
 
