@@ -18,9 +18,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 PROTOCOL_VERSION = "1.0"
 PROTOCOL_MAJOR = 1
 
-ACTION_SPACES: dict[str, int] = {"joint_pos": 7, "ee_pose": 10}
-"""Action-space name -> dimension per arm (joint_pos: 6 joints + gripper; ee_pose:
-xyz + 6D rotation (first two columns of R) + gripper)."""
+ARM_JOINTS = 6
+"""Joint angles per arm (vx300s); in the ``joint_pos`` layout the normalized gripper follows
+them, so arm ``a`` is ``[7a, 7a + 6)`` joints and ``7a + 6`` gripper."""
+
+ACTION_SPACES: dict[str, int] = {"joint_pos": ARM_JOINTS + 1, "ee_pose": 10}
+"""Action-space name -> dimension per arm (joint_pos: 6 joints + gripper, also the proprio
+``joint_pos`` layout; ee_pose: xyz + 6D rotation (first two columns of R) + gripper)."""
 
 ServerState = Literal["starting", "warming", "ready", "stopping"]
 

@@ -19,6 +19,7 @@ from typing import Literal
 
 import yaml
 from gendp_client.session import SessionConfig
+from gendp_protocols.messages import ACTION_SPACES
 from gendp_protocols.robot.vx300s import GRIPPER_CLOSED_RAD, GRIPPER_OPEN_RAD
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -266,7 +267,7 @@ class RobotConfig(_Strict):
     @property
     def joint_dim(self) -> int:
         """ALOHA layout: 7 per arm (6 joints + normalized gripper), arms in config order."""
-        return 7 * len(self.arms)
+        return ACTION_SPACES["joint_pos"] * len(self.arms)
 
     @classmethod
     def load(cls, path: str | Path) -> RobotConfig:

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from gendp_protocols.messages import CameraFrame, Observation, Proprio
+from gendp_protocols.messages import ACTION_SPACES, CameraFrame, Observation, Proprio
 from gendp_protocols.robot import vx300s
 
-ARM_DIM = 7
+ARM_DIM = ACTION_SPACES["joint_pos"]
 
 
 def proprio_from_joints(q: np.ndarray, T_world_base: np.ndarray) -> Proprio:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from gendp_client.policy_client import PolicyClient
 from gendp_client.scheduling import ActionScheduler
-from gendp_protocols.messages import ServerInfo
+from gendp_protocols.messages import ACTION_SPACES, ServerInfo
 
 from gendp_robot.arms.rig import ArmRig
 from gendp_robot.cameras.capture import CameraRig, StaleCameraError
@@ -121,7 +121,7 @@ class PolicyRunner:
                 f"server expects images of (height, width) {tuple(info.image_size)}, "
                 f"cameras are configured for {sorted(sizes)}"
             )
-        per_arm = {"joint_pos": 7, "ee_pose": 10}[info.action_space]
+        per_arm = ACTION_SPACES[info.action_space]
         if info.action_dim != per_arm * len(self.config.arms):
             raise ValueError(
                 f"server action_dim {info.action_dim} ({info.action_space}) does not fit "

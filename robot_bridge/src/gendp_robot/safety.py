@@ -25,7 +25,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from gendp_protocols.messages import ActionChunk
+from gendp_protocols.messages import ACTION_SPACES, ActionChunk
 from gendp_protocols.robot import vx300s
 from gendp_protocols.rotations import pose_from_ee_action
 
@@ -33,7 +33,7 @@ from gendp_robot.config import SafetyConfig
 
 log = logging.getLogger(__name__)
 
-ARM_DIM = 7
+ARM_DIM = ACTION_SPACES["joint_pos"]
 
 
 class RefusalLog:
@@ -135,7 +135,7 @@ class ChunkGate:
 
         ``q_now`` (7A,): the present joint state (the arm's last command while moving).
         """
-        want = {"joint_pos": ARM_DIM * self.arms, "ee_pose": 10 * self.arms}[chunk.action_space]
+        want = ACTION_SPACES[chunk.action_space] * self.arms
         if chunk.actions.shape[1] != want:
             self.refusals.refuse(
                 "wrong_dimension",

@@ -28,7 +28,14 @@ import time
 
 import numpy as np
 import rerun as rr
-from gendp_protocols.messages import ActionChunk, CameraFrame, Error, FieldsDebug, Observation
+from gendp_protocols.messages import (
+    ACTION_SPACES,
+    ActionChunk,
+    CameraFrame,
+    Error,
+    FieldsDebug,
+    Observation,
+)
 
 from gendp_view.blueprint import CAPTURE_TIMELINE, default_blueprint
 from gendp_view.colormap import viridis
@@ -132,9 +139,10 @@ class ViewLogger:
         p = obs.proprio
         if p.ee_pose is not None:
             return np.asarray(p.ee_pose[:, :3, 3], dtype=np.float32)
-        if p.joint_pos.shape[0] % 7 or p.joint_pos.shape[0] == 0:
+        per_arm = ACTION_SPACES["joint_pos"]
+        if p.joint_pos.shape[0] % per_arm or p.joint_pos.shape[0] == 0:
             return None
-        n_arms = p.joint_pos.shape[0] // 7
+        n_arms = p.joint_pos.shape[0] // per_arm
         if self.T_world_base is not None and self.T_world_base.shape[0] != n_arms:
             return None
         try:

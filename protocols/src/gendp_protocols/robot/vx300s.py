@@ -88,9 +88,6 @@ FINGER_CLOSED_M = 0.01844
 FINGER_JOINT_LIMITS = (0.021, 0.057)
 """Per-finger slide range in the MJCF (the left finger; the right one mirrors it)."""
 
-ALOHA_JOINT_DIM = 7
-"""Per arm in the ALOHA joint layout: 6 joints + normalized gripper."""
-
 
 def normalize_gripper(rad: np.ndarray | float) -> np.ndarray | float:
     """Puppet gripper joint (rad) -> opening, 0 closed .. 1 open (not clipped)."""

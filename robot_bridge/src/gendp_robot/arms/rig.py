@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from gendp_protocols.messages import ACTION_SPACES
 
 from gendp_robot.arms.arm import LeaderArm, PuppetArm
 
@@ -14,7 +15,7 @@ class ArmRig:
 
     @property
     def dim(self) -> int:
-        return 7 * len(self.puppets)
+        return ACTION_SPACES["joint_pos"] * len(self.puppets)
 
     def connect(self, leaders: bool = True) -> None:
         for arm in self.puppets + (self.leaders if leaders else []):

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from gendp_protocols.messages import Proprio
+from gendp_protocols.messages import ACTION_SPACES, ARM_JOINTS, Proprio
 from gendp_protocols.robot import vx300s
 
-_JOINTS_PER_ARM = 7
+_JOINTS_PER_ARM = ACTION_SPACES["joint_pos"]
 
 
 def arm_states(proprio: Proprio) -> list[tuple[np.ndarray, float, np.ndarray]]:
@@ -30,8 +30,8 @@ def arm_states(proprio: Proprio) -> list[tuple[np.ndarray, float, np.ndarray]]:
         )
     out = []
     for a in range(n_arms):
-        qa = q[_JOINTS_PER_ARM * a : _JOINTS_PER_ARM * a + 6].astype(np.float64)
-        g = float(np.clip(q[_JOINTS_PER_ARM * a + 6], 0.0, 1.0))
+        qa = q[_JOINTS_PER_ARM * a : _JOINTS_PER_ARM * a + ARM_JOINTS].astype(np.float64)
+        g = float(np.clip(q[_JOINTS_PER_ARM * a + ARM_JOINTS], 0.0, 1.0))
         out.append((qa, g, proprio.T_world_base[a].astype(np.float64)))
     return out
 
