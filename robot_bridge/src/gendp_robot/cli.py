@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -108,10 +109,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     import threading
 
     def watch_keys() -> None:
-        while not estop.triggered:
-            if keys.get() in ("x", " "):
-                estop.trigger("key")
-            estop.wait(0.02)
+        # x / space: safe stop; pressed again while it runs: hard stop
+        while not estop.hard:
+            key = keys.get()
+            if key in ("x", " "):
+                estop.trigger(f"key {key!r}")
+            time.sleep(0.02)
 
     threading.Thread(target=watch_keys, daemon=True).start()
     session = open_session(session_cfg)
