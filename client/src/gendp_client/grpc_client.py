@@ -48,7 +48,7 @@ from gendp_protocols.rpc.convert import (
 from gendp_protocols.rpc.status import error_from_rpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from gendp_client.policy_client import NoServer, ServerError, check_compatible
+from gendp_client.policy_client import NoServer, ServerError, check_compatible, check_robot_of
 
 log = logging.getLogger(__name__)
 
@@ -219,15 +219,9 @@ class GrpcPolicyClient:
         return {sid} if self._alive else set()
 
     # ------------------------------------------------------------------ sending
-    def _check_obs(self, obs: Observation) -> None:
-        if obs.robot_id != self.robot_id:
-            raise ValueError(
-                f"robot_id: observation is for {obs.robot_id!r}, this client is {self.robot_id!r}"
-            )
-
     def publish(self, obs: Observation) -> None:
         """Send an observation on the stream; chunks arrive through ``on_chunk``."""
-        self._check_obs(obs)
+        check_robot_of(obs, self.robot_id)
         msg = observation_to_pb(obs, self.compression)
         with self._cond:
             if self._pending is not None:
@@ -243,7 +237,7 @@ class GrpcPolicyClient:
 
     def infer(self, obs: Observation, timeout_s: float = 2.0) -> ActionChunk:
         """One chunk for one observation; raises ServerError (field named) or TimeoutError."""
-        self._check_obs(obs)
+        check_robot_of(obs, self.robot_id)
         try:
             reply = self._stub.Infer(
                 observation_to_pb(obs, self.compression), timeout=timeout_s, metadata=self._metadata

@@ -112,6 +112,14 @@ def check_compatible(info: ServerInfo, accept_action_spaces: Iterable[str] | Non
         )
 
 
+def check_robot_of(obs: Observation, robot_id: str) -> None:
+    """Raise ``ValueError`` unless ``obs`` is for ``robot_id`` (the client's own robot)."""
+    if obs.robot_id != robot_id:
+        raise ValueError(
+            f"robot_id: observation is for {obs.robot_id!r}, this client is {robot_id!r}"
+        )
+
+
 class PolicyClient:
     """Connects one robot to a policy server.
 
@@ -348,15 +356,9 @@ class PolicyClient:
         return set(self._alive_servers)
 
     # ------------------------------------------------------------------ sending
-    def _check_obs(self, obs: Observation) -> None:
-        if obs.robot_id != self.robot_id:
-            raise ValueError(
-                f"robot_id: observation is for {obs.robot_id!r}, this client is {self.robot_id!r}"
-            )
-
     def publish(self, obs: Observation) -> None:
         """Send an observation on ``.../obs``; chunks arrive through ``on_chunk``."""
-        self._check_obs(obs)
+        check_robot_of(obs, self.robot_id)
         self._obs_pub.put(encode(obs, self.compression))
         self._count("obs_published")
 
@@ -366,7 +368,7 @@ class PolicyClient:
         Raises :class:`ServerError` if the server answers with an Error and TimeoutError
         if nobody answers within ``timeout_s``.
         """
-        self._check_obs(obs)
+        check_robot_of(obs, self.robot_id)
         replies = self.session.get(
             self.keys.infer(self.robot_id),
             payload=encode(obs, self.compression),
