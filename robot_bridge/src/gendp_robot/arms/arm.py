@@ -10,6 +10,7 @@ import logging
 import time
 
 import numpy as np
+from gendp_protocols.robot import vx300s
 
 from gendp_robot.arms import control_table as ct
 from gendp_robot.arms.bus import DynamixelBus, DynamixelError
@@ -36,15 +37,7 @@ class ServoSetupError(DynamixelError):
     """A servo setting that did not read back as written, or a latched hardware error."""
 
 
-JOINT_LABELS = (
-    "waist",
-    "shoulder",
-    "elbow",
-    "forearm_roll",
-    "wrist_angle",
-    "wrist_rotate",
-    "gripper",
-)
+JOINT_LABELS = (*vx300s.JOINT_NAMES, "gripper")
 
 
 class Arm:
