@@ -152,6 +152,7 @@ def test_pipeline_gather_and_reference_agree_on_the_analytic_scene(small_obs) ->
         np.testing.assert_allclose(fast.semantic, ref.semantic, atol=TOL, rtol=0)
         assert np.abs(fast.colors.astype(int) - ref.colors.astype(int)).max() <= 1
         assert fast.descriptors.any(), "the scene's points must see colour"
+    assert FieldsPipeline(cfg, refs, backbone=RgbBackbone()).fusion == "auto"
     with pytest.raises(ValueError, match="fusion"):
         FieldsPipeline(cfg, refs, backbone=RgbBackbone(), fusion="loop")  # type: ignore[arg-type]
 

@@ -30,6 +30,11 @@ from gendp_server.fields.fusion import (
 from gendp_server.fields.references import ReferenceDescriptors
 from gendp_server.fields.semantic import semantic_fields
 
+GATHER_MIN_CHANNELS = 16
+"""``fusion="auto"`` fuses descriptors this wide or wider with the gather-sum
+(bench/fields.py on 2 CPU cores: C = 3 at 640x480 is faster with grid_sample, C = 384
+is 8x faster with the gather-sum)."""
+
 
 class EmptyPointCloud(ValueError):
     """No depth point of an observation survived the workspace crop and filters."""
@@ -78,8 +83,11 @@ class FieldsPipeline:
     ``backbone`` lets a caller pass an already built backbone (benchmarks, tests with
     random weights); by default it is loaded from ``config.backbone``. ``self.config`` is
     the resolved config (weights hash filled in): save it, not the one passed in.
-    ``fusion``: ``gather`` (default) fuses descriptors and colours in one weighted
-    gather-sum over the stacked feature table (:func:`fusion.fuse_features`);
+    ``fusion``: ``gather`` fuses descriptors and colours in one weighted gather-sum over
+    the stacked feature table (:func:`fusion.fuse_features`); ``auto`` (default) does so
+    for descriptors of at least ``GATHER_MIN_CHANNELS`` channels (and for colours) and
+    uses the reference for narrower ones (the rgb backbone's 3-D colour at full
+    resolution, where building the taps costs more than grid_sample);
     ``reference`` samples every view then sums (``sample_features`` +
     ``fuse_descriptors``), the oracle it is tested against (equal within 1e-5).
     """
@@ -90,10 +98,10 @@ class FieldsPipeline:
         references: ReferenceDescriptors | None = None,
         device: str | torch.device = "cpu",
         backbone: Backbone | None = None,
-        fusion: Literal["gather", "reference"] = "gather",
+        fusion: Literal["auto", "gather", "reference"] = "auto",
     ) -> None:
-        if fusion not in ("gather", "reference"):
-            raise ValueError(f"fusion: unknown {fusion!r} (gather or reference)")
+        if fusion not in ("auto", "gather", "reference"):
+            raise ValueError(f"fusion: unknown {fusion!r} (auto, gather or reference)")
         self.fusion = fusion
         self.device = torch.device(device)
         self.backbone = backbone if backbone is not None else load_backbone(config.backbone, device)
@@ -338,7 +346,8 @@ class FieldsPipeline:
         image_hw = tuple(depth.shape[-2:])
         feats = feats.reshape(B, V, *feats.shape[1:])
         prescale = self.backbone.sampling_prescale
-        if self.fusion == "gather":
+        C = feats.shape[2]
+        if self.fusion == "gather" or (self.fusion == "auto" and C >= GATHER_MIN_CHANNELS):
             descriptors = fuse_features(
                 proj, feats, image_hw, prescale, cfg.feature_sampling, cfg.normalization
             )
@@ -359,7 +368,7 @@ class FieldsPipeline:
         colors = None
         if with_colors:
             rgb = torch.from_numpy(np.stack([v.images for v in views])).to(self.device)
-            if self.fusion == "gather":
+            if self.fusion != "reference":
                 c = fuse_colors(proj, rgb, cfg.normalization)
             else:
                 rgb = rgb.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, V, 3, H, W)
