@@ -239,7 +239,8 @@ def test_zenoh_fuzz_each_kind_gets_its_error_and_the_good_robot_its_chunk(hostil
     errors_on_key: list[Error] = []
     with open_session(loopback(srv.port)) as session:
         client = PolicyClient(session, GOOD)
-        client.connect(timeout_s=30)
+        info = client.connect(timeout_s=30)
+        assert len(info.workspace_box) == 6 and info.workspace_frame == "world"
         sub = session.declare_subscriber(
             KEYS.errors(BAD), lambda s: errors_on_key.append(decode(s.payload.to_bytes()))
         )
@@ -318,7 +319,8 @@ def test_grpc_fuzz_each_kind_gets_a_status_with_the_error_and_the_good_robot_its
         response_deserializer=pb.ActionChunk.FromString,
     )
     client = GrpcPolicyClient(srv.grpc_target, GOOD_GRPC)
-    client.connect(timeout_s=30)
+    info = client.connect(timeout_s=30)
+    assert len(info.workspace_box) == 6 and info.workspace_frame == "world"
     failures = []
     for name, (make, robot, code, field) in kinds.items():
         obs = source.next()

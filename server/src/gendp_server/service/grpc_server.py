@@ -40,7 +40,7 @@ from concurrent import futures
 from typing import TYPE_CHECKING, Any, Literal, NoReturn
 
 import grpc
-from gendp_protocols.errors import INFERENCE_FAILED, MALFORMED, NOT_READY, STALE, ProtocolError
+from gendp_protocols.errors import INFERENCE_FAILED, MALFORMED, NOT_READY, ProtocolError
 from gendp_protocols.messages import ActionChunk, Error, FieldsDebug, Observation, ServerState
 from gendp_protocols.rpc import gendp_v1_pb2 as pb
 from gendp_protocols.rpc.convert import (
@@ -305,28 +305,18 @@ class GrpcFrontend:
         remaining = context.time_remaining()
         if remaining is not None and remaining <= 0:
             self._deadline_dropped(obs, None)
-            _abort(context, self._deadline_error(obs, "deadline passed before queueing"))
+            _deadline_abort(context, "deadline passed before queueing")
         pending = _PendingInfer()
         job = Job(result.session, result.frame, "request", reply=pending)
         srv.worker.submit_request(job)
         remaining = context.time_remaining()
         if not pending.done.wait(timeout=remaining):
             self._deadline_dropped(obs, job)
-            _abort(context, self._deadline_error(obs, "deadline passed before the chunk"))
+            _deadline_abort(context, "deadline passed before the chunk")
         if pending.err is not None:
             _abort(context, pending.err)
         assert pending.reply is not None
         return pending.reply
-
-    def _deadline_error(self, obs: Observation, message: str) -> Error:
-        return Error(
-            code=STALE,
-            field="capture_time_ns",
-            message=message,
-            robot_id=obs.robot_id,
-            seq=obs.seq,
-            server_id=self.server.server_id,
-        )
 
     def _deadline_dropped(self, obs: Observation, job: Job | None) -> None:
         srv = self.server
@@ -420,6 +410,13 @@ def _metadata_robot(context: grpc.ServicerContext) -> str | None:
         if key == ROBOT_ID_METADATA:
             return str(value)
     return None
+
+
+def _deadline_abort(context: grpc.ServicerContext, message: str) -> NoReturn:
+    """The caller's own deadline passed: DEADLINE_EXCEEDED without ``gendp-error-bin`` (a
+    client tells its timeout from a server's ``stale`` Error by that)."""
+    context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, message)
+    raise AssertionError("not reached")
 
 
 def _aborted(context: grpc.ServicerContext) -> bool:
