@@ -122,3 +122,26 @@ def test_hold_present_then_torque_keeps_pose() -> None:
         assert np.allclose(rig.read_puppets(), q0, atol=2 * ct.RAD_PER_TICK)
     finally:
         rig.close()
+
+
+def test_second_connect_fixes_a_primary_without_breaking_its_shadow() -> None:
+    """With Secondary IDs set, a write to id 2 also reaches shadow 3: the set-up must leave
+    both as configured (the shadow's own value is written last and read back)."""
+    cfg = fake_config(num_cameras=1, num_arms=1)
+    hw = fake_hardware(cfg)
+    a = cfg.arms[0]
+    servos = hw.fake_network.chains[a.puppet.port].servos
+    rig = hw.arms()
+    rig.connect(leaders=False)
+    rig.close()
+    servos[2]._set(ct.DRIVE_MODE, 1 | ct.DRIVE_MODE_TIME_BASED_PROFILE)
+    rig = hw.arms()
+    rig.connect(leaders=False)
+    try:
+        arm = rig.puppets[0]
+        assert arm.bus.read(2, ct.DRIVE_MODE) == 1
+        assert arm.bus.read(3, ct.DRIVE_MODE) == 0
+        assert arm.bus.read(3, ct.SECONDARY_ID) == 2
+        assert servos[3].torque and servos[2].torque
+    finally:
+        rig.close()
