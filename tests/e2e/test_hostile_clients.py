@@ -490,6 +490,8 @@ def test_a_flood_of_300_robot_ids_leaves_a_10hz_robot_its_chunks(capped_server) 
         legit.close()
     control = _chunks_in(arrivals, t_control, t_flood)
     during = _chunks_in(arrivals, t_flood, t_end)
+    print(f"legit chunks: {control} in 4 s before the flood, {during} in 4 s from its start "
+          f"(flood sent in {flood_s:.2f} s)")  # fmt: skip
     assert control >= 10, control
     assert during >= 0.8 * control, (control, during, flood_s)
     codes = {e.code for e in flood_errors if e.robot_id.startswith("flood-")}

@@ -238,19 +238,17 @@ def test_served_frames_release_their_images_and_the_bytes_gauge_follows(pipeline
 
 
 def test_take_pending_is_round_robin_across_robots() -> None:
+    """A robot just served waits behind one that has not been, even when the other's
+    (superseding) frame arrived later: first-come order let a fast robot starve it."""
     reg = SessionRegistry(obs_horizon=2, obs_interval_s=0.1, idle_s=60)
-    sources = {r: FrameSource(r, image_size=(8, 8), n_cameras=1) for r in "abc"}
-    for r in "abc":
-        reg.receive(sources[r].next(), time.time_ns(), 0.0)
+    sources = {r: FrameSource(r, image_size=(8, 8), n_cameras=1) for r in "ab"}
+    reg.receive(sources["a"].next(), 1, 0.0)
+    reg.receive(sources["b"].next(), 2, 0.0)
     with reg.cond:
-        (first,) = reg.take_pending(1, set())
-    reg.release([first[0].robot_id])
-    # the served robot sends again at once; the two that waited go first anyway
-    reg.receive(sources[first[0].robot_id].next(), time.time_ns(), 0.0)
-    order = []
-    for _ in range(3):
-        with reg.cond:
-            ((s, _f),) = reg.take_pending(1, set())
-        order.append(s.robot_id)
-        reg.release([s.robot_id])
-    assert first[0].robot_id == "a" and order == ["b", "c", "a"]
+        ((first, _f),) = reg.take_pending(1, set())
+    reg.release([first.robot_id])
+    reg.receive(sources["a"].next(), 3, 0.0)  # a sends again at once...
+    reg.receive(sources["b"].next(), 4, 0.0)  # ...b's newer frame replaces its waiting one
+    with reg.cond:
+        ((second, _f),) = reg.take_pending(1, set())
+    assert (first.robot_id, second.robot_id) == ("a", "b")
