@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from gendp_protocols.messages import ACTION_SPACES
 
 from gendp_sim.env import SimEnv
 from gendp_sim.scene import CONTROL_DT, SUBSTEPS
@@ -161,7 +162,7 @@ def run_policy_rollout(
     info = client.info
     if info is None:
         raise RuntimeError("run_policy_rollout: connect the PolicyClient first")
-    per_arm = {"joint_pos": 7, "ee_pose": 10}[info.action_space]
+    per_arm = ACTION_SPACES[info.action_space]
     if info.action_dim != per_arm * env.task.n_arms:
         raise ValueError(
             f"server action_dim {info.action_dim} ({info.action_space}) does not fit "
