@@ -195,10 +195,12 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin: np.ndarray) 
     """
     if voxel_size <= 0 or len(points) == 0:
         return np.arange(len(points))
-    qf = np.floor((points - origin) / np.float32(voxel_size))  # (N, 3) whole numbers
-    # per-column reductions: numpy's axis-0 reduction of an (N, 3) array is several
-    # times slower than three contiguous-stride ones
-    q = [qf[:, a] - qf[:, a].min() for a in range(3)]
+    # coordinate planes (3, N): every step below runs on contiguous rows (numpy's axis-0
+    # work on an (N, 3) array is several times slower)
+    planes = np.ascontiguousarray(np.asarray(points).T)
+    o = np.asarray(origin).reshape(3, 1)
+    qf = np.floor((planes - o) / np.float32(voxel_size))  # (3, N) whole numbers
+    q = [row - row.min() for row in qf]
     dims = np.array([int(c.max()) + 1 for c in q], dtype=np.int64)
     key = (q[0].astype(np.int64) * dims[1] + q[1].astype(np.int64)) * dims[2] + q[2].astype(
         np.int64
@@ -216,9 +218,9 @@ def voxel_downsample(points: np.ndarray, voxel_size: float, origin: np.ndarray) 
     start = np.empty(n, dtype=bool)
     start[0] = True
     np.not_equal(sorted_key[1:], sorted_key[:-1], out=start[1:])
-    first = order[start] % n
-    first.sort()
-    return first
+    keep = np.zeros(n, dtype=bool)
+    keep[order[start] - sorted_key[start] * n] = True
+    return np.flatnonzero(keep)  # sorted, without a second sort
 
 
 def farthest_point_sample(
