@@ -7,10 +7,11 @@ numbers mean something; zeros compress to nothing and would flatter every codec.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
-from gendp_protocols.messages import CameraFrame, Observation, Proprio
+from gendp_protocols.messages import ACTION_SPACES, CameraFrame, Observation, Proprio
 
 
 def textured_image(height: int, width: int, rng: np.random.Generator) -> np.ndarray:
@@ -64,12 +65,15 @@ def intrinsics(height: int, width: int, fov_y_deg: float = 58.0) -> np.ndarray:
     return np.array([[fy, 0, (width - 1) / 2], [0, fy, (height - 1) / 2], [0, 0, 1.0]])
 
 
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+def look_at(
+    eye: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """(4, 4) T_world_camera for an OpenCV camera (x right, y down, z forward) at ``eye``
-    looking at ``target``, world z up."""
-    z = np.asarray(target, float) - np.asarray(eye, float)
+    looking at ``target``, ``up`` the world's up (z)."""
+    eye = np.asarray(eye, float)
+    z = np.asarray(target, float) - eye
     z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
+    x = np.cross(z, np.asarray(up, float))
     if np.linalg.norm(x) < 1e-6:
         x = np.array([1.0, 0.0, 0.0])
     x /= np.linalg.norm(x)
@@ -77,6 +81,65 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
     return T
+
+
+def table_depth(
+    K: np.ndarray, T_world_camera: np.ndarray, height: int, width: int, table_z: float
+) -> np.ndarray:
+    """(H, W) uint16 millimetres of a horizontal plane ``z = table_z`` seen by a pinhole
+    camera; 0 (no measurement) where the ray misses it or it is farther than 5 m."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    ray_z = rays @ T_world_camera[2, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (table_z - T_world_camera[2, 3]) / ray_z  # depth along the optical axis
+    return np.where((t > 0) & (t < 5), np.round(t * 1000), 0).astype(np.uint16)
+
+
+def table_observation(
+    camera_names: Sequence[str],
+    height: int,
+    width: int,
+    seq: int = 0,
+    robot_id: str = "synthetic",
+    episode_id: str = "ep0",
+    table_z: float = 0.05,
+    arms: int = 2,
+) -> Observation:
+    """Cameras on a circle looking at the origin and a table top at ``table_z`` in depth
+    (inside the usual workspace box, so every field stage has points), random colour;
+    ALOHA proprio of ``arms`` arms at the zero pose with bases at the origin."""
+    rng = np.random.default_rng(seq)
+    now = time.time_ns()
+    K = intrinsics(height, width)
+    cams = []
+    n = len(camera_names)
+    for i, name in enumerate(camera_names):
+        angle = 2 * np.pi * i / n + np.pi / 4
+        T = look_at(np.array([0.6 * np.cos(angle), 0.6 * np.sin(angle), 0.5]), np.zeros(3))
+        cams.append(
+            CameraFrame(
+                name=name,
+                capture_time_ns=now,
+                color=rng.integers(0, 255, (height, width, 3), dtype=np.uint8),
+                depth=table_depth(K, T, height, width, table_z),
+                K=K,
+                T_world_camera=T,
+            )
+        )
+    return Observation(
+        robot_id=robot_id,
+        episode_id=episode_id,
+        seq=seq,
+        capture_time_ns=now,
+        cameras=cams,
+        proprio=Proprio(
+            joint_pos=np.zeros(ACTION_SPACES["joint_pos"] * arms),
+            ee_pose=np.stack([np.eye(4)] * arms),
+            gripper=np.ones(arms),
+            T_world_base=np.stack([np.eye(4)] * arms),
+        ),
+    )
 
 
 def synthetic_observation(
