@@ -349,13 +349,13 @@ def test_grpc_fuzz_each_kind_gets_a_status_with_the_error_and_the_good_robot_its
 
 
 # ------------------------------------------------------------------ one bad robot in a batch
-def _open_server(root, checkpoint, env: dict[str, str]):
+def _open_server(root, checkpoint, env: dict[str, str], max_batch: int = 16):
     proc = ServerProcess(
         checkpoint,
         free_port(),
         root / "server.log",
         server_id="open",
-        extra_args=["--max-batch", "16"],
+        extra_args=["--max-batch", str(max_batch)],
         env=env,
     )
     proc.start()
@@ -380,8 +380,10 @@ def overflow_server(tmp_path, small_checkpoint):
 
 @pytest.fixture
 def capped_server(tmp_path, small_checkpoint):
-    """Default settings but at most 64 robots tracked."""
-    yield from _open_server(tmp_path, small_checkpoint, {"GENDP_SERVER_MAX_ROBOTS": "64"})
+    """Default settings but at most 32 robots tracked."""
+    yield from _open_server(
+        tmp_path, small_checkpoint, {"GENDP_SERVER_MAX_ROBOTS": "32"}, max_batch=8
+    )
 
 
 def _ten_and_one(
@@ -495,4 +497,4 @@ def test_a_flood_of_300_robot_ids_leaves_a_10hz_robot_its_chunks(capped_server) 
     assert control >= 10, control
     assert during >= 0.8 * control, (control, during, flood_s)
     codes = {e.code for e in flood_errors if e.robot_id.startswith("flood-")}
-    assert "resource_exhausted" in codes  # beyond 64 tracked robots
+    assert "resource_exhausted" in codes  # beyond 32 tracked robots

@@ -63,8 +63,10 @@ class RobotSession:
     episodes: int = 1
     period_ns: float = 0.0
     """Smoothed time between this robot's observations (0 until the second one)."""
-    last_served_ns: int = 0
-    """When a step of this robot was last taken (round-robin order)."""
+    last_served_ns: int = field(default_factory=time.time_ns)
+    """When a step of this robot was last taken (round-robin order); a new robot joins the
+    back of the round (as if served when it arrived), so a flood of new ids cannot jump
+    ahead of a robot already being served."""
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def history_bytes(self) -> int:
