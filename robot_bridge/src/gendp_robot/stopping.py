@@ -19,9 +19,11 @@ from gendp_robot.arms.bus import DynamixelError
 from gendp_robot.arms.rig import ArmRig
 from gendp_robot.config import SLEEP_POSE_RAD, START_POSE_RAD, SafetyConfig
 from gendp_robot.estop import EStop
-from gendp_robot.safety import RefusalLog
+from gendp_robot.safety import ARM_DIM, RefusalLog
 
 log = logging.getLogger(__name__)
+
+GRIPPER = ARM_DIM - 1  # index of the normalized gripper in an arm's state
 
 T = TypeVar("T")
 
@@ -117,7 +119,7 @@ class StopSequence:
         return per_arm.reshape(-1)
 
     def _plan(self, command: np.ndarray) -> None:
-        grippers = command.reshape(self.arms, 7)[:, 6]
+        grippers = command.reshape(self.arms, ARM_DIM)[:, GRIPPER]
         sleep = self._pose(SLEEP_POSE_RAD, grippers)
         start = self._pose(START_POSE_RAD, grippers)
         near_sleep = np.abs(command - sleep).max() < 0.3
@@ -165,7 +167,7 @@ class StopSequence:
             return command, True
         at_goal = True
         if at_goal and present is not None:
-            gap = np.abs((present - target).reshape(self.arms, 7)[:, :6]).max()
+            gap = np.abs((present - target).reshape(self.arms, ARM_DIM)[:, :GRIPPER]).max()
             if gap <= self.tolerance:
                 if self._torque_off():
                     log.error(

@@ -34,10 +34,12 @@ from gendp_robot.control_loop import RateLoop
 from gendp_robot.estop import EStop
 from gendp_robot.keys import KeyReader
 from gendp_robot.observation import make_observation
-from gendp_robot.safety import CommandLimiter, RefusalLog
+from gendp_robot.safety import ARM_DIM, CommandLimiter, RefusalLog
 from gendp_robot.stopping import BusGuard, HardwareErrorPoller, StopSequence
 
 log = logging.getLogger(__name__)
+
+GRIPPER = ARM_DIM - 1  # index of the normalized gripper in an arm's state
 
 
 @dataclass
@@ -207,7 +209,7 @@ class TeleopRecorder:
     def _towards(self, command: np.ndarray, target: np.ndarray) -> np.ndarray:
         """One bounded step of the 6 joints per arm toward ``target`` (grippers stay)."""
         delta = np.clip(target - command, -self._start_step, self._start_step)
-        delta.reshape(-1, 7)[:, 6] = 0.0
+        delta.reshape(-1, ARM_DIM)[:, GRIPPER] = 0.0
         return command + delta
 
     def _start_pose_tick(self, leader: np.ndarray | None) -> bool:
@@ -220,10 +222,12 @@ class TeleopRecorder:
             self._leader_command = leader.copy()
             log.info("teleop: moving puppets and leaders to the start pose")
         target = self._start_pose.copy()
-        target.reshape(-1, 7)[:, 6] = self._command.reshape(-1, 7)[:, 6]
+        target.reshape(-1, ARM_DIM)[:, GRIPPER] = self._command.reshape(-1, ARM_DIM)[:, GRIPPER]
         self._command = self._towards(self._command, target)
         lead_target = self._start_pose.copy()
-        lead_target.reshape(-1, 7)[:, 6] = self._leader_command.reshape(-1, 7)[:, 6]
+        lead_target.reshape(-1, ARM_DIM)[:, GRIPPER] = self._leader_command.reshape(-1, ARM_DIM)[
+            :, GRIPPER
+        ]
         self._leader_command = self._towards(self._leader_command, lead_target)
         self._write(self._command)
         try:
@@ -241,7 +245,7 @@ class TeleopRecorder:
         return True
 
     def _check_grippers(self, leader: np.ndarray) -> str | None:
-        grippers = leader.reshape(-1, 7)[:, 6]
+        grippers = leader.reshape(-1, ARM_DIM)[:, GRIPPER]
         for arm, g in zip(self.config.arms, grippers):
             if g < -self._margin or g > 1.0 + self._margin:
                 return (
@@ -276,7 +280,9 @@ class TeleopRecorder:
             return True
         if self.phase == "wait_grip":
             self._write(self._command)
-            if np.all(leader.reshape(-1, 7)[:, 6] < self.config.control.teleop_grip_to_start):
+            if np.all(
+                leader.reshape(-1, ARM_DIM)[:, GRIPPER] < self.config.control.teleop_grip_to_start
+            ):
                 self.phase = "follow"
                 log.info("teleop: leader grippers closed, the puppets follow")
             return True
@@ -302,7 +308,9 @@ class TeleopRecorder:
             if self._next_record_ns <= t_ns:
                 self._next_record_ns = t_ns + self._record_period_ns
             action = leader.copy()
-            action.reshape(-1, 7)[:, 6] = np.clip(action.reshape(-1, 7)[:, 6], 0.0, 1.0)
+            action.reshape(-1, ARM_DIM)[:, GRIPPER] = np.clip(
+                action.reshape(-1, ARM_DIM)[:, GRIPPER], 0.0, 1.0
+            )
             obs = make_observation(
                 self.config.robot_id,
                 self._episode_id,

@@ -44,7 +44,7 @@ class ArmRig:
 
     def write_leaders(self, q: np.ndarray) -> None:
         """(7A,) leader goal state (only used while they move to the start pose)."""
-        q = np.asarray(q, dtype=np.float64).reshape(len(self.leaders), 7)
+        q = np.asarray(q, dtype=np.float64).reshape(len(self.leaders), ACTION_SPACES["joint_pos"])
         for arm, qa in zip(self.leaders, q):
             arm.write_goal(qa)
 
