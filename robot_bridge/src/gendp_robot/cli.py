@@ -135,6 +135,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     print(f"refusals/holds: {summary.refusals}")
     print(f"control loop: {summary.timing.line()}")
+    if summary.stale_camera_skips:
+        print(f"observations not sent (stale camera): {summary.stale_camera_skips}")
+    if summary.hardware_fault:
+        print(f"STOPPED by a servo hardware error: {summary.hardware_fault}")
+    if estop.triggered:
+        kind = "hard stop" if estop.hard else "safe stop"
+        print(f"{kind}: {estop.reason}; torque {'off' if summary.torque_disabled else 'ON'}")
     return 0
 
 

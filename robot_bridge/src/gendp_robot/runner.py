@@ -78,6 +78,8 @@ class RunSummary:
     holds: dict[str, int]
     timing: LoopTiming
     torque_disabled: bool
+    hardware_fault: str | None = None
+    stale_camera_skips: int = 0
 
 
 class PolicyRunner:
@@ -201,6 +203,8 @@ class PolicyRunner:
             holds=self.executor.scheduler.hold_counts(),
             timing=self.executor.loop.timing(),
             torque_disabled=self.executor.torque_disabled,
+            hardware_fault=self.executor.hardware_fault,
+            stale_camera_skips=self.stale_camera_skips,
         )
 
 
