@@ -152,13 +152,20 @@ class ChunkGate:
         else:
             joints = chunk.actions.astype(np.float64)
             ee = ee_positions_from_joints(joints, self.T_world_base)
-        outside = np.any((ee < self.box_lo) | (ee > self.box_hi), axis=-1)  # (H, A)
+        # The box is checked on the forward kinematics of the joints that will be executed
+        # (for "ee_pose", the IK solution, not the requested pose).
+        ee_fk = (
+            ee
+            if chunk.action_space == "joint_pos"
+            else (ee_positions_from_joints(joints, self.T_world_base))
+        )
+        outside = np.any((ee_fk < self.box_lo) | (ee_fk > self.box_hi), axis=-1)  # (H, A)
         if outside.any():
             step, arm = (int(v) for v in np.argwhere(outside)[0])
             self.refusals.refuse(
                 "workspace",
                 f"chunk obs_seq {chunk.obs_seq}: arm {arm} step {step} end effector at "
-                f"{np.round(ee[step, arm], 3).tolist()} m is outside the workspace box "
+                f"{np.round(ee_fk[step, arm], 3).tolist()} m is outside the workspace box "
                 f"{self.box_lo.tolist()} .. {self.box_hi.tolist()}",
             )
             return None
