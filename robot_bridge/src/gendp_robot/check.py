@@ -162,6 +162,9 @@ def format_report(report: dict) -> str:
         lines.append(f"  {a['name']:<6} {a['role']:<7} {a['port']:<28} torque {a['torque']}")
         lines.append(f"      models {models}")
         lines.append(f"      operating modes {modes}  (3 position, 5 current-based position)")
+        drive = ", ".join(f"{i}:{m}" for i, m in a["drive_modes"].items())
+        lines.append(f"      drive modes {drive}; shadow Secondary IDs {a['secondary_ids']}")
+        lines.append(f"      hardware errors {a['hardware_errors'] or 'none'}")
     t = report["control_loop"]
     lines.append(
         f"control loop at {t['rate_requested_hz']:.0f} Hz for {report['measured_s']} s: "
