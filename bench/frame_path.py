@@ -13,7 +13,10 @@ the same loop over the same frames (so both see the same machine load):
   subsets, ``FieldsConfig.surface_filter_oversample`` = 16);
 - ``exact``: ``fusion="reference"`` and ``surface_filter_oversample=None`` (every point
   filtered, the previous outputs; the crop, voxel and surface-distance code is the new
-  exact code in both).
+  exact code);
+- ``previous``: the code before issue 17 (the exact outputs through the previous crop,
+  np.unique voxels and the full projection for the surface filter; reference fusion),
+  kept here as :class:`PreviousFields` so its cost is timed beside the others.
 
 Reports median and p90 of wall time and of this process's CPU time per step (the CPU
 time is what a loaded machine changes least), the mean per-stage timings the pipeline
@@ -39,6 +42,52 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 ROOT = Path(__file__).resolve().parent.parent
 
 from serve import Frames  # noqa: E402
+
+
+def voxel_downsample_unique(points: np.ndarray, voxel_size: float, origin: np.ndarray):
+    """The voxel downsample before issue 17 (np.unique with return_index)."""
+    if voxel_size <= 0 or len(points) == 0:
+        return np.arange(len(points))
+    q = np.floor((points - origin) / np.float32(voxel_size)).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, first = np.unique(key, return_index=True)
+    first.sort()
+    return first
+
+
+def previous_fields_class():
+    from gendp_server.fields import FieldsPipeline, geometry
+    from gendp_server.fields.fusion import fused_depth_difference, project_and_weigh
+
+    class PreviousFields(FieldsPipeline):
+        """FieldsPipeline with the scene_points of before issue 17 (no robot removal:
+        the bench's config has none)."""
+
+        def scene_points(self, obs, views, T_frame_world, needed=None):
+            cfg = self.config
+            clouds = []
+            for v, cam in enumerate(obs.cameras):
+                T_fc = T_frame_world @ cam.T_world_camera.astype(np.float64)
+                H, W = cam.image_size
+                rays, origin = self._rays.rays(cam.K, T_fc, H, W, cfg.pixel_stride)
+                pts_v = geometry.backproject_and_crop(
+                    views.depth[v], rays, origin, self._lo, self._hi, cfg.pixel_stride
+                )
+                clouds.append(pts_v.cpu().numpy())
+            pts = np.concatenate(clouds)
+            pts = pts[voxel_downsample_unique(pts, cfg.voxel_size_m, self._lo)]
+            p = torch.from_numpy(pts).to(self.device)[None]
+            proj = project_and_weigh(
+                p, views.intrinsics[None], views.T_camera_frame[None], views.depth[None], cfg.mu_m
+            )
+            dist = fused_depth_difference(proj, cfg.mu_m)[0]
+            keep = (dist.abs() <= cfg.surface_threshold_m) & (proj.n_valid[0] > 0)
+            return pts[keep.cpu().numpy()]
+
+    return PreviousFields
+
 
 TARGETS_MS = {(480, 640): 60.0, (240, 320): 40.0}
 """Issue 17: in-process frame -> chunk, rgb + tiny, 4 cameras, 2 CPU cores (median)."""
@@ -69,7 +118,16 @@ def pipelines(hw: tuple[int, int], preset: str, tmp: Path):
             fusion="reference",
         ),
     )
-    return {"default": default, "exact": exact}
+    previous = CheckpointPipeline(
+        default.policy,
+        previous_fields_class()(
+            exact_cfg,
+            default.policy.reference_descriptors(),
+            backbone=default.fields.backbone,
+            fusion="reference",
+        ),
+    )
+    return {"default": default, "exact": exact, "previous": previous}
 
 
 class Stepper:
@@ -115,6 +173,8 @@ def main() -> int:
         pipes = pipelines(hw, args.preset, tmp)
         frames = Frames("bench", hw, seed=0)
         steppers = {k: Stepper(pl, frames) for k, pl in pipes.items()}
+        same = np.array_equal(steppers["exact"].prev.points, steppers["previous"].prev.points)
+        print(f"{hw[0]}x{hw[1]}: exact and previous give the same points: {same}")
         wall: dict[str, list[float]] = {k: [] for k in pipes}
         cpu: dict[str, list[float]] = {k: [] for k in pipes}
         stages: dict[str, dict[str, list[float]]] = {k: {} for k in pipes}
@@ -178,7 +238,10 @@ def main() -> int:
         )
         base.setdefault(hw, {})[r["config"]] = r["wall"]["median_ms"]
     for hw, b in base.items():
-        print(f"{hw}: exact / default wall median = {b['exact'] / b['default']:.2f}x")
+        print(
+            f"{hw}: speedup of default (wall median): {b['previous'] / b['default']:.2f}x over "
+            f"previous, {b['exact'] / b['default']:.2f}x over exact"
+        )
     report = {
         "benchmark": "frame_path",
         "preset": args.preset,
