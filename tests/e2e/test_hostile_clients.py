@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+import urllib.request
 from collections.abc import Callable
 
 import grpc
@@ -291,6 +292,9 @@ def test_zenoh_fuzz_each_kind_gets_its_error_and_the_good_robot_its_chunk(hostil
         sub.undeclare()
         client.close()
     assert not failures, failures
+    metrics = urllib.request.urlopen(srv.metrics_url, timeout=10).read().decode()
+    assert "process_resident_memory_bytes" in metrics and "process_open_fds" in metrics
+    assert f'gendp_history_bytes{{robot_id="{GOOD}"}}' in metrics
     grew = info_after.get("frames_rejected_invalid_field", 0) - info_before.get(
         "frames_rejected_invalid_field", 0
     )
