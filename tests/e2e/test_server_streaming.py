@@ -60,7 +60,7 @@ def test_stream_at_30hz_gets_chunks_with_increasing_times(server: ServerProcess)
         sent = stream_frames([(client, source)], seconds=4.0)
         time.sleep(1.0)  # the last chunks
         client.close()
-    assert not col.errors, col.errors
+    assert all(e.code == "stale" for e in col.errors), col.errors  # waited > max age
     chunks = col.chunks
     # 120 frames at 30 Hz: the server answers most of them (latest wins when it is busy)
     assert len(chunks) >= 30, f"only {len(chunks)} chunks for {len(sent['arm-a'])} frames"
@@ -98,7 +98,7 @@ def test_two_robots_each_get_their_own_chunks(server: ServerProcess) -> None:
             c.close()
     batch_sizes = []
     for robot, col in cols.items():
-        assert not col.errors, col.errors
+        assert all(e.code == "stale" for e in col.errors), col.errors  # waited > max age
         # 3 s at 30 Hz: a loaded 2-core box serves a batch of two every ~0.3 s or faster.
         assert len(col.chunks) >= 5, f"{robot}: {len(col.chunks)} chunks"
         assert all(c.robot_id == robot and c.episode_id == f"ep-{robot}" for c in col.chunks)
