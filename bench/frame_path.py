@@ -173,7 +173,10 @@ def main() -> int:
         pipes = pipelines(hw, args.preset, tmp)
         frames = Frames("bench", hw, seed=0)
         steppers = {k: Stepper(pl, frames) for k, pl in pipes.items()}
-        same = np.array_equal(steppers["exact"].prev.points, steppers["previous"].prev.points)
+        probe = frames.next()
+        same = np.array_equal(
+            *(pipes[k].compute_frames([probe])[0].points for k in ("exact", "previous"))
+        )
         print(f"{hw[0]}x{hw[1]}: exact and previous give the same points: {same}")
         wall: dict[str, list[float]] = {k: [] for k in pipes}
         cpu: dict[str, list[float]] = {k: [] for k in pipes}
