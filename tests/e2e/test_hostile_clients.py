@@ -182,7 +182,7 @@ def _pb_with(obs: Observation, **fields) -> bytes:
 
 
 def _seq_ok(name: str, err: Error, seq: int) -> bool:
-    return name in NO_SEQ or err.seq == seq
+    return name in NO_SEQ or (err.seq, err.episode_id) == (seq, "ep0")
 
 
 # ------------------------------------------------------------------ fixtures

@@ -97,7 +97,7 @@ def test_intake_refuses_with_the_field_and_the_frames_seq(spec, name) -> None:
     assert isinstance(result, Error), result
     assert (result.code, result.field) == (code, field), result.message
     if name not in ("version_not_int",):  # a body that decodes names its frame
-        assert result.seq == 41
+        assert (result.seq, result.episode_id) == (41, "ep0")
     assert intake.metrics.counters()[f"frames_rejected_{code}"] == 1
     assert intake.metrics.counters()["frames_received"] == 1
     assert len(intake.registry) == 0  # nothing of a refused frame is kept

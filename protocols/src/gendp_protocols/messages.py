@@ -272,6 +272,8 @@ class Error(WireMessage):
     robot_id: str = ""
     seq: int | None = None
     server_id: str = ""
+    episode_id: str = ""
+    """The episode of the frame at fault, when it could be read (with ``seq``)."""
 
 
 class FieldsDebug(WireMessage):

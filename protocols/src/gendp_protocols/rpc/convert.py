@@ -187,6 +187,7 @@ def error_to_pb(e: Error) -> pb.Error:
         robot_id=e.robot_id,
         seq=-1 if e.seq is None else e.seq,
         server_id=e.server_id,
+        episode_id=e.episode_id,
     )
 
 
@@ -198,6 +199,7 @@ def error_from_pb(m: pb.Error) -> Error:
         robot_id=m.robot_id,
         seq=None if m.seq < 0 else m.seq,
         server_id=m.server_id,
+        episode_id=m.episode_id,
     )
 
 

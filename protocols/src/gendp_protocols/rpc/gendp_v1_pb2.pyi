@@ -104,20 +104,22 @@ class ActionChunk(_message.Message):
     def __init__(self, protocol_version: _Optional[str] = ..., robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., obs_seq: _Optional[int] = ..., obs_capture_time_ns: _Optional[int] = ..., start_time_ns: _Optional[int] = ..., dt: _Optional[float] = ..., actions: _Optional[_Union[NdArray, _Mapping]] = ..., action_space: _Optional[str] = ..., expires_time_ns: _Optional[int] = ..., server_id: _Optional[str] = ..., timings: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class Error(_message.Message):
-    __slots__ = ("code", "field", "message", "robot_id", "seq", "server_id")
+    __slots__ = ("code", "field", "message", "robot_id", "seq", "server_id", "episode_id")
     CODE_FIELD_NUMBER: _ClassVar[int]
     FIELD_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
     SERVER_ID_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     code: str
     field: str
     message: str
     robot_id: str
     seq: int
     server_id: str
-    def __init__(self, code: _Optional[str] = ..., field: _Optional[str] = ..., message: _Optional[str] = ..., robot_id: _Optional[str] = ..., seq: _Optional[int] = ..., server_id: _Optional[str] = ...) -> None: ...
+    episode_id: str
+    def __init__(self, code: _Optional[str] = ..., field: _Optional[str] = ..., message: _Optional[str] = ..., robot_id: _Optional[str] = ..., seq: _Optional[int] = ..., server_id: _Optional[str] = ..., episode_id: _Optional[str] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
     __slots__ = ("protocol_version", "server_id", "state", "policy_name", "checkpoint_hash", "cameras", "image_height", "image_width", "action_space", "action_dim", "obs_horizon", "obs_interval_s", "action_horizon", "chunk_horizon", "dt", "counters", "started_time_ns", "workspace_box", "workspace_frame")

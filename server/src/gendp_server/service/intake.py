@@ -108,7 +108,13 @@ class Intake:
 
     # ------------------------------------------------------------------ errors
     def error(
-        self, code: str, field: str, message: str, robot_id: str = "", seq: int | None = None
+        self,
+        code: str,
+        field: str,
+        message: str,
+        robot_id: str = "",
+        seq: int | None = None,
+        episode_id: str | None = None,
     ) -> Error:
         return Error(
             code=code,
@@ -117,6 +123,7 @@ class Intake:
             robot_id=robot_id,
             seq=seq,
             server_id=self.server_id,
+            episode_id=episode_id or "",
         )
 
     def refuse(self, robot_id: str, e: ProtocolError, seq: int | None = None) -> Error:
@@ -136,7 +143,7 @@ class Intake:
             detail=e.detail[:500],
             seq=seq,
         )
-        return self.error(e.code, e.field, e.detail, robot_id, seq)
+        return self.error(e.code, e.field, e.detail, robot_id, seq, e.episode_id)
 
     # ------------------------------------------------------------------ admission
     def admit(
@@ -174,6 +181,8 @@ class Intake:
                 )
                 admitted = Admitted(obs, session, frame, decode_ms)
         except ProtocolError as e:
+            if obs is not None and e.episode_id is None:
+                e.episode_id = obs.episode_id
             return self.refuse(robot, e, obs.seq if obs is not None else None)
         except Exception as e:  # a bug or an input nobody foresaw: still an answer
             log.exception("intake_failed")

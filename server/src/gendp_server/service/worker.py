@@ -414,6 +414,7 @@ class InferenceWorker:
             robot_id=job.session.robot_id,
             seq=job.frame.seq,
             server_id=self.server_id,
+            episode_id=job.session.episode_id,
         )
         try:
             self.delivery.error(job, err)
