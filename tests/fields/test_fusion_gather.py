@@ -135,9 +135,11 @@ def test_colour_fusion_equals_the_reference() -> None:
         torch.testing.assert_close(fuse_colors(proj, images, normalization), ref, atol=TOL, rtol=0)
 
 
-def test_pipeline_gather_and_reference_agree_on_the_analytic_scene(small_obs) -> None:
-    """The whole pipeline with either fusion: same points, descriptors, fields, colours."""
-    cfg = FieldsConfig(num_points=600)
+@pytest.mark.parametrize("sampling", ["gendp", "geometric"])
+def test_pipeline_gather_and_reference_agree_on_the_analytic_scene(small_obs, sampling) -> None:
+    """The whole pipeline with either fusion: same points, descriptors, fields, colours
+    (with the rgb backbone the gather reads the uint8 images, no backbone call)."""
+    cfg = FieldsConfig(num_points=600, feature_sampling=sampling)
     rng = np.random.default_rng(0)
     refs = ReferenceDescriptors(["a", "b"], rng.uniform(0, 1, (2, 3)), "rgb")
     outs = {

@@ -310,16 +310,17 @@ def fuse_colors(
     proj: Projection,
     images: torch.Tensor,
     normalization: Literal["count", "weight_sum"] = "count",
+    mode: Literal["gendp", "geometric"] = "gendp",
 ) -> torch.Tensor:
-    """Fused pixel colour in [0, 1] (GenDP sampling at full resolution).
+    """Fused pixel colour in [0, 1], sampled at full resolution (prescale 1).
 
     images: (B, V, H, W, 3) uint8, read where the taps fall (no float copy of the images).
     Returns (B, K, 3) float32; equals ``fuse_descriptors`` of ``sample_features`` of the
-    images divided by 255.
+    images divided by 255 (what the rgb backbone's features are).
     """
     B, V, H, W, _ = images.shape
     K = proj.weight.shape[2]
-    taps = fusion_taps(proj, (H, W), (H, W), 1.0, "gendp", normalization)
+    taps = fusion_taps(proj, (H, W), (H, W), 1.0, mode, normalization)
     return (gather_sum(images.reshape(B * V * H * W, 3), taps) / 255.0).reshape(B, K, 3)
 
 

@@ -17,7 +17,7 @@ import torch
 from gendp_protocols.messages import Observation
 
 from gendp_server.fields import geometry, robot_points
-from gendp_server.fields.backbones import Backbone, load_backbone
+from gendp_server.fields.backbones import Backbone, RgbBackbone, load_backbone
 from gendp_server.fields.config import FieldsConfig
 from gendp_server.fields.fusion import (
     fuse_colors,
@@ -86,8 +86,8 @@ class FieldsPipeline:
     ``fusion``: ``gather`` fuses descriptors and colours in one weighted gather-sum over
     the stacked feature table (:func:`fusion.fuse_features`); ``auto`` (default) does so
     for descriptors of at least ``GATHER_MIN_CHANNELS`` channels (and for colours) and
-    uses the reference for narrower ones (the rgb backbone's 3-D colour at full
-    resolution, where building the taps costs more than grid_sample);
+    uses the reference for narrower maps; with the rgb backbone both ``auto`` and
+    ``gather`` gather the colour straight from the uint8 images (no backbone call);
     ``reference`` samples every view then sums (``sample_features`` +
     ``fuse_descriptors``), the oracle it is tested against (equal within 1e-5).
     """
@@ -331,27 +331,35 @@ class FieldsPipeline:
         timings["fps"] = _ms(t0)
 
         t0 = time.perf_counter()
+        B, V = len(observations), views[0].depth.shape[0]
         images = torch.from_numpy(np.concatenate([v.images for v in views]))  # (B*V, H, W, 3)
-        feats = self.backbone.extract(images)
+        # the rgb backbone's feature is the colour / 255: the gather reads it straight from
+        # the uint8 images, so no float copy of every image is made
+        rgb_direct = self.fusion != "reference" and isinstance(self.backbone, RgbBackbone)
+        feats = None if rgb_direct else self.backbone.extract(images)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         timings["backbone"] = _ms(t0)
 
         t0 = time.perf_counter()
-        B, V = len(observations), views[0].depth.shape[0]
         depth = torch.stack([v.depth for v in views])
         intr = torch.stack([v.intrinsics for v in views])
         T_cf = torch.stack([v.T_camera_frame for v in views])
         proj = project_and_weigh(points, intr, T_cf, depth, cfg.mu_m)
         image_hw = tuple(depth.shape[-2:])
-        feats = feats.reshape(B, V, *feats.shape[1:])
         prescale = self.backbone.sampling_prescale
-        C = feats.shape[2]
-        if self.fusion == "gather" or (self.fusion == "auto" and C >= GATHER_MIN_CHANNELS):
+        if feats is None:
+            rgb_u8 = images.to(self.device).reshape(B, V, *images.shape[1:])
+            descriptors = fuse_colors(proj, rgb_u8, cfg.normalization, cfg.feature_sampling)
+        elif self.fusion == "gather" or (
+            self.fusion == "auto" and feats.shape[1] >= GATHER_MIN_CHANNELS
+        ):
+            feats = feats.reshape(B, V, *feats.shape[1:])
             descriptors = fuse_features(
                 proj, feats, image_hw, prescale, cfg.feature_sampling, cfg.normalization
             )
         else:
+            feats = feats.reshape(B, V, *feats.shape[1:])
             per_view = sample_features(feats, proj.uv, image_hw, prescale, cfg.feature_sampling)
             descriptors = fuse_descriptors(proj, per_view, cfg.normalization)
         if self.device.type == "cuda":
