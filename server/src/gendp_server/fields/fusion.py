@@ -205,16 +205,26 @@ def bilinear_taps(
     (0 for taps outside, whose weight is 0) and weights (..., 4) float32.
     """
     h, w = feature_hw
-    grid, align = normalized_grid(uv.float(), image_hw, prescale, mode)
-    grid = torch.nan_to_num(grid, nan=-2.0, posinf=-2.0, neginf=-2.0)
-    # grid_sample's unnormalization; elementwise work on contiguous float planes only
-    # (int64 and broadcasting kernels are many times slower on the CPU)
-    if align:
-        x = (grid[..., 0] + 1) * (0.5 * (w - 1))
-        y = (grid[..., 1] + 1) * (0.5 * (h - 1))
+    # normalized_grid's arithmetic on separate contiguous planes (the same roundings),
+    # then grid_sample's unnormalization; elementwise work on contiguous float planes
+    # only (int64 and broadcasting kernels are many times slower on the CPU)
+    H, W = image_hw
+    u, v = uv.float().unbind(-1)
+    if mode == "gendp":
+        w_s, h_s = round(W * prescale), round(H * prescale)
+        gx = (u * prescale) / (w_s - 1) * 2 - 1
+        gy = (v * prescale) / (h_s - 1) * 2 - 1
     else:
-        x = ((grid[..., 0] + 1) * w - 1) * 0.5
-        y = ((grid[..., 1] + 1) * h - 1) * 0.5
+        gx = (u + 0.5) / W * 2 - 1
+        gy = (v + 0.5) / H * 2 - 1
+    gx = torch.nan_to_num_(gx, nan=-2.0, posinf=-2.0, neginf=-2.0)
+    gy = torch.nan_to_num_(gy, nan=-2.0, posinf=-2.0, neginf=-2.0)
+    if mode == "gendp":  # align_corners=True
+        x = (gx + 1) * (0.5 * (w - 1))
+        y = (gy + 1) * (0.5 * (h - 1))
+    else:
+        x = ((gx + 1) * w - 1) * 0.5
+        y = ((gy + 1) * h - 1) * 0.5
     # far-off points (next to a camera's plane) must not overflow the integer cast
     x = x.clamp_(-2.0, w + 1.0)
     y = y.clamp_(-2.0, h + 1.0)
