@@ -1,8 +1,8 @@
 """A frame's way through the server, as docs/ARCHITECTURE.md lists it, serves a frame.
 
 The list is parsed from the doc. This file imports from ``gendp_server`` only the listed
-modules (plus the settings, :data:`SETUP`), and every listed module is used to check the
-frame's way: a real server in this process, on a loopback zenoh port, answers one
+modules (plus what builds the server, :data:`SETUP`), and every listed module is used to
+check the frame's way: a real server in this process, on a loopback zenoh port, answers one
 ``infer`` request with exactly the chunk the listed pipeline computes for that frame,
 streams a chunk for a published frame, and refuses a bad frame with an Error naming the
 field. Moving a step of the path into a file the list does not name breaks this test.
@@ -26,8 +26,9 @@ from gendp_server.fields.pipeline import FieldsPipeline
 from gendp_server.policy.loaded import LoadedPolicy
 from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
 from gendp_server.service.config import ServerSettings
+from gendp_server.service.frontends.zenoh import ZenohFrontend
 from gendp_server.service.intake import Intake
-from gendp_server.service.server import PolicyServer
+from gendp_server.service.server import PolicyServer, build_service
 from gendp_server.service.sessions import SessionRegistry
 from gendp_server.service.validation import check_observation
 from gendp_server.service.worker import InferenceWorker
@@ -40,8 +41,8 @@ pytestmark = pytest.mark.timeout(180)
 ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "ARCHITECTURE.md"
 SECTION = "## A frame's way through the server"
-SETUP = {"gendp_server.service.config"}
-"""Imported to start the server, not on the frame's way."""
+SETUP = {"gendp_server.service.config", "gendp_server.service.server"}
+"""The settings and the composition that wires the listed parts: not on the frame's way."""
 
 
 def frame_path() -> list[str]:
@@ -82,6 +83,19 @@ def test_this_file_imports_only_the_listed_modules_and_all_of_them() -> None:
     assert listed <= imported, f"listed but not on the way: {sorted(listed - imported)}"
 
 
+def test_every_server_module_is_in_the_module_table() -> None:
+    text = DOC.read_text()
+    table = set(re.findall(r"^\| `([^`]+\.py)` \| \d+ \|", text, flags=re.M))
+    pkg = ROOT / "server" / "src" / "gendp_server"
+    modules = {
+        p.relative_to(pkg).as_posix()
+        for p in pkg.rglob("*.py")
+        if p.parent != pkg or p.name != "__init__.py"
+    }
+    assert modules - table == set(), f"add to {DOC.name}: {sorted(modules - table)}"
+    assert table - modules == set(), f"gone, drop from {DOC.name}: {sorted(table - modules)}"
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_checkpoint(tmp_path_factory.mktemp("frame_path"))
@@ -102,7 +116,7 @@ def _settings(checkpoint: Path, port: int) -> ServerSettings:
 
 def test_one_frame_end_to_end_in_process(checkpoint: Path) -> None:
     port = free_port()
-    server = PolicyServer(_settings(checkpoint, port))
+    server = build_service(_settings(checkpoint, port))
     server.start()
     try:
         _serve_and_check(server, checkpoint, port)
@@ -115,6 +129,7 @@ def _serve_and_check(server: PolicyServer, checkpoint: Path, port: int) -> None:
     assert isinstance(pipe, CheckpointPipeline)
     assert isinstance(pipe.fields, FieldsPipeline)
     assert isinstance(pipe.policy, LoadedPolicy)
+    assert isinstance(server.zenoh, ZenohFrontend) and server.grpc is None
     assert isinstance(server.intake, Intake)
     assert isinstance(server.worker, InferenceWorker)
     assert isinstance(server.registry, SessionRegistry)

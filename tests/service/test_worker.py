@@ -14,7 +14,7 @@ from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import FrameFeatures
 from gendp_server.service.sessions import SessionRegistry
-from gendp_server.service.worker import InferenceWorker, Job
+from gendp_server.service.worker import InferenceWorker, WorkerConfig
 
 from tests.e2e.server_fixture import FrameSource, make_checkpoint
 
@@ -45,23 +45,27 @@ class Counting:
 
 
 class Recorder:
+    """Every frame's ``reply_to``, and the worker's FieldsDebug sink."""
+
+    transport = "test"
+
     def __init__(self) -> None:
         self.chunks: list[ActionChunk] = []
         self.errors: list[Error] = []
         self.fields_debug: list[FieldsDebug] = []
         self.cond = threading.Condition()
 
-    def chunk(self, job: Job, chunk: ActionChunk) -> None:
+    def chunk(self, chunk: ActionChunk) -> None:
         with self.cond:
             self.chunks.append(chunk)
             self.cond.notify_all()
 
-    def error(self, job: Job, error: Error) -> None:
+    def error(self, error: Error) -> None:
         with self.cond:
             self.errors.append(error)
             self.cond.notify_all()
 
-    def fields(self, job: Job, debug: FieldsDebug) -> None:
+    def fields(self, debug: FieldsDebug) -> None:
         self.fields_debug.append(debug)
 
     def wait(self, n: int, timeout_s: float = 30) -> None:
@@ -72,7 +76,8 @@ class Recorder:
 
 
 def _worker(pipe, reg: SessionRegistry, rec: Recorder, debug: bool = False) -> InferenceWorker:
-    return InferenceWorker(pipe, reg, rec, ServiceMetrics("t"), "t", 8, 0.05, 0.8, debug)
+    config = WorkerConfig(8, 0.05, 0.8, debug)
+    return InferenceWorker(pipe, reg, ServiceMetrics("t"), "t", config, publish_fields=rec.fields)
 
 
 def test_waiting_robots_share_one_batch_and_fields_are_computed_once(pipeline) -> None:
@@ -82,7 +87,7 @@ def test_waiting_robots_share_one_batch_and_fields_are_computed_once(pipeline) -
     sources = {r: FrameSource(r, seed=i) for i, r in enumerate(("a", "b", "c"))}
     t0 = time.time_ns()
     for src in sources.values():
-        reg.receive(src.next(t0), time.time_ns(), 1.0)
+        reg.receive(src.next(t0), time.time_ns(), 1.0, rec)
     worker = _worker(pipe, reg, rec, debug=True)
     worker.start()
     try:
@@ -94,7 +99,7 @@ def test_waiting_robots_share_one_batch_and_fields_are_computed_once(pipeline) -
         assert all(c.expires_time_ns == c.start_time_ns + 800_000_000 for c in rec.chunks)
         assert [d.points.shape for d in rec.fields_debug] == [(64, 3)] * 3
         # robot a's next step, 100 ms later: only the new frame needs fields
-        reg.receive(sources["a"].next(t0 + 100_000_000), time.time_ns(), 1.0)
+        reg.receive(sources["a"].next(t0 + 100_000_000), time.time_ns(), 1.0, rec)
         rec.wait(4)
         assert pipe.fields_batches == [3, 1] and pipe.policy_batches == [3, 1]
         assert rec.chunks[-1].robot_id == "a" and rec.chunks[-1].obs_seq == 1
@@ -108,10 +113,10 @@ def test_one_robots_failure_does_not_cost_the_others_their_chunks(pipeline) -> N
     reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
     rec = Recorder()
     for r in ("good-1", "good-2"):
-        reg.receive(FrameSource(r).next(), time.time_ns(), 1.0)
+        reg.receive(FrameSource(r).next(), time.time_ns(), 1.0, rec)
     bad = FrameSource("bad").next()
     empty = [c.model_copy(update={"depth": np.zeros_like(c.depth)}) for c in bad.cameras]
-    reg.receive(bad.model_copy(update={"cameras": empty}), time.time_ns(), 1.0)
+    reg.receive(bad.model_copy(update={"cameras": empty}), time.time_ns(), 1.0, rec)
     worker = _worker(pipe, reg, rec)
     worker.start()
     try:
@@ -132,20 +137,19 @@ def test_batch_window_waits_for_robots_about_to_send(pipeline, window_s, batches
     reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
     rec = Recorder()
     a, b = FrameSource("a"), FrameSource("b", seed=3)
-    worker = InferenceWorker(
-        pipe, reg, rec, ServiceMetrics("t"), "t", 8, 0.0, 0.8, False, batch_window_s=window_s
-    )
+    config = WorkerConfig(8, 0.0, 0.8, batch_window_s=window_s)
+    worker = InferenceWorker(pipe, reg, ServiceMetrics("t"), "t", config)
     worker.start()
     try:
         for i in range(3):  # both robots stream at a steady period...
-            reg.receive(a.next(), time.time_ns(), 1.0)
-            reg.receive(b.next(), time.time_ns(), 1.0)
+            reg.receive(a.next(), time.time_ns(), 1.0, rec)
+            reg.receive(b.next(), time.time_ns(), 1.0, rec)
             rec.wait(2 * (i + 1))
             time.sleep(0.1)
         pipe.policy_batches.clear()
-        reg.receive(a.next(), time.time_ns(), 1.0)  # ...a's next frame is first,
+        reg.receive(a.next(), time.time_ns(), 1.0, rec)  # ...a's next frame is first,
         time.sleep(0.2)
-        reg.receive(b.next(), time.time_ns(), 1.0)  # b's follows 200 ms later
+        reg.receive(b.next(), time.time_ns(), 1.0, rec)  # b's follows 200 ms later
         rec.wait(8)
     finally:
         worker.stop()
@@ -155,14 +159,14 @@ def test_batch_window_waits_for_robots_about_to_send(pipeline, window_s, batches
 class WireRecorder(Recorder):
     """Delivers like the zenoh side: every chunk is encoded and its key built."""
 
-    def chunk(self, job: Job, chunk: ActionChunk) -> None:
+    def chunk(self, chunk: ActionChunk) -> None:
         Keys().actions(chunk.robot_id)
         encode(chunk)
-        super().chunk(job, chunk)
+        super().chunk(chunk)
 
-    def error(self, job: Job, error: Error) -> None:
+    def error(self, error: Error) -> None:
         encode(error)
-        super().error(job, error)
+        super().error(error)
 
 
 @pytest.mark.parametrize(
@@ -179,9 +183,9 @@ def test_ten_good_robots_get_their_chunks_beside_one_that_cannot_be_delivered(
     rec = WireRecorder()
     metrics = ServiceMetrics("t")
     for i in range(10):
-        reg.receive(FrameSource(f"good-{i}", seed=i).next(), time.time_ns(), 1.0)
-    reg.receive(FrameSource(bad_robot).next(capture_time_ns), time.time_ns(), 1.0)
-    worker = InferenceWorker(pipe, reg, rec, metrics, "t", 16, 0.05, 0.8, False)
+        reg.receive(FrameSource(f"good-{i}", seed=i).next(), time.time_ns(), 1.0, rec)
+    reg.receive(FrameSource(bad_robot).next(capture_time_ns), time.time_ns(), 1.0, rec)
+    worker = InferenceWorker(pipe, reg, metrics, "t", WorkerConfig(16, 0.05, 0.8))
     worker.start()
     try:
         rec.wait(11)
@@ -201,9 +205,10 @@ def test_a_frame_gone_stale_in_the_queue_is_answered_stale_not_served(pipeline) 
     reg = SessionRegistry(pipe.spec.obs_horizon, pipe.spec.obs_interval_s, 60)
     rec = Recorder()
     metrics = ServiceMetrics("t")
-    reg.receive(FrameSource("late").next(time.time_ns() - 2 * 10**9), time.time_ns(), 1.0)
-    reg.receive(FrameSource("fresh").next(), time.time_ns(), 1.0)
-    worker = InferenceWorker(pipe, reg, rec, metrics, "t", 8, 0.0, 0.8, False, max_obs_age_s=0.5)
+    reg.receive(FrameSource("late").next(time.time_ns() - 2 * 10**9), time.time_ns(), 1.0, rec)
+    reg.receive(FrameSource("fresh").next(), time.time_ns(), 1.0, rec)
+    config = WorkerConfig(8, 0.0, 0.8, max_obs_age_s=0.5)
+    worker = InferenceWorker(pipe, reg, metrics, "t", config)
     worker.start()
     try:
         rec.wait(2)
@@ -221,9 +226,9 @@ def test_served_frames_release_their_images_and_the_bytes_gauge_follows(pipeline
     rec = Recorder()
     metrics = ServiceMetrics("t")
     source = FrameSource("r")
-    reg.receive(source.next(), time.time_ns(), 1.0)
+    reg.receive(source.next(), time.time_ns(), 1.0, rec)
     before = reg.session("r").history_bytes()
-    worker = InferenceWorker(pipeline, reg, rec, metrics, "t", 8, 0.0, 0.8, False)
+    worker = InferenceWorker(pipeline, reg, metrics, "t", WorkerConfig(8, 0.0, 0.8))
     worker.start()
     try:
         rec.wait(1)
@@ -242,13 +247,13 @@ def test_take_pending_is_round_robin_across_robots() -> None:
     (superseding) frame arrived later: first-come order let a fast robot starve it."""
     reg = SessionRegistry(obs_horizon=2, obs_interval_s=0.1, idle_s=60)
     sources = {r: FrameSource(r, image_size=(8, 8), n_cameras=1) for r in "ab"}
-    reg.receive(sources["a"].next(), 1, 0.0)
-    reg.receive(sources["b"].next(), 2, 0.0)
+    reg.receive(sources["a"].next(), 1, 0.0, None)
+    reg.receive(sources["b"].next(), 2, 0.0, None)
     with reg.cond:
         ((first, _f),) = reg.take_pending(1, set())
     reg.release([first.robot_id])
-    reg.receive(sources["a"].next(), 3, 0.0)  # a sends again at once...
-    reg.receive(sources["b"].next(), 4, 0.0)  # ...b's newer frame replaces its waiting one
+    reg.receive(sources["a"].next(), 3, 0.0, None)  # a sends again at once...
+    reg.receive(sources["b"].next(), 4, 0.0, None)  # ...b's newer frame replaces its waiting one
     with reg.cond:
         ((second, _f),) = reg.take_pending(1, set())
     assert (first.robot_id, second.robot_id) == ("a", "b")

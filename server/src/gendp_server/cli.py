@@ -178,7 +178,7 @@ def _replica_flags(base: Any, assign: list[str]) -> Any:
 
 def _serve(args: argparse.Namespace) -> int:
     from gendp_server.service.logs import log_event, setup_logging
-    from gendp_server.service.server import PolicyServer
+    from gendp_server.service.server import build_service
 
     settings = _settings(args, need_checkpoint=True)
     setup_logging(settings.log_level, settings.log_format)
@@ -190,7 +190,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    server = PolicyServer(settings)
+    server = build_service(settings)
     try:
         server.start()
     except Exception as e:

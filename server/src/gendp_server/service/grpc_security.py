@@ -19,7 +19,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from gendp_client.security import ROBOT_CN_PREFIX
 from gendp_protocols.errors import PERMISSION_DENIED, ProtocolError
@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, model_validator
 
 if TYPE_CHECKING:
     import grpc
-    from gendp_server.service.config import ServerSettings
+    from gendp_client.session import SessionConfig
 
 log = logging.getLogger("gendp_server.service.grpc")
 
@@ -123,7 +123,17 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def grpc_listen_host(settings: ServerSettings) -> str:
+class ListenSettings(Protocol):
+    """What the listener checks read from :class:`~gendp_server.service.config.ServerSettings`
+    (a protocol, so that the settings module can import this one)."""
+
+    grpc_host: str | None
+    zenoh_enabled: bool
+    zenoh: SessionConfig
+    grpc: GrpcSecurity
+
+
+def grpc_listen_host(settings: ListenSettings) -> str:
     """``grpc_host`` if set; otherwise the host zenoh listens on (every interface if any
     zenoh endpoint does), or loopback when zenoh is off or listens nowhere."""
     if settings.grpc_host is not None:
@@ -136,7 +146,7 @@ def grpc_listen_host(settings: ServerSettings) -> str:
     return hosts[0]
 
 
-def zenoh_secured(settings: ServerSettings) -> bool:
+def zenoh_secured(settings: ListenSettings) -> bool:
     """True when the server's zenoh side uses TLS endpoints, certificates or access control."""
     z = settings.zenoh
     if not settings.zenoh_enabled:
@@ -148,7 +158,7 @@ def zenoh_secured(settings: ServerSettings) -> bool:
     )
 
 
-def check_exposure(settings: ServerSettings, host: str) -> None:
+def check_exposure(settings: ListenSettings, host: str) -> None:
     """Refuse a plaintext non-loopback gRPC endpoint beside a secured zenoh (unless
     ``grpc.insecure``); log one line saying how gRPC is exposed."""
     sec = settings.grpc

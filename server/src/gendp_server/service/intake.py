@@ -41,7 +41,7 @@ from gendp_protocols.messages import Error, Observation
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import PipelineSpec
-from gendp_server.service.sessions import Frame, RobotSession, SessionRegistry
+from gendp_server.service.sessions import Frame, ReplyTo, RobotSession, SessionRegistry
 from gendp_server.service.validation import check_observation
 
 log = logging.getLogger("gendp_server.service.intake")
@@ -80,7 +80,7 @@ class Admitted:
 
     obs: Observation
     session: RobotSession | None
-    """Set for requests (the job is built from it); None for streamed frames."""
+    """Set for requests (the worker's job is built from it); None for streamed frames."""
     frame: Frame | None
     decode_ms: float
 
@@ -153,14 +153,14 @@ class Intake:
         decoder: Decoder,
         mode: Literal["stream", "request"],
         transport: str,
-        reply_to: Any = None,
+        reply_to: ReplyTo | None = None,
         received_ns: int | None = None,
         call_check: Callable[[Observation], None] | None = None,
     ) -> Admitted | Error:
         """Admit one message (see the module docstring). ``transport_robot`` is the robot id
-        the transport names (None: the body's own); ``reply_to`` goes with a streamed frame
-        to the worker; ``call_check`` is this call's own check (the caller's identity) run
-        with the hooks. Never raises."""
+        the transport names (None: the body's own); ``reply_to`` (where the answer goes)
+        goes with the frame to the worker; ``call_check`` is this call's own check (the
+        caller's identity) run with the hooks. Never raises."""
         received_ns = time.time_ns() if received_ns is None else received_ns
         self.metrics.frames_received.inc()
         robot = transport_robot if transport_robot is not None and _valid(transport_robot) else ""
@@ -177,7 +177,7 @@ class Intake:
                 admitted = Admitted(obs, None, None, decode_ms)
             else:
                 session, frame, new_episode = self.registry.add_request_frame(
-                    obs, received_ns, decode_ms
+                    obs, received_ns, decode_ms, reply_to
                 )
                 admitted = Admitted(obs, session, frame, decode_ms)
         except ProtocolError as e:

@@ -7,7 +7,7 @@ The service only talks to :class:`Pipeline`; :class:`CheckpointPipeline` is the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from gendp_protocols.messages import ACTION_SPACES, Observation
@@ -53,6 +53,24 @@ class PipelineSpec:
     @property
     def chunk_horizon(self) -> int:
         return self.horizon - (self.obs_horizon - 1)
+
+    def server_info_fields(self) -> dict[str, Any]:
+        """The :class:`~gendp_protocols.messages.ServerInfo` fields this spec fills."""
+        return {
+            "policy_name": self.policy_name,
+            "checkpoint_hash": self.checkpoint_hash,
+            "cameras": list(self.cameras),
+            "image_size": self.image_size,
+            "action_space": self.action_space,
+            "action_dim": self.action_dim,
+            "obs_horizon": self.obs_horizon,
+            "obs_interval_s": self.obs_interval_s,
+            "action_horizon": self.n_action_steps,
+            "chunk_horizon": self.chunk_horizon,
+            "dt": self.dt,
+            "workspace_box": [v for corner in self.workspace_box or () for v in corner],
+            "workspace_frame": self.workspace_frame if self.workspace_box else "",
+        }
 
 
 @dataclass

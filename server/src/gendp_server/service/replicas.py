@@ -27,14 +27,13 @@ import hashlib
 import logging
 import threading
 from collections.abc import Iterable
-from typing import Any
+from typing import Literal
 
 import zenoh
 from gendp_client.session import SessionConfig
 from gendp_protocols.keys import Keys
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
-from gendp_server.service.worker import Delivery, InferenceWorker, Job
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 log = logging.getLogger("gendp_server.service.replicas")
@@ -131,7 +130,6 @@ class ReplicaSet:
         self._lock = threading.Lock()
         self._live: set[str] = {server_id}
         self._seen_robots: set[str] = set()
-        self._zenoh_robots: set[str] = set()
         self._owned_cache: dict[str, bool] = {}
         self._sub = session.liveliness().declare_subscriber(
             keys.all_alive_servers(), self._on_liveliness, history=True
@@ -206,15 +204,10 @@ class ReplicaSet:
         ``what`` (``obs`` or ``infer``) names the counter of ignored messages."""
         with self._lock:
             self._seen_robots.add(robot_id)
-            self._zenoh_robots.add(robot_id)
             owned = self._owns_locked(robot_id)
         if not owned:
             self.metrics.count(f"replica_ignored_{what}")
         return owned
-
-    def is_zenoh_robot(self, robot_id: str) -> bool:
-        with self._lock:
-            return robot_id in self._zenoh_robots
 
     def close(self) -> None:
         try:
@@ -223,72 +216,24 @@ class ReplicaSet:
             log.debug("undeclare failed", exc_info=True)
 
     # ------------------------------------------------------------------ worker side
-    def guard_delivery(self, inner: Delivery) -> Delivery:
-        """``inner`` (the zenoh delivery), withholding chunks of robots no longer owned."""
-        return _OwnedDelivery(inner, self)
-
-
-class _OwnedDelivery:
-    def __init__(self, inner: Delivery, replicas: ReplicaSet) -> None:
-        self.inner = inner
-        self.replicas = replicas
-
-    def _owned(self, job: Job) -> bool:
-        if self.replicas.owns(job.session.robot_id):
+    def serves(
+        self, robot_id: str, transport: str, stage: Literal["take", "chunk", "error"], seq: int
+    ) -> bool:
+        """The worker's filter: False for a zenoh robot this replica no longer owns (a frame
+        queued just before the robot moved). Dropped jobs (``take``) and withheld chunks
+        are counted; an unanswered zenoh query is finalized when its job is dropped."""
+        if transport != "zenoh" or self.owns(robot_id):
             return True
-        self.replicas.metrics.count("replica_withheld_chunks")
-        log_event(
-            log,
-            "chunk_withheld",
-            logging.INFO,
-            robot_id=job.session.robot_id,
-            seq=job.frame.seq,
-            owner=self.replicas.owner(job.session.robot_id),
-        )
-        if job.mode == "request":
-            job.reply = None  # dropping the query finalizes it without an answer from us
-        return False
-
-    def chunk(self, job: Job, chunk: Any) -> None:
-        if self._owned(job):
-            self.inner.chunk(job, chunk)
-
-    def error(self, job: Job, error: Any) -> None:
-        if self.replicas.owns(job.session.robot_id):
-            self.inner.error(job, error)
-        elif job.mode == "request":
-            job.reply = None
-
-    def fields(self, job: Job, debug: Any) -> None:
-        if self.replicas.owns(job.session.robot_id):
-            self.inner.fields(job, debug)
-
-
-class OwnedInferenceWorker(InferenceWorker):
-    """The inference worker that drops, when it takes them, the zenoh jobs of robots this
-    replica no longer owns (a frame that was queued just before the robot moved)."""
-
-    def __init__(self, replicas: ReplicaSet, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.replicas = replicas
-
-    def _take_jobs(self) -> list[Job]:
-        jobs = super()._take_jobs()
-        kept: list[Job] = []
-        dropped: list[str] = []
-        for job in jobs:
-            robot_id = job.session.robot_id
-            via_zenoh = (
-                isinstance(job.reply, zenoh.Query)
-                if job.mode == "request"
-                else self.replicas.is_zenoh_robot(robot_id)
+        if stage == "take":
+            self.metrics.count("replica_dropped_jobs")
+        elif stage == "chunk":
+            self.metrics.count("replica_withheld_chunks")
+            log_event(
+                log,
+                "chunk_withheld",
+                logging.INFO,
+                robot_id=robot_id,
+                seq=seq,
+                owner=self.owner(robot_id),
             )
-            if via_zenoh and not self.replicas.owns(robot_id):
-                dropped.append(robot_id)
-                job.reply = None
-            else:
-                kept.append(job)
-        if dropped:
-            self.metrics.count("replica_dropped_jobs", len(dropped))
-            self.registry.release(dropped)
-        return kept
+        return False

@@ -19,11 +19,22 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Protocol
 
 from gendp_protocols.errors import RESOURCE_EXHAUSTED, ProtocolError
-from gendp_protocols.messages import Observation
+from gendp_protocols.messages import ActionChunk, Error, Observation
 from gendp_server.service.pipeline import FrameFeatures
+
+
+class ReplyTo(Protocol):
+    """Where the answer to one frame goes: a zenoh query, the robot's zenoh keys, a gRPC
+    call or stream. The worker calls exactly one of the two, at most once."""
+
+    transport: str
+    """``zenoh`` or ``grpc`` (replica ownership applies to zenoh robots)."""
+
+    def chunk(self, chunk: ActionChunk) -> None: ...
+    def error(self, error: Error) -> None: ...
 
 
 @dataclass(eq=False)
@@ -36,8 +47,14 @@ class Frame:
     obs: Observation | None
     features: FrameFeatures | None = None
     decode_ms: float = 0.0
-    reply_to: Any = None
-    """Where this frame's chunk goes when it is not the robot's zenoh key (a gRPC stream)."""
+    reply_to: ReplyTo | None = None
+    """Where this frame's answer goes, until the worker takes the frame (:meth:`take_reply`)."""
+
+    def take_reply(self) -> ReplyTo | None:
+        """Hand the reply over to the job serving this frame (the history keeps no transport
+        object alive: a zenoh query is finalized when its job is done with it)."""
+        reply_to, self.reply_to = self.reply_to, None
+        return reply_to
 
     @property
     def nbytes(self) -> int:
@@ -132,28 +149,43 @@ class SessionRegistry:
         self.cond = threading.Condition()
 
     def receive(
-        self, obs: Observation, received_ns: int, decode_ms: float, reply_to: Any = None
+        self,
+        obs: Observation,
+        received_ns: int,
+        decode_ms: float,
+        reply_to: ReplyTo | None = None,
     ) -> tuple[bool, bool]:
-        """Add an accepted streamed observation (it becomes the robot's pending frame).
+        """Add an accepted streamed observation (it becomes the robot's pending frame; a
+        ``history_only`` one only joins the history: never pending, no reply kept).
         Returns (superseded an unserved frame, new episode). Raises
         ProtocolError ``resource_exhausted`` for a new robot beyond ``max_robots``."""
+        if obs.history_only:
+            reply_to = None
         frame = Frame(
             obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms, reply_to=reply_to
         )
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)
             self._append(session, frame)
+            if obs.history_only:
+                return False, new_episode
             superseded = session.pending is not None
             session.pending = frame
             self.cond.notify_all()
         return superseded, new_episode
 
     def add_request_frame(
-        self, obs: Observation, received_ns: int, decode_ms: float
+        self,
+        obs: Observation,
+        received_ns: int,
+        decode_ms: float,
+        reply_to: ReplyTo | None = None,
     ) -> tuple[RobotSession, Frame, bool]:
-        """Add the observation of an ``infer`` query to its robot's history (not pending).
+        """Add the observation of an ``infer`` request to its robot's history (not pending).
         Returns (session, frame, new episode); raises like :meth:`receive`."""
-        frame = Frame(obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms)
+        frame = Frame(
+            obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms, reply_to=reply_to
+        )
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)
             self._append(session, frame)

@@ -6,9 +6,11 @@ queries first, then the newest streamed frame of each robot, at most ``max_batch
 robin: the robot served longest ago first), answers ``stale`` instead of serving a frame
 that has grown older than ``max_obs_age_s`` while it waited, computes the fields of the
 frames that do not have them yet in one batch, runs one batched policy step and hands each
-robot its chunk. When a batch fails, its robots are retried one by one; after the batched
-forward every robot's own steps (chunk build, encode, delivery) are isolated, so one
-robot's bad frame or failure never costs the others theirs.
+robot its chunk through the job's ``reply_to`` (the transport it came from). When a batch
+fails, its robots are retried one by one; after the batched forward every robot's own steps
+(chunk build, encode, delivery) are isolated, so one robot's bad frame or failure never
+costs the others theirs. An optional filter (replica ownership) decides, when a job is
+taken and before anything is sent, whether this server serves it.
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Literal
 
 import numpy as np
 from gendp_protocols.errors import INFERENCE_FAILED, NOT_READY, ProtocolError
@@ -26,7 +29,7 @@ from gendp_protocols.messages import ActionChunk, Error, FieldsDebug
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import Pipeline, PipelineSpec
-from gendp_server.service.sessions import Frame, RobotSession, SessionRegistry
+from gendp_server.service.sessions import Frame, ReplyTo, RobotSession, SessionRegistry
 from gendp_server.service.validation import check_stale
 
 INT64_MAX = 2**63 - 1
@@ -37,22 +40,38 @@ log = logging.getLogger("gendp_server.service.worker")
 
 @dataclass(eq=False)
 class Job:
+    """One robot's step: its frame, the history sampled for it and where the answer goes."""
+
     session: RobotSession
     frame: Frame
     mode: Literal["stream", "request"]
-    reply: Any = None
-    """For requests: the zenoh query (or gRPC reply slot) to answer; for streamed frames
-    the frame's ``reply_to`` (a gRPC stream) or None (the robot's zenoh keys)."""
+    reply_to: ReplyTo | None
+    """Taken from the frame (:meth:`Frame.take_reply`); None when nobody waits (tests)."""
     history: list[Frame] = field(default_factory=list)
     error: str | None = None
 
 
-class Delivery(Protocol):
-    """Where the worker's results go (the server's zenoh side)."""
+@dataclass(frozen=True)
+class WorkerConfig:
+    """How the worker batches and stamps chunks."""
 
-    def chunk(self, job: Job, chunk: ActionChunk) -> None: ...
-    def error(self, job: Job, error: Error) -> None: ...
-    def fields(self, job: Job, debug: FieldsDebug) -> None: ...
+    max_batch: int = 8
+    """Most robots served by one batched forward."""
+    action_offset_s: float = 0.0
+    """A chunk's start time = the frame's capture time + this."""
+    chunk_expiry_s: float = 1.0
+    """A chunk expires this long after its start."""
+    debug_fields: bool = False
+    """Publish each chunk's FieldsDebug (through ``publish_fields``)."""
+    batch_window_s: float = 0.0
+    """Wait up to this long for robots about to send (0: serve at once)."""
+    max_obs_age_s: float | None = None
+    """A frame older than this when taken is answered ``stale`` (None: never)."""
+
+
+JobFilter = Callable[[Job, Literal["take", "chunk", "error"]], bool]
+"""``serves(job, stage)``: False when this server must not serve or answer ``job`` (replica
+ownership): at ``take`` the job is dropped, at ``chunk`` / ``error`` nothing is sent."""
 
 
 class InferenceWorker:
@@ -60,28 +79,25 @@ class InferenceWorker:
         self,
         pipeline: Pipeline,
         registry: SessionRegistry,
-        delivery: Delivery,
         metrics: ServiceMetrics,
         server_id: str,
-        max_batch: int,
-        action_offset_s: float,
-        chunk_expiry_s: float,
-        debug_fields: bool,
-        batch_window_s: float = 0.0,
-        max_obs_age_s: float | None = None,
+        config: WorkerConfig,
+        serves: JobFilter | None = None,
+        publish_fields: Callable[[FieldsDebug], None] | None = None,
     ) -> None:
         self.pipeline = pipeline
-        self.batch_window_s = batch_window_s
+        self.config = config
         self.spec: PipelineSpec = pipeline.spec
         self.registry = registry
-        self.delivery = delivery
         self.metrics = metrics
         self.server_id = server_id
-        self.max_batch = max_batch
-        self.offset_ns = int(round(action_offset_s * 1e9))
-        self.expiry_ns = int(round(chunk_expiry_s * 1e9))
-        self.debug_fields = debug_fields
-        self.max_obs_age_s = max_obs_age_s
+        self.serves = serves
+        self.publish_fields = publish_fields
+        self.max_batch = config.max_batch
+        self.batch_window_s = config.batch_window_s
+        self.offset_ns = int(round(config.action_offset_s * 1e9))
+        self.expiry_ns = int(round(config.chunk_expiry_s * 1e9))
+        self.max_obs_age_s = config.max_obs_age_s
         self.requests: deque[Job] = deque()
         self._stale: list[tuple[Job, ProtocolError]] = []
         self._stop = False
@@ -91,10 +107,13 @@ class InferenceWorker:
     def start(self) -> None:
         self._thread.start()
 
-    def submit_request(self, job: Job) -> None:
+    def submit_request(self, session: RobotSession, frame: Frame) -> Job:
+        """Queue an admitted request (its frame carries the reply); returns its job."""
+        job = Job(session, frame, "request", frame.take_reply())
         with self.registry.cond:
             self.requests.append(job)
             self.registry.cond.notify_all()
+        return job
 
     def cancel(self, job: Job) -> bool:
         """Withdraw a request not taken yet; False when it is already being served."""
@@ -148,12 +167,20 @@ class InferenceWorker:
                 break
             for session, frame in taken:
                 robots.add(session.robot_id)
-                job = Job(session, frame, "stream", reply=frame.reply_to)
+                job = Job(session, frame, "stream", frame.take_reply())
                 if self._went_stale(job, now_ns):
                     session.busy = False
                 else:
                     jobs.append(job)
-        return jobs
+        if self.serves is None:
+            return jobs
+        kept = [j for j in jobs if self.serves(j, "take")]
+        if len(kept) < len(jobs):
+            dropped = [j.session.robot_id for j in jobs if j not in kept]
+            for r in dropped:
+                self.registry.sessions[r].busy = False
+            self.registry.cond.notify_all()
+        return kept
 
     def _went_stale(self, job: Job, now_ns: int) -> bool:
         if self.max_obs_age_s is None:
@@ -302,11 +329,14 @@ class InferenceWorker:
             },
         )
         tp = time.perf_counter()
-        self.delivery.chunk(job, chunk)
-        if self.debug_fields and frame.features is not None:
+        if self.serves is not None and not self.serves(job, "chunk"):
+            return
+        if job.reply_to is not None:
+            job.reply_to.chunk(chunk)
+        publish = self.publish_fields if self.config.debug_fields else None
+        if publish is not None and frame.features is not None:
             f = frame.features
-            self.delivery.fields(
-                job,
+            publish(
                 FieldsDebug(
                     robot_id=job.session.robot_id,
                     obs_seq=frame.seq,
@@ -416,7 +446,9 @@ class InferenceWorker:
             server_id=self.server_id,
             episode_id=job.session.episode_id,
         )
+        if job.reply_to is None or (self.serves is not None and not self.serves(job, "error")):
+            return
         try:
-            self.delivery.error(job, err)
+            job.reply_to.error(err)
         except Exception:
             log.exception("error_delivery_failed")

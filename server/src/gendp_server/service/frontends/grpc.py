@@ -1,8 +1,8 @@
-"""The gRPC side of the policy server: the same sessions, models and worker as zenoh.
+"""The gRPC frontend: gRPC calls in, :class:`Intake` calls and ``reply_to`` objects out.
 
 :class:`GrpcFrontend` serves ``gendp.v1.PolicyService`` (``gendp_v1.proto``) and the
-standard ``grpc.health.v1`` Health service from a thread pool, inside the
-:class:`~gendp_server.service.server.PolicyServer` process:
+standard ``grpc.health.v1`` Health service from a thread pool, beside the zenoh frontend
+in the same process (the same intake, sessions and worker):
 
 - ``GetInfo``: the same :class:`ServerInfo` as the zenoh info queryable.
 - ``Infer`` (unary): observation in, chunk out; a rejected observation ends the call with a
@@ -35,13 +35,13 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent import futures
-from typing import TYPE_CHECKING, Any, Literal, NoReturn
+from typing import Any, Literal, NoReturn
 
 import grpc
 from gendp_protocols.errors import INFERENCE_FAILED, MALFORMED, NOT_READY, ProtocolError
-from gendp_protocols.messages import ActionChunk, Error, FieldsDebug, Observation, ServerState
+from gendp_protocols.messages import ActionChunk, Error, Observation, ServerInfo, ServerState
 from gendp_protocols.rpc import gendp_v1_pb2 as pb
 from gendp_protocols.rpc.convert import (
     chunk_to_pb,
@@ -50,20 +50,20 @@ from gendp_protocols.rpc.convert import (
     observation_from_pb,
 )
 from gendp_protocols.rpc.status import error_details, error_metadata, status_of
+from gendp_server.service.config import ServerSettings
 from gendp_server.service.grpc_security import (
     IdentityGuard,
     check_exposure,
     grpc_listen_host,
     server_credentials,
 )
-from gendp_server.service.intake import Admitted
+from gendp_server.service.intake import Admitted, Intake
 from gendp_server.service.logs import log_event
-from gendp_server.service.worker import Delivery, Job
+from gendp_server.service.metrics import ServiceMetrics
+from gendp_server.service.sessions import ReplyTo
+from gendp_server.service.worker import InferenceWorker, Job
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-
-if TYPE_CHECKING:
-    from gendp_server.service.server import PolicyServer
 
 log = logging.getLogger("gendp_server.service.grpc")
 
@@ -73,20 +73,12 @@ _STREAM_END = object()
 _SERVER_STOPPING = object()
 
 
-class _GrpcReply:
-    """Where the worker's result for a gRPC frame goes (``Job.reply`` / ``Frame.reply_to``)."""
-
-    def chunk(self, chunk: ActionChunk) -> None:
-        raise NotImplementedError
-
-    def error(self, error: Error) -> None:
-        raise NotImplementedError
-
-
-class _PendingInfer(_GrpcReply):
+class _PendingInfer:
     """The reply slot of one unary ``Infer``: the worker fills it, the handler waits on it.
     The chunk is converted here, in the worker's isolated delivery step, so a chunk that
     cannot be sent fails that robot alone with an Error."""
+
+    transport = "grpc"
 
     def __init__(self) -> None:
         self.done = threading.Event()
@@ -102,8 +94,10 @@ class _PendingInfer(_GrpcReply):
         self.done.set()
 
 
-class _StreamSink(_GrpcReply):
-    """One open ``Stream`` call: its outgoing replies."""
+class _StreamSink:
+    """One open ``Stream`` call: its outgoing replies (every frame's ``reply_to``)."""
+
+    transport = "grpc"
 
     def __init__(self) -> None:
         self.out: queue.Queue[Any] = queue.Queue()
@@ -121,11 +115,23 @@ class _StreamSink(_GrpcReply):
 
 
 class GrpcFrontend:
-    """gRPC endpoint of one :class:`PolicyServer` (``settings.grpc_host:grpc_port``)."""
+    """gRPC endpoint of one server (``settings.grpc_host:grpc_port``); ``info`` gives its
+    current :class:`ServerInfo`. Calls are refused ``not_ready`` until :meth:`serve`."""
 
-    def __init__(self, server: PolicyServer, max_workers: int = 16) -> None:
-        self.server = server
-        st = server.settings
+    def __init__(
+        self,
+        settings: ServerSettings,
+        metrics: ServiceMetrics,
+        info: Callable[[], ServerInfo],
+        max_workers: int = 16,
+    ) -> None:
+        st = self.settings = settings
+        self.server_id = settings.server_id
+        self.metrics = metrics
+        self.info = info
+        self.intake: Intake | None = None
+        self.worker: InferenceWorker | None = None
+        self._state: ServerState = "starting"
         self.max_bytes = st.max_message_bytes
         transport_limit = 2 * st.max_message_bytes
         self._grpc = grpc.server(
@@ -144,12 +150,12 @@ class GrpcFrontend:
         self._sinks: set[_StreamSink] = set()
         self._accepting = True
         self.guard = IdentityGuard(bound=st.grpc.mutual)
-        self.set_state(server.state)
+        self.set_state(self._state)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> int:
         """Bind and start serving; returns the bound port (``grpc_port: 0`` picks one)."""
-        st = self.server.settings
+        st = self.settings
         host = grpc_listen_host(st)
         check_exposure(st, host)
         address = f"{host}:{st.grpc_port}"
@@ -167,7 +173,12 @@ class GrpcFrontend:
         log_event(log, "grpc_listening", address=f"{host}:{port}", mode=st.grpc.mode)
         return port
 
+    def serve(self, intake: Intake, worker: InferenceWorker) -> None:
+        """Admit observations through ``intake`` and queue requests on ``worker``."""
+        self.intake, self.worker = intake, worker
+
     def set_state(self, state: ServerState) -> None:
+        self._state = state
         status = (
             health_pb2.HealthCheckResponse.SERVING
             if state == "ready"
@@ -190,10 +201,6 @@ class GrpcFrontend:
             s.out.put(_SERVER_STOPPING)
         self._grpc.stop(grace_s).wait(grace_s + 1)
 
-    def delivery(self, zenoh_delivery: Delivery) -> Delivery:
-        """The worker's delivery: gRPC jobs answered here, everything else by ``zenoh_delivery``."""
-        return _RoutingDelivery(self, zenoh_delivery)
-
     # ------------------------------------------------------------------ handlers
     def _handlers(self) -> grpc.GenericRpcHandler:
         methods = {
@@ -213,7 +220,7 @@ class GrpcFrontend:
 
     def _get_info(self, request: pb.GetInfoRequest, context: grpc.ServicerContext) -> pb.ServerInfo:
         try:
-            return info_to_pb(self.server.info())
+            return info_to_pb(self.info())
         except Exception as e:
             log.exception("grpc_info_failed")
             _abort(
@@ -221,7 +228,7 @@ class GrpcFrontend:
                 Error(
                     code=INFERENCE_FAILED,
                     message=f"server info failed: {type(e).__name__}: {e}",
-                    server_id=self.server.server_id,
+                    server_id=self.server_id,
                 ),
             )
 
@@ -238,19 +245,18 @@ class GrpcFrontend:
         robot: str | None,
         context: grpc.ServicerContext,
         mode: Literal["stream", "request"],
-        reply_to: Any = None,
+        reply_to: ReplyTo,
     ) -> Admitted | Error:
-        """One observation through the server's intake (with this call's identity check)."""
+        """One observation through the intake (with this call's identity check)."""
         received = time.time_ns()
-        srv = self.server
-        intake = srv.intake
-        self.server.metrics.count("grpc_frames_received")
+        intake = self.intake
+        self.metrics.count("grpc_frames_received")
         if intake is None or not self._accepting:
             return Error(
                 code=NOT_READY,
-                message=f"server is {srv.state}",
+                message=f"server is {self._state}",
                 robot_id=robot or "",
-                server_id=srv.server_id,
+                server_id=self.server_id,
             )
 
         def identity(obs: Observation) -> None:
@@ -266,10 +272,9 @@ class GrpcFrontend:
         try:
             return self.guard.robot_of_call(context, robot)
         except ProtocolError as e:
-            srv = self.server
-            srv.metrics.frames_received.inc()
-            if srv.intake is not None:
-                _abort(context, srv.intake.refuse(robot or "", e))
+            self.metrics.frames_received.inc()
+            if self.intake is not None:
+                _abort(context, self.intake.refuse(robot or "", e))
             _abort(context, Error(code=e.code, field=e.field, message=e.detail))
         return None  # not reached: abort raises
 
@@ -280,7 +285,7 @@ class GrpcFrontend:
             if _aborted(context):
                 raise
             log.exception("grpc_infer_failed")
-            self.server.metrics.inference_failures.inc()
+            self.metrics.inference_failures.inc()
             _abort(
                 context,
                 Error(
@@ -288,27 +293,26 @@ class GrpcFrontend:
                     field="",
                     message=f"internal error: {type(e).__name__}: {e}",
                     robot_id=_metadata_robot(context) or "",
-                    server_id=self.server.server_id,
+                    server_id=self.server_id,
                 ),
             )
             raise  # not reached
 
     def _infer_checked(self, payload: bytes, context: grpc.ServicerContext) -> pb.ActionChunk:
         robot = self._call_robot(context)
-        srv = self.server
-        result = self._admit(payload, robot, context, "request")
+        pending = _PendingInfer()
+        result = self._admit(payload, robot, context, "request", pending)
         if isinstance(result, Error):
             _abort(context, result)
         assert isinstance(result, Admitted) and result.session is not None
-        assert result.frame is not None and srv.worker is not None
+        assert result.frame is not None and self.worker is not None
         obs = result.obs
         remaining = context.time_remaining()
         if remaining is not None and remaining <= 0:
+            result.frame.take_reply()
             self._deadline_dropped(obs, None)
             _deadline_abort(context, "deadline passed before queueing")
-        pending = _PendingInfer()
-        job = Job(result.session, result.frame, "request", reply=pending)
-        srv.worker.submit_request(job)
+        job = self.worker.submit_request(result.session, result.frame)
         remaining = context.time_remaining()
         if not pending.done.wait(timeout=remaining):
             self._deadline_dropped(obs, job)
@@ -319,10 +323,9 @@ class GrpcFrontend:
         return pending.reply
 
     def _deadline_dropped(self, obs: Observation, job: Job | None) -> None:
-        srv = self.server
-        if job is not None and srv.worker is not None and srv.registry is not None:
-            srv.worker.cancel(job)  # False: already being served; its chunk goes nowhere
-        srv.metrics.count("infer_deadline_dropped")
+        if job is not None and self.worker is not None:
+            self.worker.cancel(job)  # False: already being served; its chunk goes nowhere
+        self.metrics.count("infer_deadline_dropped")
         log_event(
             log, "infer_deadline_dropped", logging.WARNING, robot_id=obs.robot_id, seq=obs.seq
         )
@@ -370,7 +373,7 @@ class GrpcFrontend:
     ) -> None:
         try:
             for payload in requests:
-                result = self._admit(payload, robot, context, "stream", reply_to=sink)
+                result = self._admit(payload, robot, context, "stream", sink)
                 if isinstance(result, Error):
                     sink.error(result)
         except grpc.RpcError:
@@ -379,30 +382,6 @@ class GrpcFrontend:
             log.exception("grpc_stream_reader_failed")
         finally:
             sink.out.put(_STREAM_END)
-
-
-class _RoutingDelivery:
-    """Sends each result back over the transport its observation came from: a gRPC job's
-    ``reply`` answers it, anything else goes to zenoh."""
-
-    def __init__(self, frontend: GrpcFrontend, zenoh: Delivery) -> None:
-        self.frontend = frontend
-        self.zenoh = zenoh
-
-    def chunk(self, job: Job, chunk: ActionChunk) -> None:
-        if isinstance(job.reply, _GrpcReply):
-            job.reply.chunk(chunk)
-        else:
-            self.zenoh.chunk(job, chunk)
-
-    def error(self, job: Job, error: Error) -> None:
-        if isinstance(job.reply, _GrpcReply):
-            job.reply.error(error)
-        else:
-            self.zenoh.error(job, error)
-
-    def fields(self, job: Job, debug: FieldsDebug) -> None:
-        self.zenoh.fields(job, debug)
 
 
 def _metadata_robot(context: grpc.ServicerContext) -> str | None:
