@@ -219,9 +219,12 @@ class GrpcPolicyClient:
         return {sid} if self._alive else set()
 
     # ------------------------------------------------------------------ sending
-    def publish(self, obs: Observation) -> None:
-        """Send an observation on the stream; chunks arrive through ``on_chunk``."""
+    def publish(self, obs: Observation, history_only: bool = False) -> None:
+        """Send an observation on the stream; chunks arrive through ``on_chunk``.
+        ``history_only``: as :meth:`PolicyClient.publish` (kept as history, no chunk)."""
         check_robot_of(obs, self.robot_id)
+        if history_only and not obs.history_only:
+            obs = obs.model_copy(update={"history_only": True})
         msg = observation_to_pb(obs, self.compression)
         with self._cond:
             if self._pending is not None:

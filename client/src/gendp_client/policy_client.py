@@ -356,9 +356,15 @@ class PolicyClient:
         return set(self._alive_servers)
 
     # ------------------------------------------------------------------ sending
-    def publish(self, obs: Observation) -> None:
-        """Send an observation on ``.../obs``; chunks arrive through ``on_chunk``."""
+    def publish(self, obs: Observation, history_only: bool = False) -> None:
+        """Send an observation on ``.../obs``; chunks arrive through ``on_chunk``.
+
+        ``history_only``: mark it (``Observation.history_only``, protocol 1.1) so the server
+        keeps it in the robot's history but answers it with no chunk; a 1.0 server still
+        answers it."""
         check_robot_of(obs, self.robot_id)
+        if history_only and not obs.history_only:
+            obs = obs.model_copy(update={"history_only": True})
         self._obs_pub.put(encode(obs, self.compression))
         self._count("obs_published")
 

@@ -15,7 +15,8 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-PROTOCOL_VERSION = "1.0"
+PROTOCOL_VERSION = "1.1"
+"""1.1 adds ``Observation.history_only``."""
 PROTOCOL_MAJOR = 1
 
 ARM_JOINTS = 6
@@ -155,6 +156,9 @@ class Observation(WireMessage):
     ``seq`` increases by one per observation within a bridge run; ``capture_time_ns``
     is the time the observation stands for (the bridge uses the latest camera time).
     ``demo_action`` (D,) is the teleoperator's or expert's action, for recording only.
+    ``history_only`` (since 1.1): the server keeps this frame in the robot's history for
+    the observation horizon but never answers it with a chunk nor runs a forward for it;
+    False (and a sender older than 1.1) means a chunk for every streamed observation.
     """
 
     TYPE: ClassVar[str] = "Observation"
@@ -166,6 +170,7 @@ class Observation(WireMessage):
     proprio: Proprio
     demo_action: np.ndarray | None = None
     demo_action_space: str | None = None
+    history_only: bool = False
 
     @field_validator("demo_action")
     @classmethod

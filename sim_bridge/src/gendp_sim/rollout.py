@@ -8,7 +8,8 @@ virtual clock that advances ``CONTROL_DT`` per step from the observation's captu
 time (the wall clock when the rendered frame is ready, so the server's freshness check
 holds; see :func:`observe_now`).
 ``obs_interval_s`` of simulated time before each request one more observation is
-published (wall-clock stamped too), so the server has its ``obs_horizon`` history. ``None`` from the scheduler holds the arm.
+published (wall-clock stamped too, marked ``history_only`` so the server keeps it for its
+``obs_horizon`` history and runs no forward for it). ``None`` from the scheduler holds the arm.
 
 Episodes run to the end: a policy gets the task's whole ``max_steps``; success never
 stops an episode. The one early end: the strict check (object released and in place)
@@ -179,7 +180,7 @@ def run_policy_rollout(
     ended_early = False
     while steps < limit and not ended_early:
         if info.obs_horizon > 1 and steps == 0:
-            client.publish(observe_now(env))
+            client.publish(observe_now(env), history_only=True)
             for _ in range(history_steps):
                 _hold_step(env)
                 steps += 1
@@ -208,7 +209,7 @@ def run_policy_rollout(
                 ended_early = True
                 break
             if info.obs_horizon > 1 and k == replan_steps - history_steps:
-                client.publish(observe_now(env))
+                client.publish(observe_now(env), history_only=True)
     result = RolloutResult(
         seed, env.split, env.instance_index, False, steps, frames, holds, chunks,
         ended_early=ended_early, infer_retries=retries,

@@ -77,6 +77,7 @@ def observation_to_pb(obs: Observation, compression: Compression = RAW) -> pb.Ob
         seq=obs.seq,
         capture_time_ns=obs.capture_time_ns,
         demo_action_space=obs.demo_action_space or "",
+        history_only=obs.history_only,
     )
     for c in obs.cameras:
         m.cameras.append(
@@ -138,6 +139,7 @@ def _observation_from_pb(m: pb.Observation, max_bytes: int) -> Observation:
         "proprio": proprio,
         "demo_action": _opt(m, "demo_action", "demo_action", max_bytes, budget),
         "demo_action_space": m.demo_action_space or None,
+        "history_only": m.history_only,
     }
     return _validate(Observation, body)
 

@@ -47,7 +47,7 @@ class Proprio(_message.Message):
     def __init__(self, joint_pos: _Optional[_Union[NdArray, _Mapping]] = ..., ee_pose: _Optional[_Union[NdArray, _Mapping]] = ..., gripper: _Optional[_Union[NdArray, _Mapping]] = ..., T_world_base: _Optional[_Union[NdArray, _Mapping]] = ...) -> None: ...
 
 class Observation(_message.Message):
-    __slots__ = ("protocol_version", "robot_id", "episode_id", "seq", "capture_time_ns", "cameras", "proprio", "demo_action", "demo_action_space")
+    __slots__ = ("protocol_version", "robot_id", "episode_id", "seq", "capture_time_ns", "cameras", "proprio", "demo_action", "demo_action_space", "history_only")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -57,6 +57,7 @@ class Observation(_message.Message):
     PROPRIO_FIELD_NUMBER: _ClassVar[int]
     DEMO_ACTION_FIELD_NUMBER: _ClassVar[int]
     DEMO_ACTION_SPACE_FIELD_NUMBER: _ClassVar[int]
+    HISTORY_ONLY_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     robot_id: str
     episode_id: str
@@ -66,7 +67,8 @@ class Observation(_message.Message):
     proprio: Proprio
     demo_action: NdArray
     demo_action_space: str
-    def __init__(self, protocol_version: _Optional[str] = ..., robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., seq: _Optional[int] = ..., capture_time_ns: _Optional[int] = ..., cameras: _Optional[_Iterable[_Union[CameraFrame, _Mapping]]] = ..., proprio: _Optional[_Union[Proprio, _Mapping]] = ..., demo_action: _Optional[_Union[NdArray, _Mapping]] = ..., demo_action_space: _Optional[str] = ...) -> None: ...
+    history_only: bool
+    def __init__(self, protocol_version: _Optional[str] = ..., robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., seq: _Optional[int] = ..., capture_time_ns: _Optional[int] = ..., cameras: _Optional[_Iterable[_Union[CameraFrame, _Mapping]]] = ..., proprio: _Optional[_Union[Proprio, _Mapping]] = ..., demo_action: _Optional[_Union[NdArray, _Mapping]] = ..., demo_action_space: _Optional[str] = ..., history_only: _Optional[bool] = ...) -> None: ...
 
 class ActionChunk(_message.Message):
     __slots__ = ("protocol_version", "robot_id", "episode_id", "obs_seq", "obs_capture_time_ns", "start_time_ns", "dt", "actions", "action_space", "expires_time_ns", "server_id", "timings")
