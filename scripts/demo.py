@@ -228,6 +228,27 @@ def scrape_latency(metrics_port: int | None) -> dict[str, dict[str, float]]:
     }
 
 
+def scrape_counts(metrics_port: int | None) -> dict[str, float]:
+    """Frames received and chunks sent per mode (``request`` = infer answers, ``stream``)."""
+    if not metrics_port:
+        return {}
+    try:
+        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read()
+    except OSError:
+        return {}
+    out: dict[str, float] = {}
+    pat = re.compile(
+        r"^gendp_(frames_received|chunks_published)_total(\{[^}]*\})?\s+([0-9.eE+-]+)$"
+    )
+    for line in text.decode().splitlines():
+        m = pat.match(line)
+        if m:
+            mode = re.search(r'mode="([^"]*)"', m.group(2) or "")
+            key = m.group(1) if mode is None else f"chunks_{mode.group(1)}"
+            out[key] = out.get(key, 0.0) + float(m.group(3))
+    return out
+
+
 def plot_latency(latency: dict[str, dict[str, float]], path: Path) -> bool:
     if not latency:
         return False
@@ -409,6 +430,7 @@ def main() -> int:
             run_concurrently(async_cmd, out, "eval-async", timings, env)
             async_table = json.loads((out / "eval-async" / "success.json").read_text())
         latency = scrape_latency(metrics_port)
+        counts = scrape_counts(metrics_port)
     finally:
         server.send_signal(signal.SIGTERM)
         try:
@@ -428,7 +450,7 @@ def main() -> int:
     has_latency = plot_latency(latency, out / "latency.png")
     total = time.monotonic() - t_start
     write_report(
-        out, args, backbone_note, tables, latency, has_latency, timings, total, async_table
+        out, args, backbone_note, tables, latency, has_latency, timings, total, async_table, counts
     )
     log(f"report: {out / 'REPORT.md'} (total {total / 60:.1f} min)")
     for split, t in tables.items():
@@ -456,6 +478,7 @@ def write_report(
     timings: dict[str, float],
     total: float,
     async_table: dict[str, Any] | None = None,
+    counts: dict[str, float] | None = None,
 ) -> None:
     from gendp_sim.evaluate import GENDP_CHECK, STRICT_CHECK, format_rate, rate_row
 
@@ -534,6 +557,13 @@ def write_report(
                   "| --- | ---: | ---: |"]  # fmt: skip
         for k, v in sorted(latency.items(), key=lambda kv: -kv[1]["mean_ms"]):
             lines.append(f"| {k} | {v['mean_ms']:.1f} | {v['count']:.0f} |")
+        if counts:
+            req, streamed = counts.get("chunks_request", 0), counts.get("chunks_stream", 0)
+            frames = counts.get("frames_received", 0)
+            lines += ["", f"Chunks sent: {req:.0f} answering infer requests + {streamed:.0f} "
+                      f"streamed (asynchronous eval); {frames:.0f} frames received, so "
+                      f"{frames - req - streamed:.0f} were history-only (or refused / superseded) "
+                      "and cost no forward."]  # fmt: skip
         if has_latency:
             lines += ["", "![latency](latency.png)"]
         lines.append("")
@@ -546,6 +576,7 @@ def write_report(
                 "tables": tables,
                 "async": async_table,
                 "latency": latency,
+                "counts": counts or {},
                 "timings": timings,
                 "total_s": total,
             },
