@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from gendp_protocols.synthetic import SyntheticScene  # noqa: E402
 from gendp_server.fields import (  # noqa: E402
     Dinov2Backbone,
     FieldsConfig,
@@ -48,7 +49,6 @@ from gendp_server.fields.fusion import (  # noqa: E402
     project_and_weigh,
     sample_features,
 )
-from gendp_server.fields.synthetic import SyntheticScene  # noqa: E402
 from naive_fusion import naive_fuse  # noqa: E402
 
 VIT_SIZES = {  # hidden, layers, heads (facebook/dinov2-*)

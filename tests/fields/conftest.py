@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gendp_server.fields.synthetic import SyntheticScene
+from gendp_protocols.synthetic import SyntheticScene
 
 
 @pytest.fixture(scope="session")

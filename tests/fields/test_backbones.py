@@ -143,7 +143,7 @@ def test_dinov2_fp16_on_cuda(tiny_dinov2_dir, small_obs) -> None:
     assert gpu_pipe.backbone.dtype == torch.float16
     gpu = gpu_pipe.compute([small_obs])[0]
     assert gpu.points.shape == cpu.points.shape
-    from gendp_server.fields.synthetic import SyntheticScene
+    from gendp_protocols.synthetic import SyntheticScene
 
     d, _ = SyntheticScene().surface_distance(gpu.points.astype(np.float64))
     assert d.max() < 0.003

@@ -11,12 +11,28 @@ from gendp_protocols.robot import vx300s
 from gendp_server.fields import FieldsConfig, FieldsPipeline, geometry, robot_points
 
 
+def _backproject_and_crop_per_pixel(depth_m, K, T, stride, lo, hi) -> np.ndarray:
+    """The oracle: every stride-th pixel with a positive depth, one at a time, in the box."""
+    out = []
+    for v in range(0, depth_m.shape[0], stride):
+        for u in range(0, depth_m.shape[1], stride):
+            d = float(depth_m[v, u])
+            if not (np.isfinite(d) and d > 0):
+                continue
+            cam = np.array([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d])
+            p = T[:3, :3] @ cam + T[:3, 3]
+            if np.all(p >= lo) and np.all(p <= hi):
+                out.append(p)
+    return np.array(out, dtype=np.float32).reshape(-1, 3)
+
+
 def test_fast_backprojection_matches_the_reference(scene_obs) -> None:
     cam = scene_obs.cameras[1]
     lo, hi = np.array([-0.35, -0.3, 0.01], np.float32), np.array([0.35, 0.5, 0.5], np.float32)
-    for stride in (1, 3):
-        ref = geometry.backproject(cam.depth_m(), cam.K, cam.T_world_camera, stride)
-        ref = ref[geometry.crop_to_box(ref, lo, hi)]
+    for stride in (3, 5):
+        ref = _backproject_and_crop_per_pixel(
+            cam.depth_m(), cam.K, cam.T_world_camera, stride, lo, hi
+        )
         rays, origin = geometry.RayCache(torch.device("cpu")).rays(
             cam.K, cam.T_world_camera, 480, 640, stride
         )

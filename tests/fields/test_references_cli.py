@@ -8,9 +8,9 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 from gendp_protocols.codec import encode
+from gendp_protocols.synthetic import default_cameras
 from gendp_server.fields import ReferenceDescriptors, ReferenceMismatch
 from gendp_server.fields.cli import main
-from gendp_server.fields.synthetic import default_cameras
 
 
 def test_reference_file_roundtrip_and_mismatch(tmp_path) -> None:

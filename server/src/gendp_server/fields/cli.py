@@ -190,7 +190,7 @@ def _observation(args: argparse.Namespace):
         store = EpisodeStore(args.episodes)
         return store.read_observation(args.episode, args.t), f"ep{args.episode}_t{args.t}"
     if args.synthetic:
-        from gendp_server.fields.synthetic import SyntheticScene
+        from gendp_protocols.synthetic import SyntheticScene
 
         return SyntheticScene().observation(), "synthetic"
     raise SystemExit(
@@ -208,7 +208,7 @@ def cmd_pictures(args: argparse.Namespace) -> int:
         cfg = cfg.model_copy(update={"num_points": args.num_points})
     refs = ReferenceDescriptors.load(args.references) if args.references else None
     if refs is None and args.synthetic and cfg.backbone.kind == "rgb":
-        from gendp_server.fields.synthetic import SyntheticScene
+        from gendp_protocols.synthetic import SyntheticScene
 
         scene = SyntheticScene()
         refs = ReferenceDescriptors(

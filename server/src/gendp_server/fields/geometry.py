@@ -21,23 +21,6 @@ def pixel_rays(K: np.ndarray, height: int, width: int, stride: int = 1) -> np.nd
     return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
 
 
-def backproject(
-    depth_m: np.ndarray, K: np.ndarray, T_frame_camera: np.ndarray, stride: int = 1
-) -> np.ndarray:
-    """Points of the pixels with a positive, finite depth, in the frame of ``T_frame_camera``.
-
-    depth_m: (H, W) float32 metres (0 or NaN = no measurement). Returns (N, 3) float32.
-    The simple reference version of :class:`RayCache` + :func:`backproject_and_crop`.
-    """
-    d = depth_m[::stride, ::stride]
-    ok = np.isfinite(d) & (d > 0)
-    rays = pixel_rays(K, depth_m.shape[0], depth_m.shape[1], stride)[ok]
-    cam = rays * d[ok][:, None]
-    R = T_frame_camera[:3, :3].astype(np.float32)
-    t = T_frame_camera[:3, 3].astype(np.float32)
-    return cam @ R.T + t
-
-
 class RayCache:
     """Per-camera ray directions in the output frame, cached (cameras rarely move).
 
@@ -181,11 +164,6 @@ def backproject_and_crop_interval(
     hi = torch.as_tensor(np.asarray(high, dtype=np.float32), device=pts.device)[:, None]
     keep = (dd > 0) & ((pts >= lo) & (pts <= hi)).all(dim=0)
     return pts.index_select(1, keep.nonzero().squeeze(1)).T.contiguous()
-
-
-def crop_to_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """Boolean mask (N,) of the points inside [low, high] (inclusive). points: (N, 3)."""
-    return np.all((points >= low) & (points <= high), axis=1)
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float, origin: np.ndarray) -> np.ndarray:
