@@ -1,16 +1,22 @@
 """FieldsPipeline: observations -> point cloud + semantic fields (the policy's input).
 
 Per batch of observations: geometry per observation on the CPU (back-projection, crop,
-voxel, robot removal, surface filter, FPS, gripper points), then **one** backbone call
-over every image of the batch, **one** fusion call and one semantic-field call.
+voxel, robot removal, surface filter, FPS, gripper points), the observations of a batch
+side by side in a thread pool (torch, numpy's sorts and fpsample release the GIL, so a
+batch of several robots uses every core even with one torch thread), then **one** backbone
+call over every image of the batch, **one** fusion call and one semantic-field call.
 """
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 import torch
@@ -34,6 +40,19 @@ GATHER_MIN_CHANNELS = 16
 """``fusion="auto"`` fuses descriptors this wide or wider with the gather-sum
 (bench/fields.py on 2 CPU cores: C = 3 at 640x480 is faster with grid_sample, C = 384
 is 8x faster with the gather-sum)."""
+
+
+_T = TypeVar("_T")
+
+
+def default_geometry_threads() -> int:
+    """Threads for the per-observation geometry of a batch: the CPUs this process may use
+    (at most 8)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(8, n))
 
 
 class EmptyPointCloud(ValueError):
@@ -90,6 +109,9 @@ class FieldsPipeline:
     ``gather`` gather the colour straight from the uint8 images (no backbone call);
     ``reference`` samples every view then sums (``sample_features`` +
     ``fuse_descriptors``), the oracle it is tested against (equal within 1e-5).
+    ``geometry_threads``: observations of one batch whose geometry (and CPU FPS) runs side
+    by side (default :func:`default_geometry_threads`; 1 = one after the other); the
+    result is the same either way.
     """
 
     def __init__(
@@ -99,9 +121,16 @@ class FieldsPipeline:
         device: str | torch.device = "cpu",
         backbone: Backbone | None = None,
         fusion: Literal["auto", "gather", "reference"] = "auto",
+        geometry_threads: int | None = None,
     ) -> None:
         if fusion not in ("auto", "gather", "reference"):
             raise ValueError(f"fusion: unknown {fusion!r} (auto, gather or reference)")
+        self.geometry_threads = (
+            default_geometry_threads() if geometry_threads is None else geometry_threads
+        )
+        if self.geometry_threads < 1:
+            raise ValueError(f"geometry_threads: {self.geometry_threads} (at least 1)")
+        self._pool: ThreadPoolExecutor | None = None
         self.fusion = fusion
         self.device = torch.device(device)
         self.backbone = backbone if backbone is not None else load_backbone(config.backbone, device)
@@ -138,6 +167,7 @@ class FieldsPipeline:
         use_torch_fps = cfg.fps == "torch" or (cfg.fps == "auto" and self.device.type == "cuda")
         self._fps_torch = use_torch_fps
         self._rays = geometry.RayCache(self.device)
+        self._rays_lock = threading.Lock()  # the cache is shared by the geometry threads
 
     @property
     def channels(self) -> list[str]:
@@ -198,9 +228,10 @@ class FieldsPipeline:
         for v, cam in enumerate(obs.cameras):
             T_fc = T_frame_world @ cam.T_world_camera.astype(np.float64)
             H, W = cam.image_size
-            rays, origin, d_min, d_max = self._rays.box_depths(
-                cam.K, T_fc, H, W, cfg.pixel_stride, self._lo, self._hi
-            )
+            with self._rays_lock:
+                rays, origin, d_min, d_max = self._rays.box_depths(
+                    cam.K, T_fc, H, W, cfg.pixel_stride, self._lo, self._hi
+                )
             clouds.append(
                 geometry.backproject_and_crop_interval(
                     views.depth[v], rays, origin, d_min, d_max, self._lo, self._hi, cfg.pixel_stride
@@ -272,6 +303,22 @@ class FieldsPipeline:
             )
         return np.sort(np.concatenate(parts))
 
+    def _each(self, fn: Callable[[int], _T], n: int) -> list[_T]:
+        """``[fn(0), ..., fn(n - 1)]``, side by side in the geometry pool when n > 1 (in
+        inference mode there too: it is per thread); the first exception is raised."""
+        if n <= 1 or self.geometry_threads <= 1:
+            return [fn(i) for i in range(n)]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(
+                self.geometry_threads, thread_name_prefix="gendp-geometry"
+            )
+
+        def run(i: int) -> _T:
+            with torch.inference_mode():
+                return fn(i)
+
+        return list(self._pool.map(run, range(n)))
+
     # ---- main entry -----------------------------------------------------------------
     @torch.inference_mode()
     def compute(
@@ -303,11 +350,14 @@ class FieldsPipeline:
 
         t0 = time.perf_counter()
         frames = [self.frame_from_world(o) for o in observations]
-        views = [self._views(o, T) for o, T in zip(observations, frames)]
-        clouds = [
-            self.scene_points(o, v, T, cfg.num_points)
-            for o, v, T in zip(observations, views, frames)
-        ]
+
+        def geometry_of(i: int) -> tuple[_Views, np.ndarray]:
+            v = self._views(observations[i], frames[i])
+            return v, self.scene_points(observations[i], v, frames[i], cfg.num_points)
+
+        per_obs = self._each(geometry_of, len(observations))
+        views = [v for v, _ in per_obs]
+        clouds = [c for _, c in per_obs]
         timings["geometry"] = _ms(t0)
 
         t0 = time.perf_counter()
@@ -403,10 +453,10 @@ class FieldsPipeline:
     def _farthest_points(self, clouds: list[np.ndarray], n: int) -> list[np.ndarray]:
         """FPS of every cloud to n points: fpsample per cloud, or one batched torch call."""
         if not self._fps_torch:
-            return [
-                c[geometry.farthest_point_sample(c, n, self.config.fps_bucket_height)]
-                for c in clouds
-            ]
+            h = self.config.fps_bucket_height
+            return self._each(
+                lambda i: clouds[i][geometry.farthest_point_sample(clouds[i], n, h)], len(clouds)
+            )
         size = max(len(c) for c in clouds)
         padded = torch.zeros(len(clouds), size, 3, device=self.device)
         for i, c in enumerate(clouds):
