@@ -4,7 +4,9 @@ pipeline called in-process, for 1, 2 and 4 robots, in one run.
     .venv/bin/python bench/serve.py [--image 480x640] [--robots 1 2 4] [--steps 30]
 
 In-process: ``compute_frames`` on the robots' new frames (one batch) + ``predict`` (one batch),
-as the server's worker does. Over zenoh: a ``gendp-server serve`` subprocess on loopback;
+as the server's worker does; ``in-process-serial`` is the same with the per-observation geometry
+run one observation after the other (``geometry_threads=1``, the code before issue 17 item 5),
+timed in the same loop over the same frames. Over zenoh: a ``gendp-server serve`` subprocess on loopback;
 in each round every robot (a PolicyClient) publishes a frame and waits for its chunk. Latency = encode + publish -> chunk callback. Throughput
 = chunks per second over all robots. In-process steps and zenoh rounds alternate, so both
 see the same load on a shared machine. Prints a table, writes reports/bench/serve.json.
@@ -112,7 +114,7 @@ class Robot:
             return self.arrived.pop(seq)
 
 
-def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[dict]:
+def bench_robots(pipe, serial, session, robots: int, steps: int, warmup: int) -> list[dict]:
     """Alternate one in-process step and one zenoh round, so both see the same machine load.
 
     In-process step: fields of the robots' new frames (one batch) + one batched predict.
@@ -120,6 +122,9 @@ def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[di
     hw = pipe.spec.image_size
     local = [Frames(f"local-{i}", hw, seed=10 * i) for i in range(robots)]
     prev = pipe.compute_frames([f.next() for f in local])
+    prev_serial = serial.compute_frames([f.next() for f in local])
+    serial_ms: list[float] = []
+    serial_time = 0.0
     remote = [Robot(session, f"bench-{robots}-{i}", hw, seed=10 * i) for i in range(robots)]
     ip_ms: list[float] = []
     ip_time = 0.0
@@ -139,6 +144,14 @@ def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[di
         if measured:
             ip_ms += [dt * 1e3] * robots
             ip_time += dt
+        t0 = time.perf_counter()
+        cur = serial.compute_frames([f.next() for f in local])
+        serial.predict([[p, c] for p, c in zip(prev_serial, cur)])
+        prev_serial = cur
+        dt = time.perf_counter() - t0
+        if measured:
+            serial_ms += [dt * 1e3] * robots
+            serial_time += dt
         t_round = time.perf_counter()
         sent = []
         for r in remote:
@@ -167,6 +180,11 @@ def bench_robots(pipe, session, robots: int, steps: int, warmup: int) -> list[di
     zen["client_and_wire_median_ms"] = float(np.median(z_wire))
     zen["mean_batch_size"] = float(np.mean(z_batch))
     return [
+        {
+            "mode": "in-process-serial",
+            "robots": robots,
+            **stats(serial_ms, serial_time, steps * robots),
+        },
         {"mode": "in-process", "robots": robots, **stats(ip_ms, ip_time, steps * robots)},
         {"mode": "zenoh", "robots": robots, **zen},
     ]
@@ -219,27 +237,36 @@ def main() -> int:
         ckpt, port, tmp / "server.log", max(args.robots), args.torch_threads, args.batch_window_s
     )
     pipe = CheckpointPipeline.load(ckpt)
+    serial = CheckpointPipeline.load(ckpt)
+    serial.fields.geometry_threads = 1
+    load_before = os.getloadavg()
     try:
         with open_session(loopback(port)) as session:
             for r in args.robots:
-                rows += bench_robots(pipe, session, r, args.steps, args.warmup)
+                rows += bench_robots(pipe, serial, session, r, args.steps, args.warmup)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
 
+    load_after = os.getloadavg()
     base = {r["robots"]: r for r in rows if r["mode"] == "in-process"}
+    one = {r["mode"]: r["chunks_per_s"] for r in rows if r["robots"] == min(args.robots)}
     print(
         f"\nbench/serve.py: 4 cameras {hw[0]}x{hw[1]}, preset {args.preset}, pixel stride "
-        f"{args.pixel_stride}, torch threads {args.torch_threads}, {os.cpu_count()} CPUs"
+        f"{args.pixel_stride}, torch threads {args.torch_threads}, {os.cpu_count()} CPUs, "
+        f"{args.steps} rounds per row, load average {load_before[0]:.1f} before / "
+        f"{load_after[0]:.1f} after"
     )
-    print(f"{'mode':<11} {'robots':>6} {'n':>5} {'median':>8} {'p90':>8} {'p99':>8} "
-          f"{'chunks/s':>9} {'+median':>8} {'overhead':>8} {'batch':>6}  (ms)")  # fmt: skip
+    print(f"{'mode':<17} {'robots':>6} {'n':>5} {'median':>8} {'p90':>8} {'p99':>8} "
+          f"{'chunks/s':>9} {'x1 robot':>8} {'+median':>8} {'overhead':>8} {'batch':>6}  (ms)")  # fmt: skip
     for row in rows:
         extra = row["median_ms"] - base[row["robots"]]["median_ms"]
         row["added_median_ms"] = extra if row["mode"] == "zenoh" else 0.0
+        row["chunks_per_s_over_fewest_robots"] = row["chunks_per_s"] / one[row["mode"]]
         print(
-            f"{row['mode']:<11} {row['robots']:>6} {row['n']:>5} {row['median_ms']:>8.1f} "
+            f"{row['mode']:<17} {row['robots']:>6} {row['n']:>5} {row['median_ms']:>8.1f} "
             f"{row['p90_ms']:>8.1f} {row['p99_ms']:>8.1f} {row['chunks_per_s']:>9.2f} "
+            f"{row['chunks_per_s_over_fewest_robots']:>8.2f} "
             f"{row['added_median_ms']:>8.1f} {row.get('overhead_median_ms', 0.0):>8.1f} "
             f"{row.get('mean_batch_size', row['robots']):>6.2f}"
         )
@@ -254,9 +281,13 @@ def main() -> int:
         "pixel_stride": args.pixel_stride,
         "batch_window_s": args.batch_window_s,
         "host": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "load_average_1m": {"before": load_before[0], "after": load_after[0]},
         "rows": rows,
-        "target": "zenoh adds <= 5 ms median over in-process (1 robot); chunks/s grows with robots",
+        "target": "zenoh adds <= 5 ms median over in-process (1 robot); chunks/s with 4 robots "
+        ">= 1.5x one robot",
         "columns": {
+            "chunks_per_s_over_fewest_robots": "chunks/s / chunks/s of the same mode with the "
+            "fewest robots (the x1 robot column)",
             "added_median_ms": "median zenoh latency - median in-process step (same robots)",
             "overhead_median_ms": "median of (latency - server fields - server policy) per chunk: "
             "encode, transfer, decode, checks, queueing, chunk back",
