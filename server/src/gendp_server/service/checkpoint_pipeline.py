@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from gendp_protocols.messages import Observation
-from gendp_server.fields import FieldsConfig, FieldsPipeline
+from gendp_server.fields import FieldsPipeline
 from gendp_server.policy import LoadedPolicy, load_checkpoint
 from gendp_server.service.pipeline import FrameFeatures, PipelineSpec
 
@@ -58,8 +58,6 @@ class CheckpointPipeline:
             raise ValueError(
                 f"{checkpoint}: config.json has no fields settings; the server needs them"
             )
-        if not isinstance(fields_cfg, FieldsConfig):
-            fields_cfg = FieldsConfig.model_validate(fields_cfg)
         fields = FieldsPipeline(fields_cfg, policy.reference_descriptors(), device=device)
         return cls(policy, fields)
 
