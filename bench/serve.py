@@ -84,6 +84,7 @@ def start_server(
         "--server-id", "bench", "--listen", f"tcp/127.0.0.1:{port}", "--no-metrics",
         "--max-batch", str(max_batch), "--log-level", "WARNING",
         "--torch-threads", str(torch_threads), "--batch-window-s", str(window_s),
+        "--max-obs-age-s", "30",  # a throughput bench: a loaded box must not make frames stale
     ]  # fmt: skip
     return subprocess.Popen(
         args, stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True
