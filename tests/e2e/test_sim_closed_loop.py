@@ -40,9 +40,18 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
         try:
             info = client.connect(timeout_s=30)
             assert info.action_space == "ee_pose" and info.action_dim == 10
+            before = client.refresh_info().counters
             result = run_policy_rollout(env, client, seed=0, split="train", max_steps=40)
+            after = client.refresh_info().counters
         finally:
             client.close()
+    # the history observation before each request is kept, not answered: one chunk (and
+    # one forward) per request, none streamed, about two frames per chunk received
+    grew = {k: after.get(k, 0) - before.get(k, 0) for k in after}
+    answered = grew.get("chunks_published_request", 0)  # a timed-out request may be answered late
+    assert result.chunks <= answered <= result.chunks + result.infer_retries, grew
+    assert grew.get("chunks_published_stream", 0) == 0, grew
+    assert grew["frames_received"] >= 2 * result.chunks, grew
     assert result.steps == 40 and not result.ended_early  # runs to its step limit
     assert not result.success and result.steps_to_success is None
     assert result.chunks >= 2
