@@ -4,8 +4,8 @@ pipeline called in-process, for 1, 2 and 4 robots, in one run.
     .venv/bin/python bench/serve.py [--image 480x640] [--robots 1 2 4] [--steps 30]
 
 In-process: ``compute_frames`` on the robots' new frames (one batch) + ``predict`` (one batch),
-as the server's worker does; ``in-process-serial`` is the same with the per-observation geometry
-run one observation after the other (``geometry_threads=1``, the code before issue 17 item 5),
+as the server's worker does (the pipeline's default ``geometry_threads``); ``in-process-<N>thr`` is
+the same with the per-observation geometry of a batch in N threads (``--compare-geometry-threads``),
 timed in the same loop over the same frames. Over zenoh: a ``gendp-server serve`` subprocess on loopback;
 in each round every robot (a PolicyClient) publishes a frame and waits for its chunk. Latency = encode + publish -> chunk callback. Throughput
 = chunks per second over all robots. In-process steps and zenoh rounds alternate, so both
@@ -115,7 +115,9 @@ class Robot:
             return self.arrived.pop(seq)
 
 
-def bench_robots(pipe, serial, session, robots: int, steps: int, warmup: int) -> list[dict]:
+def bench_robots(
+    pipe, other, other_mode: str, session, robots: int, steps: int, warmup: int
+) -> list[dict]:
     """Alternate one in-process step and one zenoh round, so both see the same machine load.
 
     In-process step: fields of the robots' new frames (one batch) + one batched predict.
@@ -123,7 +125,7 @@ def bench_robots(pipe, serial, session, robots: int, steps: int, warmup: int) ->
     hw = pipe.spec.image_size
     local = [Frames(f"local-{i}", hw, seed=10 * i) for i in range(robots)]
     prev = pipe.compute_frames([f.next() for f in local])
-    prev_serial = serial.compute_frames([f.next() for f in local])
+    prev_other = other.compute_frames([f.next() for f in local])
     serial_ms: list[float] = []
     serial_time = 0.0
     remote = [Robot(session, f"bench-{robots}-{i}", hw, seed=10 * i) for i in range(robots)]
@@ -146,9 +148,9 @@ def bench_robots(pipe, serial, session, robots: int, steps: int, warmup: int) ->
             ip_ms += [dt * 1e3] * robots
             ip_time += dt
         t0 = time.perf_counter()
-        cur = serial.compute_frames([f.next() for f in local])
-        serial.predict([[p, c] for p, c in zip(prev_serial, cur)])
-        prev_serial = cur
+        cur = other.compute_frames([f.next() for f in local])
+        other.predict([[p, c] for p, c in zip(prev_other, cur)])
+        prev_other = cur
         dt = time.perf_counter() - t0
         if measured:
             serial_ms += [dt * 1e3] * robots
@@ -182,7 +184,7 @@ def bench_robots(pipe, serial, session, robots: int, steps: int, warmup: int) ->
     zen["mean_batch_size"] = float(np.mean(z_batch))
     return [
         {
-            "mode": "in-process-serial",
+            "mode": other_mode,
             "robots": robots,
             **stats(serial_ms, serial_time, steps * robots),
         },
@@ -204,6 +206,12 @@ def main() -> int:
     )
     p.add_argument(
         "--torch-threads", type=int, default=1, help="torch CPU threads, here and in the server"
+    )
+    p.add_argument(
+        "--compare-geometry-threads",
+        type=int,
+        default=2,
+        help="an in-process row with this many geometry threads beside the default pipeline",
     )
     p.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "serve.json")
     args = p.parse_args()
@@ -238,13 +246,14 @@ def main() -> int:
         ckpt, port, tmp / "server.log", max(args.robots), args.torch_threads, args.batch_window_s
     )
     pipe = CheckpointPipeline.load(ckpt)
-    serial = CheckpointPipeline.load(ckpt)
-    serial.fields.geometry_threads = 1
+    other = CheckpointPipeline.load(ckpt)
+    other.fields.geometry_threads = args.compare_geometry_threads
+    other_mode = f"in-process-{args.compare_geometry_threads}thr"
     load_before = os.getloadavg()
     try:
         with open_session(loopback(port)) as session:
             for r in args.robots:
-                rows += bench_robots(pipe, serial, session, r, args.steps, args.warmup)
+                rows += bench_robots(pipe, other, other_mode, session, r, args.steps, args.warmup)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
@@ -280,6 +289,10 @@ def main() -> int:
         "steps": args.steps,
         "torch_threads": args.torch_threads,
         "pixel_stride": args.pixel_stride,
+        "geometry_threads": {
+            "in-process": pipe.fields.geometry_threads,
+            other_mode: other.fields.geometry_threads,
+        },
         "batch_window_s": args.batch_window_s,
         "host": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "load_average_1m": {"before": load_before[0], "after": load_after[0]},

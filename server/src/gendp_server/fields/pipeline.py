@@ -2,8 +2,9 @@
 
 Per batch of observations: geometry per observation on the CPU (back-projection, crop,
 voxel, robot removal, surface filter, FPS, gripper points), the observations of a batch
-side by side in a thread pool (torch, numpy's sorts and fpsample release the GIL, so a
-batch of several robots uses every core even with one torch thread), then **one** backbone
+side by side in a thread pool on machines with more than 3 CPUs (torch, numpy's sorts and
+fpsample release the GIL, so a batch of several robots can use several cores even with one
+torch thread; on 2 cores it runs one observation after the other), then **one** backbone
 call over every image of the batch, **one** fusion call and one semantic-field call.
 """
 
@@ -46,13 +47,14 @@ _T = TypeVar("_T")
 
 
 def default_geometry_threads() -> int:
-    """Threads for the per-observation geometry of a batch: the CPUs this process may use
-    (at most 8)."""
+    """Threads for the per-observation geometry of a batch: half the CPUs this process may
+    use, at most 8 (on 2 cores: 1, one observation after the other; bench/serve.py there,
+    with the second core busy with other work, measured no gain from 2 threads)."""
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         n = os.cpu_count() or 1
-    return max(1, min(8, n))
+    return max(1, min(8, n // 2))
 
 
 class EmptyPointCloud(ValueError):
