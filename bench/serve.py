@@ -7,7 +7,9 @@ In-process: ``compute_frames`` on the robots' new frames (one batch) + ``predict
 as the server's worker does (the pipeline's default ``geometry_threads``); ``in-process-<N>thr`` is
 the same with the per-observation geometry of a batch in N threads (``--compare-geometry-threads``),
 timed in the same loop over the same frames. Over zenoh: a ``gendp-server serve`` subprocess on loopback;
-in each round every robot (a PolicyClient) publishes a frame and waits for its chunk. Latency = encode + publish -> chunk callback. Throughput
+in each round every robot (a PolicyClient) publishes a frame and waits for its chunk. The robot
+counts are interleaved round by round (not one after the other), so a change in the load of
+a shared machine hits every row alike. Latency = encode + publish -> chunk callback. Throughput
 = chunks per second over all robots. In-process steps and zenoh rounds alternate, so both
 see the same load on a shared machine. Prints a table, writes reports/bench/serve.json.
 """
@@ -115,49 +117,50 @@ class Robot:
             return self.arrived.pop(seq)
 
 
-def bench_robots(
-    pipe, other, other_mode: str, session, robots: int, steps: int, warmup: int
-) -> list[dict]:
-    """Alternate one in-process step and one zenoh round, so both see the same machine load.
+class RobotGroup:
+    """One robot count: its in-process frames (both pipelines), its zenoh robots and what was
+    measured for it."""
 
-    In-process step: fields of the robots' new frames (one batch) + one batched predict.
-    Zenoh round: every robot publishes a frame and waits for its chunk."""
-    hw = pipe.spec.image_size
-    local = [Frames(f"local-{i}", hw, seed=10 * i) for i in range(robots)]
-    prev = pipe.compute_frames([f.next() for f in local])
-    prev_other = other.compute_frames([f.next() for f in local])
-    serial_ms: list[float] = []
-    serial_time = 0.0
-    remote = [Robot(session, f"bench-{robots}-{i}", hw, seed=10 * i) for i in range(robots)]
-    ip_ms: list[float] = []
-    ip_time = 0.0
-    z_ms: list[float] = []
-    z_overhead: list[float] = []
-    z_in_server: list[float] = []
-    z_wire: list[float] = []
-    z_batch: list[float] = []
-    z_time = 0.0
-    for step in tqdm(range(warmup + steps), desc=f"{robots} robot(s)", leave=False):
-        measured = step >= warmup
+    def __init__(self, pipe, other, session, robots: int) -> None:
+        hw = pipe.spec.image_size
+        self.robots = robots
+        self.pipe, self.other = pipe, other
+        self.local = [Frames(f"local-{robots}-{i}", hw, seed=10 * i) for i in range(robots)]
+        self.prev = pipe.compute_frames([f.next() for f in self.local])
+        self.prev_other = other.compute_frames([f.next() for f in self.local])
+        self.remote = [
+            Robot(session, f"bench-{robots}-{i}", hw, seed=10 * i) for i in range(robots)
+        ]
+        self.ms: dict[str, list[float]] = {"in-process": [], "other": [], "zenoh": []}
+        self.time = {"in-process": 0.0, "other": 0.0, "zenoh": 0.0}
+        self.z_overhead: list[float] = []
+        self.z_in_server: list[float] = []
+        self.z_wire: list[float] = []
+        self.z_batch: list[float] = []
+
+    def _in_process(self, which: str, measured: bool) -> None:
+        pipe = self.pipe if which == "in-process" else self.other
+        prev = self.prev if which == "in-process" else self.prev_other
         t0 = time.perf_counter()
-        cur = pipe.compute_frames([f.next() for f in local])
+        cur = pipe.compute_frames([f.next() for f in self.local])
         pipe.predict([[p, c] for p, c in zip(prev, cur)])
-        prev = cur
         dt = time.perf_counter() - t0
+        if which == "in-process":
+            self.prev = cur
+        else:
+            self.prev_other = cur
         if measured:
-            ip_ms += [dt * 1e3] * robots
-            ip_time += dt
-        t0 = time.perf_counter()
-        cur = other.compute_frames([f.next() for f in local])
-        other.predict([[p, c] for p, c in zip(prev_other, cur)])
-        prev_other = cur
-        dt = time.perf_counter() - t0
-        if measured:
-            serial_ms += [dt * 1e3] * robots
-            serial_time += dt
+            self.ms[which] += [dt * 1e3] * self.robots
+            self.time[which] += dt
+
+    def step(self, measured: bool) -> None:
+        """One in-process step of each pipeline and one zenoh round (every robot publishes
+        a frame and waits for its chunk)."""
+        self._in_process("in-process", measured)
+        self._in_process("other", measured)
         t_round = time.perf_counter()
         sent = []
-        for r in remote:
+        for r in self.remote:
             obs = r.frames.next()
             t_pub = time.perf_counter()
             r.client.publish(obs)
@@ -166,31 +169,52 @@ def bench_robots(
             t_arr, chunk = r.wait(seq)
             if measured:
                 lat = (t_arr - t_pub) * 1e3
-                z_ms.append(lat)
+                self.ms["zenoh"].append(lat)
                 compute = chunk.timings["fields"] + chunk.timings["policy"]
-                z_overhead.append(lat - compute)
-                z_in_server.append(chunk.timings["server_total"] - compute)
-                z_wire.append(lat - chunk.timings["server_total"])
-                z_batch.append(chunk.timings.get("batch_size", 1.0))
+                self.z_overhead.append(lat - compute)
+                self.z_in_server.append(chunk.timings["server_total"] - compute)
+                self.z_wire.append(lat - chunk.timings["server_total"])
+                self.z_batch.append(chunk.timings.get("batch_size", 1.0))
         if measured:
-            z_time += time.perf_counter() - t_round
-    for r in remote:
-        r.client.close()
-    zen = stats(z_ms, z_time, len(z_ms))
-    zen["overhead_median_ms"] = float(np.median(z_overhead))
-    zen["overhead_p90_ms"] = float(np.percentile(z_overhead, 90))
-    zen["server_side_overhead_median_ms"] = float(np.median(z_in_server))
-    zen["client_and_wire_median_ms"] = float(np.median(z_wire))
-    zen["mean_batch_size"] = float(np.mean(z_batch))
-    return [
-        {
-            "mode": other_mode,
-            "robots": robots,
-            **stats(serial_ms, serial_time, steps * robots),
-        },
-        {"mode": "in-process", "robots": robots, **stats(ip_ms, ip_time, steps * robots)},
-        {"mode": "zenoh", "robots": robots, **zen},
-    ]
+            self.time["zenoh"] += time.perf_counter() - t_round
+
+    def rows(self, other_mode: str) -> list[dict]:
+        for r in self.remote:
+            r.client.close()
+        n = len(self.ms["in-process"])
+        zen = stats(self.ms["zenoh"], self.time["zenoh"], len(self.ms["zenoh"]))
+        zen["overhead_median_ms"] = float(np.median(self.z_overhead))
+        zen["overhead_p90_ms"] = float(np.percentile(self.z_overhead, 90))
+        zen["server_side_overhead_median_ms"] = float(np.median(self.z_in_server))
+        zen["client_and_wire_median_ms"] = float(np.median(self.z_wire))
+        zen["mean_batch_size"] = float(np.mean(self.z_batch))
+        return [
+            {
+                "mode": other_mode,
+                "robots": self.robots,
+                **stats(self.ms["other"], self.time["other"], n),
+            },
+            {
+                "mode": "in-process",
+                "robots": self.robots,
+                **stats(self.ms["in-process"], self.time["in-process"], n),
+            },
+            {"mode": "zenoh", "robots": self.robots, **zen},
+        ]
+
+
+def bench_robots(
+    pipe, other, other_mode: str, session, counts: list[int], steps: int, warmup: int
+) -> list[dict]:
+    """Every robot count in one loop: each round runs one step of every count (in turn,
+    the order rotating every round), so every row sees the same machine load; within a
+    count, the default pipeline, the other one and the zenoh round alternate."""
+    groups = [RobotGroup(pipe, other, session, r) for r in counts]
+    for step in tqdm(range(warmup + steps), desc=f"robots {counts}", leave=False):
+        k = step % len(groups)
+        for g in groups[k:] + groups[:k]:
+            g.step(step >= warmup)
+    return [row for g in groups for row in g.rows(other_mode)]
 
 
 def main() -> int:
@@ -252,8 +276,9 @@ def main() -> int:
     load_before = os.getloadavg()
     try:
         with open_session(loopback(port)) as session:
-            for r in args.robots:
-                rows += bench_robots(pipe, other, other_mode, session, r, args.steps, args.warmup)
+            rows += bench_robots(
+                pipe, other, other_mode, session, args.robots, args.steps, args.warmup
+            )
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
