@@ -87,9 +87,18 @@ class FrameSource:
         return obs
 
 
-def stream_frames(clients: list[tuple[Any, FrameSource]], seconds: float, hz: float = 30.0):
-    """Publish a frame per (client, source) every 1/hz s for ``seconds``.
+def stream_frames(
+    clients: list[tuple[Any, FrameSource]],
+    seconds: float,
+    hz: float = 30.0,
+    until: Callable[[], bool] | None = None,
+    max_seconds: float = 60.0,
+):
+    """Publish a frame per (client, source) every 1/hz s for ``seconds``; with ``until``,
+    go on past ``seconds`` until it is true (at most ``max_seconds`` in all).
 
+    ``until`` keeps a test about *what* comes back independent of how fast a loaded box
+    serves it: a quiet machine stops at ``seconds``, a busy one streams a little longer.
     Works with any client that has ``robot_id`` and ``publish`` (zenoh or gRPC); returns
     the seqs sent per robot.
     """
@@ -97,7 +106,8 @@ def stream_frames(clients: list[tuple[Any, FrameSource]], seconds: float, hz: fl
     period = 1.0 / hz
     t_next = time.monotonic()
     end = t_next + seconds
-    while time.monotonic() < end:
+    hard_end = t_next + max(seconds, max_seconds)
+    while (now := time.monotonic()) < end or (until is not None and now < hard_end and not until()):
         for client, source in clients:
             obs = source.next()
             client.publish(obs)

@@ -452,6 +452,9 @@ def test_one_unservable_robot_in_a_batch_of_ten_costs_only_itself(overflow_serve
 
 
 # ------------------------------------------------------------------ the flood
+WINDOW_S = 6.0
+
+
 def _chunks_in(client_chunks: list[float], t0: float, t1: float) -> int:
     return sum(1 for t in client_chunks if t0 <= t < t1)
 
@@ -481,13 +484,16 @@ def test_a_flood_of_300_robot_ids_leaves_a_10hz_robot_its_chunks(capped_server) 
         streamer = threading.Thread(target=stream)
         streamer.start()
         time.sleep(2.0)  # settle
+        # Windows of 6 s: the flood costs the legit robot a fixed stretch (the intake of 300
+        # frames, then at most max_obs_age_s of flood frames served), which in a 4 s window
+        # is close to the 20% margin on a loaded box.
         t_control = time.monotonic()
-        time.sleep(4.0)
+        time.sleep(WINDOW_S)
         t_flood = time.monotonic()
         for f in flood:  # fresh frames, as fast as this process can send them
             session.put(KEYS.obs(f.robot_id), encode(f.next()))
         flood_s = time.monotonic() - t_flood
-        time.sleep(4.0 - (time.monotonic() - t_flood))
+        time.sleep(max(0.0, WINDOW_S - (time.monotonic() - t_flood)))
         t_end = time.monotonic()
         stop.set()
         streamer.join(5)
@@ -496,9 +502,9 @@ def test_a_flood_of_300_robot_ids_leaves_a_10hz_robot_its_chunks(capped_server) 
         legit.close()
     control = _chunks_in(arrivals, t_control, t_flood)
     during = _chunks_in(arrivals, t_flood, t_end)
-    print(f"legit chunks: {control} in 4 s before the flood, {during} in 4 s from its start "
+    print(f"legit chunks: {control} in {WINDOW_S} s before the flood, {during} from its start "
           f"(flood sent in {flood_s:.2f} s)")  # fmt: skip
-    assert control >= 10, control
+    assert control >= 15, control
     assert during >= 0.8 * control, (control, during, flood_s)
     codes = {e.code for e in flood_errors if e.robot_id.startswith("flood-")}
     assert "resource_exhausted" in codes  # beyond 32 tracked robots

@@ -57,7 +57,8 @@ def test_stream_at_30hz_gets_chunks_with_increasing_times(server: ServerProcess)
         assert info.cameras == [f"camera_{i}" for i in range(4)]
         assert tuple(info.image_size) == (120, 160)
         source = FrameSource("arm-a")
-        sent = stream_frames([(client, source)], seconds=4.0)
+        # 4 s at 30 Hz; a loaded box streams on until it has answered 30 frames
+        sent = stream_frames([(client, source)], seconds=4.0, until=lambda: len(col.chunks) >= 30)
         time.sleep(1.0)  # the last chunks
         client.close()
     assert all(e.code == "stale" for e in col.errors), col.errors  # waited > max age
@@ -92,7 +93,11 @@ def test_two_robots_each_get_their_own_chunks(server: ServerProcess) -> None:
         for c in clients:
             c.connect(timeout_s=15)
         sources = [FrameSource(r, episode_id=f"ep-{r}", seed=7) for r in cols]
-        sent = stream_frames(list(zip(clients, sources)), seconds=3.0)
+        sent = stream_frames(
+            list(zip(clients, sources)),
+            seconds=3.0,
+            until=lambda: all(len(c.chunks) >= 5 for c in cols.values()),
+        )
         time.sleep(1.0)
         for c in clients:
             c.close()

@@ -131,6 +131,31 @@ def test_robot_cap_refuses_new_ids_until_one_expires(spec) -> None:
     assert isinstance(_admit(intake, encode(FrameSource("c").next()), "c"), Admitted)
 
 
+def test_a_new_robot_beyond_the_cap_is_refused_before_its_frame_is_decoded(spec) -> None:
+    """A flood of new ids must cost the served robots little: no decode for a refused id."""
+    intake = _intake(spec, max_robots=1)
+    decoded: list[str] = []
+
+    def counting_decode(payload: bytes, max_bytes: int) -> Observation:
+        obs = _zenoh_decode(payload, max_bytes)
+        decoded.append(obs.robot_id)
+        return obs
+
+    assert isinstance(
+        intake.admit(encode(FrameSource("a").next()), "a", counting_decode, "stream", "zenoh"),
+        Admitted,
+    )
+    err = intake.admit(encode(FrameSource("b").next()), "b", counting_decode, "stream", "zenoh")
+    assert isinstance(err, Error) and (err.code, err.robot_id) == (RESOURCE_EXHAUSTED, "b")
+    assert decoded == ["a"]
+    # a robot the server tracks is still decoded and served
+    assert isinstance(
+        intake.admit(encode(FrameSource("a").next()), "a", counting_decode, "stream", "zenoh"),
+        Admitted,
+    )
+    assert intake.metrics.counters()["frames_rejected_resource_exhausted"] == 1
+
+
 def test_history_is_flat_over_1000_frames_after_a_future_stamped_one(spec) -> None:
     """A frame stamped +1 h (skew check off, as with a clock stepping back) pinned the ring:
     it was trimmed from the front only, relative to the newest capture time."""

@@ -223,6 +223,11 @@ class Intake:
                 f"{len(payload)} bytes exceed the limit of {lim.max_message_bytes}",
                 TOO_LARGE,
             )
+        if transport_robot is not None and _valid(transport_robot):
+            # A new robot beyond max_robots is refused before its frame is decoded, so a
+            # flood of new ids costs the robots already served next to nothing (its seq
+            # stays unknown: reading it would mean decoding the frame).
+            self.registry.check_room(transport_robot)
         obs = decoder(payload, lim.max_message_bytes)
         try:
             if call_check is not None:  # the caller's identity first: who may send this

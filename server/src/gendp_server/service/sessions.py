@@ -209,17 +209,27 @@ class SessionRegistry:
                 del kept[:drop]
             session.ring = deque(kept)
 
+    def check_room(self, robot_id: str) -> None:
+        """ProtocolError ``resource_exhausted`` when ``robot_id`` has no session and the
+        registry holds ``max_robots`` already. Cheap (no lock: a hint for the intake to
+        refuse a flood before decoding it; :meth:`receive` checks again under the lock)."""
+        if (
+            self.max_robots is not None
+            and robot_id not in self.sessions
+            and len(self.sessions) >= self.max_robots
+        ):
+            raise ProtocolError(
+                "robot_id",
+                f"the server already tracks {self.max_robots} robots (max_robots); "
+                "try again when an idle one has expired",
+                RESOURCE_EXHAUSTED,
+            )
+
     def _session_for(self, obs: Observation, now_ns: int) -> tuple[RobotSession, bool]:
         session = self.sessions.get(obs.robot_id)
         new_episode = False
         if session is None:
-            if self.max_robots is not None and len(self.sessions) >= self.max_robots:
-                raise ProtocolError(
-                    "robot_id",
-                    f"the server already tracks {self.max_robots} robots (max_robots); "
-                    "try again when an idle one has expired",
-                    RESOURCE_EXHAUSTED,
-                )
+            self.check_room(obs.robot_id)
             session = RobotSession(obs.robot_id, obs.episode_id)
             self.sessions[obs.robot_id] = session
             new_episode = True
