@@ -203,18 +203,24 @@ def wait_ready(proc: subprocess.Popen, log_path: Path, timeout_s: float) -> dict
     raise SystemExit(f"[demo] the server was not ready within {timeout_s:.0f} s; see {log_path}")
 
 
+def _metrics_text(metrics_port: int | None) -> str:
+    """The server's Prometheus page ("" when it has none or does not answer)."""
+    if not metrics_port:
+        return ""
+    try:
+        url = f"http://127.0.0.1:{metrics_port}/metrics"
+        return urllib.request.urlopen(url, timeout=5).read().decode()
+    except OSError:
+        return ""
+
+
 def scrape_latency(metrics_port: int | None) -> dict[str, dict[str, float]]:
     """Mean and count per stage from the server's Prometheus histograms."""
-    if not metrics_port:
-        return {}
-    try:
-        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read()
-    except OSError:
-        return {}
+    text = _metrics_text(metrics_port)
     sums: dict[str, float] = {}
     counts: dict[str, float] = {}
     pat = re.compile(r"^(\w+?)_(sum|count)\{([^}]*)\}\s+([0-9.eE+-]+)$")
-    for line in text.decode().splitlines():
+    for line in text.splitlines():
         m = pat.match(line)
         if not m or "latency" not in m.group(1) and "seconds" not in m.group(1):
             continue
@@ -230,17 +236,12 @@ def scrape_latency(metrics_port: int | None) -> dict[str, dict[str, float]]:
 
 def scrape_counts(metrics_port: int | None) -> dict[str, float]:
     """Frames received and chunks sent per mode (``request`` = infer answers, ``stream``)."""
-    if not metrics_port:
-        return {}
-    try:
-        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read()
-    except OSError:
-        return {}
+    text = _metrics_text(metrics_port)
     out: dict[str, float] = {}
     pat = re.compile(
         r"^gendp_(frames_received|chunks_published)_total(\{[^}]*\})?\s+([0-9.eE+-]+)$"
     )
-    for line in text.decode().splitlines():
+    for line in text.splitlines():
         m = pat.match(line)
         if m:
             mode = re.search(r'mode="([^"]*)"', m.group(2) or "")

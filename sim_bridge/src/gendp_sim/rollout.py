@@ -198,11 +198,7 @@ def run_policy_rollout(
             if steps >= limit:
                 break
             action = scheduler.action_at(t_wall + round(k * CONTROL_DT * 1e9))
-            if action is None:
-                holds += 1
-                _hold_step(env)
-            else:
-                env.step(action, info.action_space)
+            holds += _step_or_hold(env, action, info.action_space)
             steps += 1
             checks.update(steps)
             if checks.may_end:
@@ -238,6 +234,15 @@ def _hold_step(env: SimEnv) -> None:
     """One control step holding every arm's current targets."""
     env.cell.settle(SUBSTEPS)
     env.cell.step_count += 1
+
+
+def _step_or_hold(env: SimEnv, action: np.ndarray | None, action_space: str) -> int:
+    """One control step: the scheduler's action, or a hold when it has none (returns 1)."""
+    if action is None:
+        _hold_step(env)
+        return 1
+    env.step(action, action_space)
+    return 0
 
 
 @dataclass
@@ -347,12 +352,7 @@ def run_async_policy_rollout(
                 stats.observations += 1
                 if record_every and (steps // obs_steps) % record_every == 0:
                     frames.append(mosaic(obs))
-            action = scheduler.action_at(sim_ns(steps))
-            if action is None:
-                holds += 1
-                _hold_step(env)
-            else:
-                env.step(action, info.action_space)
+            holds += _step_or_hold(env, scheduler.action_at(sim_ns(steps)), info.action_space)
             steps += 1
             checks.update(steps)
             ended_early = checks.may_end
