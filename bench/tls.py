@@ -107,20 +107,26 @@ def grpc_responder(transport: str, port: int, certs: Path) -> None:
     server.stop(1).wait(2)
 
 
+def start_responder(transport: str, port: int, certs: Path) -> subprocess.Popen:
+    """This script as an echo responder process on ``transport``, once it says READY."""
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--responder", transport, "--port", str(port)]
+        + ["--certs", str(certs)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    if proc.stdout.readline().strip() != "READY":
+        raise RuntimeError(f"{transport} responder did not start")
+    return proc
+
+
 class GrpcEchoLink:
     """A gRPC echo server process and a channel to it (plain or mutual TLS)."""
 
     def __init__(self, transport: str, port: int, certs: Path) -> None:
         self.transport = transport
-        self.proc = subprocess.Popen(
-            [sys.executable, __file__, "--responder", transport, "--port", str(port)]
-            + ["--certs", str(certs)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        if self.proc.stdout.readline().strip() != "READY":
-            raise RuntimeError(f"{transport} responder did not start")
+        self.proc = start_responder(transport, port, certs)
         target, opts = f"127.0.0.1:{port}", channel_options(GRPC_MAX_BYTES)
         if transport == "grpcs":
             me = certs / f"robot-{ROBOT}"
@@ -160,15 +166,7 @@ class EchoLink:
 
     def __init__(self, transport: str, port: int, certs: Path) -> None:
         self.transport = transport
-        self.proc = subprocess.Popen(
-            [sys.executable, __file__, "--responder", transport, "--port", str(port)]
-            + ["--certs", str(certs)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        if self.proc.stdout.readline().strip() != "READY":
-            raise RuntimeError(f"{transport} responder did not start")
+        self.proc = start_responder(transport, port, certs)
         self.arrived = threading.Event()
         self.session = open_session(session_config(transport, port, False, certs))
         self.sub = self.session.declare_subscriber(ECHO_KEY, lambda _smp: self.arrived.set())
