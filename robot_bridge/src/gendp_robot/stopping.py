@@ -134,7 +134,8 @@ class StopSequence:
         self.torque_disabled = True
         return True
 
-    def _write(self, command: np.ndarray) -> None:
+    def write(self, command: np.ndarray) -> None:
+        """Write the puppets' goal positions; a bus error is counted as a refusal, not raised."""
         try:
             self.rig.write_puppets(command)
         except DynamixelError as e:
@@ -154,12 +155,12 @@ class StopSequence:
             self._plan(command)
         self.refusals.hold("estop")
         if (t_ns - self.started_ns) * 1e-9 < self.estop.hold_s:
-            self._write(command)
+            self.write(command)
             return command, True
         target = self._waypoints[0]
         delta = np.clip(target - command, -self.step_rad, self.step_rad)
         command = command + delta
-        self._write(command)
+        self.write(command)
         if np.abs(target - command).max() >= 1e-9:
             return command, True
         if len(self._waypoints) > 1:

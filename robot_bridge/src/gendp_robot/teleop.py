@@ -200,12 +200,6 @@ class TeleopRecorder:
         return True
 
     # --------------------------------------------------------------- loop
-    def _write(self, command: np.ndarray) -> None:
-        try:
-            self.rig.write_puppets(command)
-        except DynamixelError as e:
-            self.refusals.refuse("bus_error", str(e))
-
     def _towards(self, command: np.ndarray, target: np.ndarray) -> np.ndarray:
         """One bounded step of the 6 joints per arm toward ``target`` (grippers stay)."""
         delta = np.clip(target - command, -self._start_step, self._start_step)
@@ -216,7 +210,7 @@ class TeleopRecorder:
         """Puppets and leaders (torque on) to the start pose; then the leaders go limp."""
         if self._leader_command is None:
             if leader is None:
-                self._write(self._command)
+                self.stopper.write(self._command)
                 return True
             self.rig.set_leader_torque(True)
             self._leader_command = leader.copy()
@@ -229,7 +223,7 @@ class TeleopRecorder:
             :, GRIPPER
         ]
         self._leader_command = self._towards(self._leader_command, lead_target)
-        self._write(self._command)
+        self.stopper.write(self._command)
         try:
             self.rig.write_leaders(self._leader_command)
         except DynamixelError as e:
@@ -276,10 +270,10 @@ class TeleopRecorder:
         if self.phase == "start_pose":
             return self._start_pose_tick(leader)
         if leader is None or puppet is None:
-            self._write(self._command)  # a missed reading: hold the last command
+            self.stopper.write(self._command)  # a missed reading: hold the last command
             return True
         if self.phase == "wait_grip":
-            self._write(self._command)
+            self.stopper.write(self._command)
             if np.all(
                 leader.reshape(-1, ARM_DIM)[:, GRIPPER] < self.config.control.teleop_grip_to_start
             ):
@@ -290,7 +284,7 @@ class TeleopRecorder:
         for reason in result.clamped:
             self.refusals.clamp(reason, f"teleop tick {k}")
         self._command = result.command
-        self._write(self._command)
+        self.stopper.write(self._command)
         if self._episode is not None and t_ns >= self._next_record_ns:
             problem = self._check_grippers(leader)
             if problem is not None:
