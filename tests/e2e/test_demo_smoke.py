@@ -9,9 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# About 4 min alone on 2 cores; a box with both cores busy can take three times that.
+@pytest.mark.timeout(1800)
 def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     cmd = [
@@ -21,7 +25,7 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         "--num-points", "128", "--gripper-points", "16", "--workers", "1",
         "--async-episodes", "1", "--out", str(out),
     ]  # fmt: skip
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1700)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["tables"]) == {"seen", "unseen"}

@@ -88,7 +88,7 @@ def test_run_command_with_fake_hardware(server: ServerProcess, tmp_path: Path, c
     cfg.dump(path)
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGUSR1)}
     try:
-        assert cli.main(["--config", str(path), "--fake", "run", "--duration", "4"]) == 0
+        assert cli.main(["--config", str(path), "--fake", "run", "--duration", "10"]) == 0
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
