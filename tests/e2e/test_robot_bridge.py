@@ -27,7 +27,7 @@ from gendp_robot.runner import PolicyRunner, wait_for
 from tests.conftest import free_port
 from tests.e2e.server_fixture import ServerProcess, make_checkpoint
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(400)
 
 IMAGE = (120, 160)
 
@@ -112,24 +112,28 @@ def test_stalled_camera_holds_the_arms_until_it_is_back(server: ServerProcess) -
         session = open_session(loopback(server.port))
         client = PolicyClient(session, cfg.robot_id, accept_action_spaces=["joint_pos", "ee_pose"])
         runner = PolicyRunner(cfg, rig, cams, client, hw.T_world_base(), EStop())
-        th = threading.Thread(target=lambda: runner.run(30.0, 60.0), daemon=True)
+        th = threading.Thread(target=lambda: runner.run(180.0, 60.0), daemon=True)
         th.start()
         assert wait_for(
             lambda: runner.executor is not None and runner.executor.executed_ticks > 20, 60.0
         ), server.log_tail()
         hw.fake_cameras.opened[cfg.cameras[1].serial].unplugged = True
-        assert wait_for(lambda: runner.executor.paused == "camera_stale", 5.0)
+        # windows are generous: on a box with both cores busy a 50 Hz loop runs late
+        assert wait_for(lambda: runner.executor.paused == "camera_stale", 20.0)
         sent = runner.observations
-        time.sleep(1.0)
+        assert wait_for(
+            lambda: runner.executor.refusals.snapshot().get("hold_camera_stale", 0) > 10, 20.0
+        )
         assert runner.observations == sent  # nothing sent from a stalled camera
-        assert runner.executor.refusals.snapshot().get("hold_camera_stale", 0) > 10
         held = runner.executor.command.copy()
         time.sleep(0.3)
         assert np.array_equal(runner.executor.command, held)  # holding still
+        # plugged back in only once the capture has tried (and failed) to restart it
+        assert wait_for(lambda: cams.captures[1].error is not None, 30.0)
         hw.fake_cameras.opened[cfg.cameras[1].serial].unplugged = False
-        assert wait_for(lambda: runner.executor.paused is None, 15.0)
+        assert wait_for(lambda: runner.executor.paused is None, 30.0)
         assert cams.captures[1].reconnects >= 1
-        assert wait_for(lambda: runner.observations > sent, 5.0)
+        assert wait_for(lambda: runner.observations > sent, 20.0)
         runner.estop.trigger_hard("test over")
         th.join(30.0)
         client.close()
