@@ -2,8 +2,9 @@
 
 Exact: interval back-projection + crop, sort-based voxel downsample, lean surface
 distance. Equivalent within a stated tolerance: the surface filter over strided subsets
-(``surface_filter_oversample``) - every point it keeps is one the exact filter keeps, and
-FPS over them covers the exact filter's surface points about as well as FPS over all.
+and the coarse pixel grid (``surface_filter_oversample``) - every point it keeps is one
+the exact filter keeps, and FPS over them covers the exact filter's surface points about
+as well as FPS over all.
 """
 
 from __future__ import annotations
@@ -106,8 +107,17 @@ def coverage_radius(cloud: np.ndarray, sample: np.ndarray) -> float:
     return worst
 
 
-@pytest.mark.parametrize("k", [64, 300])
-def test_strided_surface_filter_is_equivalent_to_filtering_every_point(scene_obs, k) -> None:
+def surface_points_of_every_pixel(k: int, obs) -> np.ndarray:
+    """Every cropped pixel's point that the exact surface filter keeps, no voxel step, in
+    back-projection order (the set any coarse grid's kept points come from)."""
+    pipe = FieldsPipeline(
+        FieldsConfig(num_points=k, surface_filter_oversample=None, voxel_size_m=0.0)
+    )
+    return pipe.scene_points(obs, pipe._views(obs, np.eye(4)), np.eye(4), k)
+
+
+@pytest.mark.parametrize(("k", "skip"), [(64, 2), (300, 1)])
+def test_strided_surface_filter_is_equivalent_to_filtering_every_point(scene_obs, k, skip) -> None:
     exact = FieldsPipeline(FieldsConfig(num_points=k, surface_filter_oversample=None))
     fast = FieldsPipeline(FieldsConfig(num_points=k))  # default oversampling: 16
     assert fast.config.surface_filter_oversample == 16
@@ -115,11 +125,15 @@ def test_strided_surface_filter_is_equivalent_to_filtering_every_point(scene_obs
     ref_cloud = old_scene_points(exact, scene_obs)
     # no oversampling: the very points (and order) of the previous code
     np.testing.assert_array_equal(exact.scene_points(scene_obs, views, np.eye(4), k), ref_cloud)
+    cams = [c.T_world_camera for c in scene_obs.cameras]
+    assert fast._pixel_skip(scene_obs, views, cams, 16 * k) == skip, "test setup: the grid"
     sub = fast.scene_points(scene_obs, views, np.eye(4), k)
     assert len(ref_cloud) > 2 * 16 * k, "test setup: the subsets must be used"
     assert 16 * k <= len(sub) < len(ref_cloud)
-    # every kept point is a point the exact filter keeps, in the same order
-    ref_index = {p.tobytes(): i for i, p in enumerate(ref_cloud)}
+    # every kept point is a surface point the exact filter keeps, in the same order: one
+    # of the voxelized set on the full grid, one of every pixel's points on a coarse grid
+    pool = ref_cloud if skip == 1 else surface_points_of_every_pixel(k, scene_obs)
+    ref_index = {p.tobytes(): i for i, p in enumerate(pool)}
     order = [ref_index.get(p.tobytes(), -1) for p in sub]
     assert min(order) >= 0 and order == sorted(order)
     # FPS over the subsample covers every exact surface point within 1.5x (+ 1 mm) of
@@ -130,6 +144,24 @@ def test_strided_surface_filter_is_equivalent_to_filtering_every_point(scene_obs
     assert r_new <= 1.5 * r_ref + 1e-3, (r_new, r_ref)
     # the subsample is spread like the full set (a uniform subsample, not one corner)
     np.testing.assert_allclose(sub.mean(0), ref_cloud.mean(0), atol=5e-3)
+
+
+def test_coarse_pixel_grid_falls_back_to_every_pixel() -> None:
+    """The coarse grid holds enough depth in the box but the surface filter keeps too few
+    of it (depth maps that disagree): every pixel is back-projected again, and the result
+    is the full grid's."""
+    from gendp_protocols.synthetic import synthetic_observation
+
+    obs = synthetic_observation(4, 480, 640, seed=3)  # random depth: few surface points
+    fast = FieldsPipeline(FieldsConfig(num_points=64))
+    views = fast._views(obs, np.eye(4))
+    cams = [c.T_world_camera for c in obs.cameras]
+    skip = fast._pixel_skip(obs, views, cams, 16 * 64)
+    assert skip > 1, "test setup: a coarse grid is chosen"
+    coarse = fast._filtered_points(obs, views, np.eye(4), cams, skip, 16 * 64)
+    assert len(coarse) < 16 * 64, "test setup: the coarse grid keeps too few"
+    full = fast._filtered_points(obs, views, np.eye(4), cams, 1, 16 * 64)
+    np.testing.assert_array_equal(fast.scene_points(obs, views, np.eye(4), 64), full)
 
 
 def test_strided_surface_filter_falls_back_to_every_point() -> None:

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 if TYPE_CHECKING:
     from gendp_server.fields.references import ReferenceDescriptors
 
-FIELDS_CODE_VERSION = "1"
+FIELDS_CODE_VERSION = "2"
 """Bump when a change in this package changes the numbers it produces."""
 
 
@@ -91,7 +91,10 @@ class FieldsConfig(_Strict):
     voxelized cloud until it has kept this many times ``num_points`` surface points (FPS
     then samples from those, a uniform subsample of all surface points); None runs it on
     every point (the reference behaviour, and what any value falls back to when the
-    cloud holds fewer surface points than that).
+    cloud holds fewer surface points than that). With it, the back-projection also uses
+    only every s-th pixel (s = 2, 4 or 8, on top of ``pixel_stride``) when that coarser
+    grid still holds 4x the target inside the box; when the filter keeps fewer than the
+    target there, every pixel is used again.
     mu_m: fusion truncation (D3Fields/GenDP: 0.02 m).
     normalization: ``count`` divides the weighted sum by the number of valid views
     (GenDP); ``weight_sum`` by the sum of the weights.

@@ -43,6 +43,12 @@ GATHER_MIN_CHANNELS = 16
 is 8x faster with the gather-sum)."""
 
 
+MAX_PIXEL_SKIP = 8
+"""The coarsest extra pixel stride the surface-filter oversampling may back-project at."""
+PIXEL_SKIP_MARGIN = 4
+"""The coarse grid must hold this many times the surface filter's target in the box (room
+for voxel merges, robot points and off-surface points; below it, the next finer grid)."""
+
 _T = TypeVar("_T")
 
 
@@ -222,21 +228,77 @@ class FieldsPipeline:
         """Back-project, crop, voxel-downsample, drop robot points, keep surface points.
 
         ``needed``: how many points FPS will pick (the surface filter's oversampling is
-        relative to it; None filters every point). Returns (N, 3) float32 in the output
-        frame (before FPS).
+        relative to it; None filters every point). With a target (``needed`` x
+        ``surface_filter_oversample``) the points come from the coarsest pixel grid that
+        still holds enough of them (:meth:`_pixel_skip`); when the filter keeps fewer than
+        the target there, every pixel is back-projected again (the exact path). Returns
+        (N, 3) float32 in the output frame (before FPS).
         """
         cfg = self.config
+        over = cfg.surface_filter_oversample
+        target = (
+            None
+            if cfg.surface_threshold_m is None or over is None or needed is None
+            else over * needed
+        )
+        cams = [T_frame_world @ cam.T_world_camera.astype(np.float64) for cam in obs.cameras]
+        skip = self._pixel_skip(obs, views, cams, target)
+        pts = self._filtered_points(obs, views, T_frame_world, cams, skip, target)
+        if skip > 1 and len(pts) < (target or 0):
+            # fewer surface points on the coarse grid than planned: every pixel (exact)
+            pts = self._filtered_points(obs, views, T_frame_world, cams, 1, target)
+        if len(pts) == 0:
+            raise EmptyPointCloud(
+                f"workspace: no depth point of observation {obs.robot_id}/{obs.seq} is inside "
+                f"the workspace box {cfg.workspace.model_dump()} after the filters; check "
+                "the camera poses (T_world_camera), depth units and FieldsConfig.workspace"
+            )
+        return pts
+
+    def _box_depths(self, cam, T_fc: np.ndarray, stride: int):
+        H, W = cam.image_size
+        with self._rays_lock:
+            return self._rays.box_depths(cam.K, T_fc, H, W, stride, self._lo, self._hi)
+
+    def _pixel_skip(
+        self, obs: Observation, views: _Views, cams: list[np.ndarray], target: int | None
+    ) -> int:
+        """The coarsest pixel grid (every s-th pixel on top of ``pixel_stride``, s in 8, 4,
+        2, 1) on which the workspace box still holds :data:`PIXEL_SKIP_MARGIN` x ``target``
+        depth points, counted on the 8-times coarser grid (two comparisons per 64 pixels).
+        1 without a target (the exact path)."""
+        if target is None:
+            return 1
+        stride = self.config.pixel_stride * MAX_PIXEL_SKIP
+        n8 = 0
+        for v, (cam, T_fc) in enumerate(zip(obs.cameras, cams)):
+            _, _, d_min, d_max = self._box_depths(cam, T_fc, stride)
+            d = views.depth[v][::stride, ::stride]
+            n8 += int(((d >= d_min) & (d <= d_max)).sum())
+        skip = MAX_PIXEL_SKIP
+        while skip > 1 and n8 * (MAX_PIXEL_SKIP // skip) ** 2 < PIXEL_SKIP_MARGIN * target:
+            skip //= 2
+        return skip
+
+    def _filtered_points(
+        self,
+        obs: Observation,
+        views: _Views,
+        T_frame_world: np.ndarray,
+        cams: list[np.ndarray],
+        skip: int,
+        target: int | None,
+    ) -> np.ndarray:
+        """Back-project every ``pixel_stride * skip``-th pixel, crop, voxel-downsample,
+        drop robot points, keep surface points (``target``: see :meth:`_surface_points`)."""
+        cfg = self.config
+        stride = cfg.pixel_stride * skip
         clouds = []
-        for v, cam in enumerate(obs.cameras):
-            T_fc = T_frame_world @ cam.T_world_camera.astype(np.float64)
-            H, W = cam.image_size
-            with self._rays_lock:
-                rays, origin, d_min, d_max = self._rays.box_depths(
-                    cam.K, T_fc, H, W, cfg.pixel_stride, self._lo, self._hi
-                )
+        for v, (cam, T_fc) in enumerate(zip(obs.cameras, cams)):
+            rays, origin, d_min, d_max = self._box_depths(cam, T_fc, stride)
             clouds.append(
                 geometry.backproject_and_crop_interval(
-                    views.depth[v], rays, origin, d_min, d_max, self._lo, self._hi, cfg.pixel_stride
+                    views.depth[v], rays, origin, d_min, d_max, self._lo, self._hi, stride
                 )
             )
         pts = torch.cat(clouds).cpu().numpy()
@@ -248,15 +310,7 @@ class FieldsPipeline:
             )
             pts = pts[~robot_points.robot_points_mask(pts, rob, cfg.remove_robot_radius_m)]
         if cfg.surface_threshold_m is not None and len(pts):
-            over = cfg.surface_filter_oversample
-            target = None if over is None or needed is None else over * needed
             pts = pts[self._surface_points(pts, views, target)]
-        if len(pts) == 0:
-            raise EmptyPointCloud(
-                f"workspace: no depth point of observation {obs.robot_id}/{obs.seq} is inside "
-                f"the workspace box {cfg.workspace.model_dump()} after the filters; check "
-                "the camera poses (T_world_camera), depth units and FieldsConfig.workspace"
-            )
         return pts
 
     def _surface_points(self, pts: np.ndarray, views: _Views, target: int | None) -> np.ndarray:
