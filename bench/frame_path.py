@@ -41,7 +41,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 ROOT = Path(__file__).resolve().parent.parent
 
-from serve import Frames  # noqa: E402
+from serve import SCENES, Frames  # noqa: E402
 
 
 def voxel_downsample_unique(points: np.ndarray, voxel_size: float, origin: np.ndarray):
@@ -159,6 +159,9 @@ def main() -> int:
     p.add_argument("--runs", type=int, default=30)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--preset", default="tiny")
+    p.add_argument(
+        "--scene", nargs="+", default=list(SCENES), choices=SCENES, help="see serve.SCENES"
+    )
     p.add_argument("--torch-threads", type=int, default=1)
     p.add_argument("--profile", type=Path, default=None, help="write a pyinstrument text tree")
     p.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "frame_path.json")
@@ -168,16 +171,16 @@ def main() -> int:
     load_before = os.getloadavg()
     rows = []
     profiles = []
-    for spec in args.image:
+    for spec, scene in [(i, s) for i in args.image for s in args.scene]:
         hw = tuple(int(v) for v in spec.lower().split("x"))
         pipes = pipelines(hw, args.preset, tmp)
-        frames = Frames("bench", hw, seed=0)
+        frames = Frames("bench", hw, seed=0, scene=scene)
         steppers = {k: Stepper(pl, frames) for k, pl in pipes.items()}
         probe = frames.next()
         same = np.array_equal(
             *(pipes[k].compute_frames([probe])[0].points for k in ("exact", "previous"))
         )
-        print(f"{hw[0]}x{hw[1]}: exact and previous give the same points: {same}")
+        print(f"{hw[0]}x{hw[1]} {scene}: exact and previous give the same points: {same}")
         wall: dict[str, list[float]] = {k: [] for k in pipes}
         cpu: dict[str, list[float]] = {k: [] for k in pipes}
         stages: dict[str, dict[str, list[float]]] = {k: {} for k in pipes}
@@ -202,13 +205,14 @@ def main() -> int:
                     steppers["default"].step(frames.next())
                 prof.stop()
                 profiles.append(
-                    f"# {hw[0]}x{hw[1]}, {args.runs} default steps\n"
+                    f"# {hw[0]}x{hw[1]} {scene} scene, {args.runs} default steps\n"
                     + prof.output_text(unicode=False, color=False)
                 )
         for k in pipes:
             rows.append(
                 {
                     "image_hw": list(hw),
+                    "scene": scene,
                     "config": k,
                     "wall": stats(wall[k]),
                     "cpu": stats(cpu[k]),
@@ -223,7 +227,7 @@ def main() -> int:
         f"{args.runs} runs per row, load average {load_before[0]:.1f} -> {load_after[0]:.1f}"
     )
     print(
-        f"{'image':>8} {'config':>8} {'wall med':>9} {'wall p90':>9} {'cpu med':>8} "
+        f"{'image':>8} {'scene':>8} {'config':>8} {'wall med':>9} {'wall p90':>9} {'cpu med':>8} "
         f"{'cpu p90':>8} {'geometry':>9} {'fps':>5} {'backbone':>9} {'fusion':>7} "
         f"{'target':>7} {'met':>4}  (ms)"
     )
@@ -234,12 +238,12 @@ def main() -> int:
         t = r["target_median_ms"]
         met = "-" if t is None or r["config"] != "default" else "yes" if r["wall"]["median_ms"] <= t else "no"  # fmt: skip
         print(
-            f"{hw:>8} {r['config']:>8} {r['wall']['median_ms']:>9.1f} {r['wall']['p90_ms']:>9.1f} "
+            f"{hw:>8} {r['scene']:>8} {r['config']:>8} {r['wall']['median_ms']:>9.1f} {r['wall']['p90_ms']:>9.1f} "
             f"{r['cpu']['median_ms']:>8.1f} {r['cpu']['p90_ms']:>8.1f} {st['geometry']:>9.1f} "
             f"{st['fps']:>5.1f} {st['backbone']:>9.1f} {st['fusion']:>7.1f} "
             f"{t if t else '-':>7} {met:>4}"
         )
-        base.setdefault(hw, {})[r["config"]] = r["wall"]["median_ms"]
+        base.setdefault(f"{hw} {r['scene']}", {})[r["config"]] = r["wall"]["median_ms"]
     for hw, b in base.items():
         print(
             f"{hw}: speedup of default (wall median): {b['previous'] / b['default']:.2f}x over "

@@ -41,15 +41,43 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+SCENES = ("random", "analytic")
+"""Frames for the benches: ``random`` - every camera's depth a plausible, independent
+surface (the views disagree, so the workspace box is full of points and the surface
+filter keeps few; GenDP's worst case); ``analytic`` - one exact scene (objects on a table,
+the table outside the box) rendered by every camera, as a calibrated rig sees it."""
+
+
+def scene_observation(scene: str, hw: tuple[int, int], seed: int):
+    """One observation of ``scene`` (see :data:`SCENES`), cameras ``camera_0..3``."""
+    from dataclasses import replace
+
+    from gendp_protocols.synthetic import SyntheticScene, default_objects, synthetic_observation
+
+    random_obs = synthetic_observation(4, *hw, seed=seed)
+    if scene == "random":
+        return random_obs
+    if scene != "analytic":
+        raise ValueError(f"scene: {scene!r}, expected one of {SCENES}")
+    rng = np.random.default_rng(seed)
+    objects = [
+        replace(o, center=tuple(np.add(o.center, [*rng.uniform(-0.03, 0.03, 2), 0.0])))
+        for o in default_objects()
+    ]
+    obs = SyntheticScene(objects).observation(*hw)
+    cameras = [c.model_copy(update={"name": f"camera_{i}"}) for i, c in enumerate(obs.cameras)]
+    return obs.model_copy(update={"cameras": cameras, "proprio": random_obs.proprio})
+
+
 class Frames:
     """Synthetic observations for one robot, restamped on every call."""
 
-    def __init__(self, robot_id: str, hw: tuple[int, int], seed: int) -> None:
-        from gendp_protocols.synthetic import synthetic_observation
-
+    def __init__(
+        self, robot_id: str, hw: tuple[int, int], seed: int, scene: str = "random"
+    ) -> None:
         self.robot_id = robot_id
         self.seq = 0
-        self.scenes = [synthetic_observation(4, *hw, seed=seed + i) for i in range(2)]
+        self.scenes = [scene_observation(scene, hw, seed + i) for i in range(2)]
 
     def next(self):
         t = time.time_ns()
@@ -96,14 +124,14 @@ def start_server(
 class Robot:
     """A PolicyClient that records when each chunk arrived."""
 
-    def __init__(self, session, robot_id: str, hw: tuple[int, int], seed: int) -> None:
+    def __init__(self, session, robot_id: str, hw: tuple[int, int], seed: int, scene: str) -> None:
         from gendp_client.policy_client import PolicyClient
 
         self.cond = threading.Condition()
         self.arrived: dict[int, tuple[float, object]] = {}
         self.client = PolicyClient(session, robot_id, on_chunk=self._on_chunk)
         self.client.connect(timeout_s=60)
-        self.frames = Frames(robot_id, hw, seed)
+        self.frames = Frames(robot_id, hw, seed, scene)
 
     def _on_chunk(self, chunk) -> None:
         with self.cond:
@@ -121,15 +149,17 @@ class RobotGroup:
     """One robot count: its in-process frames (both pipelines), its zenoh robots and what was
     measured for it."""
 
-    def __init__(self, pipe, other, session, robots: int) -> None:
+    def __init__(self, pipe, other, session, robots: int, scene: str) -> None:
         hw = pipe.spec.image_size
         self.robots = robots
         self.pipe, self.other = pipe, other
-        self.local = [Frames(f"local-{robots}-{i}", hw, seed=10 * i) for i in range(robots)]
+        self.local = [
+            Frames(f"local-{robots}-{i}", hw, seed=10 * i, scene=scene) for i in range(robots)
+        ]
         self.prev = pipe.compute_frames([f.next() for f in self.local])
         self.prev_other = other.compute_frames([f.next() for f in self.local])
         self.remote = [
-            Robot(session, f"bench-{robots}-{i}", hw, seed=10 * i) for i in range(robots)
+            Robot(session, f"bench-{robots}-{i}", hw, 10 * i, scene) for i in range(robots)
         ]
         self.ms: dict[str, list[float]] = {"in-process": [], "other": [], "zenoh": []}
         self.time = {"in-process": 0.0, "other": 0.0, "zenoh": 0.0}
@@ -204,12 +234,19 @@ class RobotGroup:
 
 
 def bench_robots(
-    pipe, other, other_mode: str, session, counts: list[int], steps: int, warmup: int
+    pipe,
+    other,
+    other_mode: str,
+    session,
+    counts: list[int],
+    steps: int,
+    warmup: int,
+    scene: str = "random",
 ) -> list[dict]:
     """Every robot count in one loop: each round runs one step of every count (in turn,
     the order rotating every round), so every row sees the same machine load; within a
     count, the default pipeline, the other one and the zenoh round alternate."""
-    groups = [RobotGroup(pipe, other, session, r) for r in counts]
+    groups = [RobotGroup(pipe, other, session, r, scene) for r in counts]
     for step in tqdm(range(warmup + steps), desc=f"robots {counts}", leave=False):
         k = step % len(groups)
         for g in groups[k:] + groups[:k]:
@@ -223,6 +260,7 @@ def main() -> int:
     p.add_argument("--robots", type=int, nargs="+", default=[1, 2, 4])
     p.add_argument("--steps", type=int, default=30, help="measured steps per robot count")
     p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--scene", default="random", choices=SCENES, help="see SCENES")
     p.add_argument("--preset", default="tiny", help="policy preset of the random checkpoint")
     p.add_argument("--batch-window-s", type=float, default=0.02, help="the server's batch window")
     p.add_argument(
@@ -277,7 +315,7 @@ def main() -> int:
     try:
         with open_session(loopback(port)) as session:
             rows += bench_robots(
-                pipe, other, other_mode, session, args.robots, args.steps, args.warmup
+                pipe, other, other_mode, session, args.robots, args.steps, args.warmup, args.scene
             )
     finally:
         server.send_signal(signal.SIGTERM)
@@ -287,7 +325,7 @@ def main() -> int:
     base = {r["robots"]: r for r in rows if r["mode"] == "in-process"}
     one = {r["mode"]: r["chunks_per_s"] for r in rows if r["robots"] == min(args.robots)}
     print(
-        f"\nbench/serve.py: 4 cameras {hw[0]}x{hw[1]}, preset {args.preset}, pixel stride "
+        f"\nbench/serve.py: 4 cameras {hw[0]}x{hw[1]}, {args.scene} scene, preset {args.preset}, pixel stride "
         f"{args.pixel_stride}, torch threads {args.torch_threads}, {os.cpu_count()} CPUs, "
         f"{args.steps} rounds per row, load average {load_before[0]:.1f} before / "
         f"{load_after[0]:.1f} after"
@@ -311,6 +349,7 @@ def main() -> int:
         "image_size": list(hw),
         "cameras": 4,
         "preset": args.preset,
+        "scene": args.scene,
         "steps": args.steps,
         "torch_threads": args.torch_threads,
         "pixel_stride": args.pixel_stride,

@@ -146,10 +146,10 @@ def test_strided_surface_filter_is_equivalent_to_filtering_every_point(scene_obs
     np.testing.assert_allclose(sub.mean(0), ref_cloud.mean(0), atol=5e-3)
 
 
-def test_coarse_pixel_grid_falls_back_to_every_pixel() -> None:
+def test_coarse_pixel_grid_refines_when_the_filter_keeps_too_few() -> None:
     """The coarse grid holds enough depth in the box but the surface filter keeps too few
-    of it (depth maps that disagree): every pixel is back-projected again, and the result
-    is the full grid's."""
+    of it (depth maps that disagree): the finer grid its rate calls for is used, and what
+    comes back still holds the target, each point an exact surface point of every pixel."""
     from gendp_protocols.synthetic import synthetic_observation
 
     obs = synthetic_observation(4, 480, 640, seed=3)  # random depth: few surface points
@@ -157,10 +157,32 @@ def test_coarse_pixel_grid_falls_back_to_every_pixel() -> None:
     views = fast._views(obs, np.eye(4))
     cams = [c.T_world_camera for c in obs.cameras]
     skip = fast._pixel_skip(obs, views, cams, 16 * 64)
-    assert skip > 1, "test setup: a coarse grid is chosen"
+    assert skip == 8, "test setup: the coarsest grid is chosen"
     coarse = fast._filtered_points(obs, views, np.eye(4), cams, skip, 16 * 64)
     assert len(coarse) < 16 * 64, "test setup: the coarse grid keeps too few"
+    got = fast.scene_points(obs, views, np.eye(4), 64)
+    assert len(got) >= 16 * 64
+    pool = surface_points_of_every_pixel(64, obs)
+    ref_index = {p.tobytes(): i for i, p in enumerate(pool)}
+    order = [ref_index.get(p.tobytes(), -1) for p in got]
+    assert min(order) >= 0 and order == sorted(order)
     full = fast._filtered_points(obs, views, np.eye(4), cams, 1, 16 * 64)
+    assert len(got) < len(full) or not np.array_equal(got, full), "a finer grid, not every pixel"
+
+
+def test_coarse_pixel_grid_falls_back_to_every_pixel() -> None:
+    """The next finer grid is every pixel: the full grid's result comes back."""
+    from gendp_protocols.synthetic import synthetic_observation
+
+    obs = synthetic_observation(4, 240, 320, seed=3)
+    target = 50 * 64
+    fast = FieldsPipeline(FieldsConfig(num_points=64, surface_filter_oversample=50))
+    views = fast._views(obs, np.eye(4))
+    cams = [c.T_world_camera for c in obs.cameras]
+    assert fast._pixel_skip(obs, views, cams, target) == 2, "test setup: a coarse grid"
+    half = fast._filtered_points(obs, views, np.eye(4), cams, 2, target)
+    assert len(half) < target, "test setup: it keeps too few"
+    full = fast._filtered_points(obs, views, np.eye(4), cams, 1, target)
     np.testing.assert_array_equal(fast.scene_points(obs, views, np.eye(4), 64), full)
 
 

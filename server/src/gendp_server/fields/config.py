@@ -94,7 +94,7 @@ class FieldsConfig(_Strict):
     cloud holds fewer surface points than that). With it, the back-projection also uses
     only every s-th pixel (s = 2, 4 or 8, on top of ``pixel_stride``) when that coarser
     grid still holds 4x the target inside the box; when the filter keeps fewer than the
-    target there, every pixel is used again.
+    target there, a finer grid (at last every pixel) is used.
     mu_m: fusion truncation (D3Fields/GenDP: 0.02 m).
     normalization: ``count`` divides the weighted sum by the number of valid views
     (GenDP); ``weight_sum`` by the sum of the weights.

@@ -231,7 +231,7 @@ class FieldsPipeline:
         relative to it; None filters every point). With a target (``needed`` x
         ``surface_filter_oversample``) the points come from the coarsest pixel grid that
         still holds enough of them (:meth:`_pixel_skip`); when the filter keeps fewer than
-        the target there, every pixel is back-projected again (the exact path). Returns
+        the target there, a finer grid is used (down to every pixel, the exact path). Returns
         (N, 3) float32 in the output frame (before FPS).
         """
         cfg = self.config
@@ -244,9 +244,14 @@ class FieldsPipeline:
         cams = [T_frame_world @ cam.T_world_camera.astype(np.float64) for cam in obs.cameras]
         skip = self._pixel_skip(obs, views, cams, target)
         pts = self._filtered_points(obs, views, T_frame_world, cams, skip, target)
-        if skip > 1 and len(pts) < (target or 0):
-            # fewer surface points on the coarse grid than planned: every pixel (exact)
-            pts = self._filtered_points(obs, views, T_frame_world, cams, 1, target)
+        while skip > 1 and len(pts) < (target or 0):
+            # the filter kept fewer than planned (views that disagree, robot points): the
+            # finer grid that the rate seen here says is enough (2x margin), at last every pixel
+            finer = skip // 2
+            while finer > 1 and len(pts) * (skip // finer) ** 2 < 2 * (target or 0):
+                finer //= 2
+            skip = finer
+            pts = self._filtered_points(obs, views, T_frame_world, cams, skip, target)
         if len(pts) == 0:
             raise EmptyPointCloud(
                 f"workspace: no depth point of observation {obs.robot_id}/{obs.seq} is inside "
