@@ -6,14 +6,18 @@
 One step is what ``bench/serve.py`` times in-process and the server's worker does per
 frame: ``CheckpointPipeline.compute_frames`` (decoded observation -> fields) and
 ``predict`` (two-frame history -> action chunk), for one robot, 4 cameras, a random
-checkpoint of ``--preset``. Per image size two configurations are timed alternately in
-the same loop over the same frames (so both see the same machine load):
+checkpoint of ``--preset``. Per image size and scene (``--scene``, see
+``serve.SCENES``) these configurations are timed alternately in the same loop over the
+same frames (so all see the same machine load):
 
 - ``default``: the shipped settings (gather-sum fusion, surface filter over strided
-  subsets, ``FieldsConfig.surface_filter_oversample`` = 16);
+  subsets and back-projection on the coarsest pixel grid that holds enough points,
+  ``FieldsConfig.surface_filter_oversample`` = 16);
 - ``exact``: ``fusion="reference"`` and ``surface_filter_oversample=None`` (every point
   filtered, the previous outputs; the crop, voxel and surface-distance code is the new
   exact code);
+- ``onnx``: the default with the server's ``policy_backend: onnx`` (the denoiser and the
+  DP3 encoder in ONNX Runtime);
 - ``previous``: the code before issue 17 (the exact outputs through the previous crop,
   np.unique voxels and the full projection for the surface filter; reference fusion),
   kept here as :class:`PreviousFields` so its cost is timed beside the others.
@@ -127,7 +131,8 @@ def pipelines(hw: tuple[int, int], preset: str, tmp: Path):
             fusion="reference",
         ),
     )
-    return {"default": default, "exact": exact, "previous": previous}
+    onnx = CheckpointPipeline.load(ckpt, backend="onnx")  # policy_backend: onnx
+    return {"default": default, "onnx": onnx, "exact": exact, "previous": previous}
 
 
 class Stepper:

@@ -17,6 +17,7 @@ from gendp_client.session import loopback, open_session
 from gendp_sim import cli
 from gendp_sim.env import SimEnv
 from gendp_sim.rollout import run_policy_rollout
+from gendp_sim.scene import CONTROL_DT
 
 from tests.e2e.server_fixture import make_checkpoint, server_factory  # noqa: F401
 
@@ -55,7 +56,9 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
     assert result.steps == 40 and not result.ended_early  # runs to its step limit
     assert not result.success and result.steps_to_success is None
     assert result.chunks >= 2
-    assert result.holds < result.steps
+    # the only holds are the pre-roll before the first request (one obs_interval): each
+    # chunk is executed to its last action and the next one is asked for then
+    assert result.holds == round(info.obs_interval_s / CONTROL_DT), result.holds
     ee = env.cell.arms[0].ee_pose()
     assert np.all(ee[:3, 3] > BOX_LO - 0.03) and np.all(ee[:3, 3] < BOX_HI + 0.03), ee[:3, 3]
     assert ee[2, 0] < -0.9  # pointing down like the policy's poses

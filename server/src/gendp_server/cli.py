@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     _add_zenoh_flags(s)
     s.add_argument("--device", help="cuda, cuda:1, cpu or auto")
     s.add_argument("--num-inference-steps", type=int)
+    s.add_argument(
+        "--policy-backend", choices=["torch", "onnx"], help="onnx: ONNX Runtime on the CPU"
+    )
     s.add_argument("--max-batch", type=int)
     s.add_argument("--batch-window-s", type=float, help="wait this long to batch robots")
     s.add_argument("--torch-threads", type=int, help="torch CPU threads (default: torch's)")
@@ -102,6 +105,7 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "key_prefix",
             "device",
             "num_inference_steps",
+            "policy_backend",
             "max_batch",
             "torch_threads",
             "batch_window_s",

@@ -3,7 +3,8 @@
 Closed loop against a server (``run_policy_episode``), synchronously: the simulation
 pauses while the server thinks. Every ``replan_steps`` control steps the bridge renders
 an observation, asks the server (``PolicyClient.infer``) and schedules the chunk in an
-``ActionScheduler``; each control step then executes ``scheduler.action_at(t)`` on a
+``ActionScheduler`` (``replan_steps``: the span of the chunk's actions, (n - 1) dt, so the
+next request is made as its last action is commanded); each control step then executes ``scheduler.action_at(t)`` on a
 virtual clock that advances ``CONTROL_DT`` per step from the observation's capture
 time (the wall clock when the rendered frame is ready, so the server's freshness check
 holds; see :func:`observe_now`).
@@ -171,7 +172,9 @@ def run_policy_rollout(
         )
     env.reset(seed, split)
     scheduler = ActionScheduler.for_server(info, mode=scheduler_mode, expiry_s=None)
-    replan_steps = max(1, round(info.action_horizon * info.dt / CONTROL_DT))
+    # a chunk's actions span (n - 1) dt from the observation; the next observation is
+    # taken when its last action is commanded, so no control step holds between chunks
+    replan_steps = max(1, round(max(info.action_horizon - 1, 1) * info.dt / CONTROL_DT))
     history_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
     limit = max_steps or env.task.max_steps
     frames: list[np.ndarray] = []

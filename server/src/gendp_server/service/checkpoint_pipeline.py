@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -50,9 +51,13 @@ class CheckpointPipeline:
 
     @classmethod
     def load(
-        cls, checkpoint: str | Path, device: str = "cpu", num_inference_steps: int | None = None
+        cls,
+        checkpoint: str | Path,
+        device: str = "cpu",
+        num_inference_steps: int | None = None,
+        backend: Literal["torch", "onnx"] = "torch",
     ) -> CheckpointPipeline:
-        policy = load_checkpoint(checkpoint, device, num_inference_steps)
+        policy = load_checkpoint(checkpoint, device, num_inference_steps, backend=backend)
         fields_cfg = policy.fields_config()
         if fields_cfg is None:
             raise ValueError(

@@ -52,6 +52,10 @@ class ServerSettings(BaseSettings):
     """``auto`` picks ``cuda`` when available, else ``cpu``."""
     num_inference_steps: int | None = Field(default=None, ge=1)
     """Denoising steps; None keeps the checkpoint's."""
+    policy_backend: Literal["torch", "onnx"] = "torch"
+    """``onnx`` runs the denoiser (and a DP3 encoder) in ONNX Runtime, CPU only: the export
+    is made beside the checkpoint on first use (``bench/policy.py``: about 3x faster than
+    eager torch for the small presets on a few cores)."""
     zenoh: SessionConfig = Field(default_factory=default_zenoh)
     """zenoh session (see :class:`gendp_client.session.SessionConfig`); ``mode: client`` with
     ``connect`` joins a router instead."""

@@ -185,12 +185,13 @@ class PolicyServer:
         st = self.settings
         t = time.perf_counter()
         pipeline = CheckpointPipeline.load(
-            st.checkpoint, st.resolved_device(), st.num_inference_steps
+            st.checkpoint, st.resolved_device(), st.num_inference_steps, st.policy_backend
         )
         log_event(
             log,
             "checkpoint_loaded",
             checkpoint=str(st.checkpoint),
+            policy_backend=st.policy_backend,
             seconds=round(time.perf_counter() - t, 3),
             **{k: v for k, v in vars(pipeline.spec).items() if k != "channels"},
         )
