@@ -1,6 +1,7 @@
 """The main job, end to end on one machine: demos -> training -> server -> closed-loop eval.
 
-    make demo                      # defaults sized for 2 CPU cores and ~30 minutes
+    make demo                      # insert_pencil: sized for 2 CPU cores and ~30 minutes
+    make demo DEMO_ARGS="--task hang_mug"   # ~35 minutes there (240-step episodes)
     make demo DEMO_ARGS="--help"
 
 1. collect scripted-expert demonstrations in SAPIEN (``gendp-sim collect``),
