@@ -44,6 +44,14 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
             before = client.refresh_info().counters
             result = run_policy_rollout(env, client, seed=0, split="train", max_steps=40)
             after = client.refresh_info().counters
+            ee = env.cell.arms[0].ee_pose()
+            # overlapping chunks (a request every 6 control steps) averaged on the
+            # simulated clock: still no held step after the pre-roll
+            overlap = run_policy_rollout(
+                env, client, 1, "train", "ensemble", max_steps=26, replan_steps=6
+            )
+            with pytest.raises(ValueError, match="replan_steps"):
+                run_policy_rollout(env, client, 1, "train", max_steps=4, replan_steps=100)
         finally:
             client.close()
     # the history observation before each request is kept, not answered: one chunk (and
@@ -56,10 +64,13 @@ def test_sim_episode_against_server(tmp_path: Path, port: int, server_factory) -
     assert result.steps == 40 and not result.ended_early  # runs to its step limit
     assert not result.success and result.steps_to_success is None
     assert result.chunks >= 2
-    # the only holds are the pre-roll before the first request (one obs_interval): each
-    # chunk is executed to its last action and the next one is asked for then
-    assert result.holds == round(info.obs_interval_s / CONTROL_DT), result.holds
-    ee = env.cell.arms[0].ee_pose()
+    # no held step (the pre-roll before the first request is not counted): each chunk is
+    # executed to its last action and the next one is asked for then
+    assert result.holds == 0, result
+    assert result.chunks == 1 + (40 - 2 - 1) // int(
+        (info.action_horizon - 1) * info.dt / CONTROL_DT
+    )
+    assert overlap.chunks == 4 and overlap.holds == 0, overlap
     assert np.all(ee[:3, 3] > BOX_LO - 0.03) and np.all(ee[:3, 3] < BOX_HI + 0.03), ee[:3, 3]
     assert ee[2, 0] < -0.9  # pointing down like the policy's poses
 

@@ -36,6 +36,13 @@ def _server_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect-timeout", type=float, default=30.0)
     p.add_argument("--infer-timeout", type=float, default=30.0)
     p.add_argument("--scheduler", default="latest", choices=["latest", "ensemble"])
+    p.add_argument(
+        "--replan-steps",
+        type=int,
+        default=None,
+        help="sync: control steps (40 ms) between requests (default: the chunk's span; "
+        "fewer overlap the chunks, which ensemble then averages)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes (default: task's)")
     p.add_argument(
         "--mode",
@@ -147,7 +154,7 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                 else:
                     r = run_policy_rollout(
                         env, client, s, args.split, args.scheduler, args.infer_timeout,
-                        every, args.max_steps,
+                        every, args.max_steps, args.replan_steps,
                     )  # fmt: skip
                 print(json.dumps(_episode_line(r)), flush=True)
                 results.append(r)

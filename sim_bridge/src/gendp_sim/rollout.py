@@ -1,13 +1,14 @@
 """Episode rollouts: the scripted expert, or a policy served over zenoh.
 
 Closed loop against a server (``run_policy_episode``), synchronously: the simulation
-pauses while the server thinks. Every ``replan_steps`` control steps the bridge renders
-an observation, asks the server (``PolicyClient.infer``) and schedules the chunk in an
-``ActionScheduler`` (``replan_steps``: the span of the chunk's actions, (n - 1) dt, so the
-next request is made as its last action is commanded); each control step then executes ``scheduler.action_at(t)`` on a
-virtual clock that advances ``CONTROL_DT`` per step from the observation's capture
-time (the wall clock when the rendered frame is ready, so the server's freshness check
-holds; see :func:`observe_now`).
+pauses while the server thinks. Every ``replan_steps`` control steps (default: the span of
+a chunk's actions, (n - 1) dt, so the next request is made as the last action is
+commanded; fewer overlap the chunks) the bridge renders an observation, stamped with the
+wall clock when the frame is ready so the server's freshness check holds (see
+:func:`observe_now`), asks the server (``PolicyClient.infer``) and schedules the chunk in
+an ``ActionScheduler`` on simulated time: the chunk is moved to the simulated time of its
+frame, and each control step executes ``scheduler.action_at(t)`` with ``t`` advancing
+``CONTROL_DT`` per step, so overlapping chunks line up (``ensemble`` averages them).
 ``obs_interval_s`` of simulated time before each request one more observation is
 published (wall-clock stamped too, marked ``history_only`` so the server keeps it for its
 ``obs_horizon`` history and runs no forward for it). ``None`` from the scheduler holds the arm.
@@ -157,8 +158,13 @@ def run_policy_rollout(
     infer_timeout_s: float = 30.0,
     record_every: int = 0,
     max_steps: int | None = None,
+    replan_steps: int | None = None,
 ) -> RolloutResult:
-    """One closed-loop episode against the server ``client`` is connected to."""
+    """One closed-loop episode against the server ``client`` is connected to.
+
+    ``replan_steps``: control steps between requests; None: the chunk's whole span. Fewer
+    steps make consecutive chunks overlap (``scheduler_mode="ensemble"`` averages them,
+    ``latest`` switches to the newest)."""
     from gendp_client.scheduling import ActionScheduler
 
     info = client.info
@@ -173,14 +179,21 @@ def run_policy_rollout(
     env.reset(seed, split)
     scheduler = ActionScheduler.for_server(info, mode=scheduler_mode, expiry_s=None)
     # a chunk's actions span (n - 1) dt from the observation; the next observation is
-    # taken when its last action is commanded, so no control step holds between chunks
-    replan_steps = max(1, round(max(info.action_horizon - 1, 1) * info.dt / CONTROL_DT))
+    # taken at the last control step inside that span, so no step holds between chunks
+    span = max(1, int(max(info.action_horizon - 1, 1) * info.dt / CONTROL_DT + 1e-6))
+    if replan_steps is not None and not 1 <= replan_steps <= span:
+        raise ValueError(f"replan_steps: {replan_steps}, expected 1..{span} (the chunk's span)")
+    replan_steps = replan_steps or span
     history_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
     limit = max_steps or env.task.max_steps
     frames: list[np.ndarray] = []
     holds = chunks = steps = retries = 0
     checks = _EpisodeChecks(env)
     ended_early = False
+    # the scheduler runs on simulated time (the sim pauses while the server infers): each
+    # chunk is moved from its frame's wall-clock capture time to the simulated time of
+    # that frame, so chunks asked for at different moments line up where they overlap
+    step_ns = round(CONTROL_DT * 1e9)
     while steps < limit and not ended_early:
         if info.obs_horizon > 1 and steps == 0:
             client.publish(observe_now(env), history_only=True)
@@ -188,19 +201,17 @@ def run_policy_rollout(
                 _hold_step(env)
                 steps += 1
         obs = observe_now(env)
-        t_wall = obs.capture_time_ns
+        t_sim = SIM_CLOCK_START_NS + steps * step_ns
         if record_every and (steps // replan_steps) % record_every == 0:
             frames.append(mosaic(obs))
         chunk, retried = _infer_retrying(env, client, obs, infer_timeout_s)
         retries += retried
-        if retried:
-            t_wall = chunk.obs_capture_time_ns
-        scheduler.add(chunk)
+        scheduler.add(_on_sim_clock(chunk, t_sim))
         chunks += 1
         for k in range(1, replan_steps + 1):
             if steps >= limit:
                 break
-            action = scheduler.action_at(t_wall + round(k * CONTROL_DT * 1e9))
+            action = scheduler.action_at(t_sim + k * step_ns)
             holds += _step_or_hold(env, action, info.action_space)
             steps += 1
             checks.update(steps)
@@ -231,6 +242,25 @@ def _infer_retrying(env: SimEnv, client, obs, timeout_s: float):
             log.warning("infer retry %d after %s", attempt + 1, e)
             obs = observe_now(env)
     raise AssertionError("not reached")
+
+
+SIM_CLOCK_START_NS = 1_000_000_000
+"""Simulated time (ns) of an episode's first control step, on the sync rollout's clock."""
+
+
+def _on_sim_clock(chunk, t_sim_ns: int):
+    """``chunk`` with every time moved by the same amount, so that its frame was captured
+    at simulated time ``t_sim_ns``."""
+    shift = t_sim_ns - chunk.obs_capture_time_ns
+    return chunk.model_copy(
+        update={
+            "obs_capture_time_ns": t_sim_ns,
+            "start_time_ns": chunk.start_time_ns + shift,
+            "expires_time_ns": None
+            if chunk.expires_time_ns is None
+            else chunk.expires_time_ns + shift,
+        }
+    )
 
 
 def _hold_step(env: SimEnv) -> None:
