@@ -1,7 +1,7 @@
 {
   "base": "small",
   "num_steps": 3000,
-  "references": "/tmp/demo-snap/out/insert_pencil/references",
+  "references": "/tmp/demo-snap2/out/insert_pencil/references",
   "fields": {
     "backbone": {
       "kind": "rgb"
