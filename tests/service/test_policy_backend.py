@@ -19,11 +19,11 @@ from gendp_protocols.messages import ActionChunk
 from gendp_server import cli
 from gendp_server.policy.onnx_runtime import _OrtModule
 from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
-from gendp_server.service.config import ServerSettings
 from gendp_server.service.server import build_service
 
 from tests.conftest import free_port
 from tests.e2e.server_fixture import FrameSource, make_checkpoint
+from tests.service.test_frame_path import _settings
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -31,17 +31,7 @@ pytestmark = pytest.mark.timeout(300)
 def test_server_answers_through_onnx_runtime(tmp_path: Path) -> None:
     checkpoint = make_checkpoint(tmp_path)
     port = free_port()
-    settings = ServerSettings(
-        checkpoint=checkpoint,
-        server_id="onnx",
-        device="cpu",
-        policy_backend="onnx",
-        zenoh=loopback(port, listen=True),
-        grpc_port=None,
-        metrics_port=None,
-        warmup_iterations=0,
-        max_obs_age_s=30.0,
-    )
+    settings = _settings(checkpoint, port).model_copy(update={"policy_backend": "onnx"})
     server = build_service(settings)
     server.start()
     try:
