@@ -1,7 +1,7 @@
 {
   "base": "small",
   "num_steps": 3000,
-  "references": "/tmp/demo-snap/out/hang_mug/references",
+  "references": "/tmp/demo-snap3/out/hang_mug/references",
   "fields": {
     "backbone": {
       "kind": "rgb"
