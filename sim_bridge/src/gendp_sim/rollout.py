@@ -250,12 +250,12 @@ SIM_CLOCK_START_NS = 1_000_000_000
 
 def _on_sim_clock(chunk, t_sim_ns: int):
     """``chunk`` with every time moved by the same amount, so that its frame was captured
-    at simulated time ``t_sim_ns``."""
+    at simulated time ``t_sim_ns`` (the start clamped at 0; sync and async rollouts)."""
     shift = t_sim_ns - chunk.obs_capture_time_ns
     return chunk.model_copy(
         update={
             "obs_capture_time_ns": t_sim_ns,
-            "start_time_ns": chunk.start_time_ns + shift,
+            "start_time_ns": max(0, chunk.start_time_ns + shift),
             "expires_time_ns": None
             if chunk.expires_time_ns is None
             else chunk.expires_time_ns + shift,
@@ -346,17 +346,8 @@ def run_async_policy_rollout(
         if chunk.obs_capture_time_ns != wall_ns:
             return
         stats.latency_ms.append((arrived - wall_ns) / 1e6)
-        shift = s_ns - wall_ns
-        expires = None if chunk.expires_time_ns is None else chunk.expires_time_ns + shift
-        rebased = chunk.model_copy(
-            update={
-                "obs_capture_time_ns": s_ns,
-                "start_time_ns": max(0, chunk.start_time_ns + shift),
-                "expires_time_ns": expires,
-            }
-        )
         try:
-            scheduler.add(rebased)
+            scheduler.add(_on_sim_clock(chunk, s_ns))
             chunks[0] += 1
         except IncompatibleChunk:
             log.warning("async rollout: refused an incompatible chunk")
