@@ -312,6 +312,10 @@ class GrpcPolicyClient:
                 alive = resp.status == health_pb2.HealthCheckResponse.SERVING
             except grpc.RpcError:
                 alive = False
+            except ValueError:
+                if self._closed.is_set():  # close() shut the channel during the check
+                    return
+                raise
             if alive != self._alive:
                 self._alive = alive
                 if alive:
