@@ -16,6 +16,8 @@ import numpy as np
 import sapien
 from gendp_protocols import CameraFrame
 
+from gendp_sim.labels import PartLabeler
+
 FOVY_RAD = 0.9
 NEAR_M = 0.05
 FAR_M = 4.0
@@ -84,9 +86,23 @@ class CameraRig:
 
     def capture(self, capture_time_ns: int | None = None) -> list[CameraFrame]:
         """Render every camera (one ``update_render``) and return the frames."""
+        return self._capture(capture_time_ns, None)[0]
+
+    def capture_labelled(
+        self, labeler: PartLabeler, capture_time_ns: int | None = None
+    ) -> tuple[list[CameraFrame], list[np.ndarray]]:
+        """:meth:`capture` plus each camera's part-label image (H, W) uint8 of the same
+        render (ids: ``labeler.table``). The labels are ground truth for training and
+        evaluation only: they are not part of the frames."""
+        frames, labels = self._capture(capture_time_ns, labeler)
+        return frames, labels
+
+    def _capture(
+        self, capture_time_ns: int | None, labeler: PartLabeler | None
+    ) -> tuple[list[CameraFrame], list[np.ndarray]]:
         self.scene.update_render()
         t = time.time_ns() if capture_time_ns is None else capture_time_ns
-        frames = []
+        frames, labels = [], []
         for spec, cam in zip(self.specs, self.cameras):
             cam.take_picture()
             rgba = cam.get_picture("Color")
@@ -94,7 +110,8 @@ class CameraRig:
             pos = cam.get_picture("Position")
             depth_m = np.where(pos[..., 3] < 1.0, -pos[..., 2], 0.0)
             depth = np.clip(np.round(depth_m * 1000.0), 0, MAX_DEPTH_MM).astype(np.uint16)
-            T_world_camera = cam.get_model_matrix().astype(np.float64) @ OPENGL_TO_OPENCV
+            M = cam.get_model_matrix().astype(np.float64)
+            T_world_camera = M @ OPENGL_TO_OPENCV
             frames.append(
                 CameraFrame(
                     name=spec.name,
@@ -105,4 +122,7 @@ class CameraRig:
                     T_world_camera=T_world_camera,
                 )
             )
-        return frames
+            if labeler is not None:
+                world = pos[..., :3].astype(np.float64) @ M[:3, :3].T + M[:3, 3]
+                labels.append(labeler.label(cam.get_picture("Segmentation"), world))
+        return frames, labels

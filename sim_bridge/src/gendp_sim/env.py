@@ -17,6 +17,7 @@ import numpy as np
 from gendp_protocols import Observation, Proprio
 
 from gendp_sim.cameras import CameraSpec
+from gendp_sim.labels import PartLabeler, PartTable, part_table
 from gendp_sim.scene import CONTROL_DT, Workcell
 from gendp_sim.tasks import Task, make_task
 from gendp_sim.tasks.base import split_name
@@ -45,6 +46,7 @@ class SimEnv:
         self.episode_id = ""
         self.t0_ns = 0
         self.seq = 0
+        self._labeler: tuple[Workcell, PartLabeler] | None = None
 
     # ------------------------------------------------------------ episode
     def reset(self, seed: int, split: str = "train") -> Observation | None:
@@ -109,12 +111,43 @@ class SimEnv:
         if self.cell.rig is None:
             raise RuntimeError("observe: this SimEnv was created with render=False")
         t = self.time_ns if capture_time_ns is None else int(capture_time_ns)
+        return self._observation(self.cell.rig.capture(t), t, demo_action, demo_action_space)
+
+    def observe_labelled(
+        self,
+        demo_action: np.ndarray | None = None,
+        demo_action_space: str | None = None,
+        capture_time_ns: int | None = None,
+    ) -> tuple[Observation, list[np.ndarray]]:
+        """:meth:`observe` plus one part-label image (H, W) uint8 per camera, from the same
+        render (ids: :meth:`part_table`). Ground truth for training and evaluating
+        descriptors only: the labels are not in the Observation and must never be sent to
+        a policy server."""
+        if self.cell.rig is None:
+            raise RuntimeError("observe_labelled: this SimEnv was created with render=False")
+        if self._labeler is None or self._labeler[0] is not self.cell:
+            self._labeler = (self.cell, self.task.part_labeler())
+        t = self.time_ns if capture_time_ns is None else int(capture_time_ns)
+        frames, labels = self.cell.rig.capture_labelled(self._labeler[1], t)
+        return self._observation(frames, t, demo_action, demo_action_space), labels
+
+    def part_table(self) -> PartTable:
+        """The task's label ids and names (:func:`gendp_sim.labels.part_table`)."""
+        return part_table(type(self.task))
+
+    def _observation(
+        self,
+        frames: list,
+        t: int,
+        demo_action: np.ndarray | None,
+        demo_action_space: str | None,
+    ) -> Observation:
         obs = Observation(
             robot_id=self.robot_id,
             episode_id=self.episode_id,
             seq=self.seq,
             capture_time_ns=t,
-            cameras=self.cell.rig.capture(t),
+            cameras=frames,
             proprio=self.proprio(),
             demo_action=None if demo_action is None else np.asarray(demo_action, np.float64),
             demo_action_space=demo_action_space,

@@ -74,7 +74,11 @@ def build_pencil(scene: sapien.Scene, spec: PencilSpec, name: str = "pencil") ->
         sapien.Pose([body_center, 0, 0]), spec.radius, body_half, material=phys, density=700
     )
     b.add_cylinder_visual(
-        sapien.Pose([body_center, 0, 0]), spec.radius, body_half, _mat(spec.color)
+        sapien.Pose([body_center, 0, 0]),
+        spec.radius,
+        body_half,
+        _mat(spec.color),
+        name="pencil_body",
     )
     # sharpened tip as stepped cones: wood then graphite
     steps = 4
@@ -84,7 +88,7 @@ def build_pencil(scene: sapien.Scene, spec: PencilSpec, name: str = "pencil") ->
         x = half - spec.tip_length + (k + 0.5) * seg
         r = spec.radius * (1 - (k + 0.5) / steps) + 0.0008
         color = (0.15, 0.15, 0.15, 1.0) if k == steps - 1 else wood
-        b.add_cylinder_visual(sapien.Pose([x, 0, 0]), r, seg / 2, _mat(color))
+        b.add_cylinder_visual(sapien.Pose([x, 0, 0]), r, seg / 2, _mat(color), name="pencil_tip")
     b.add_cylinder_collision(
         sapien.Pose([half - spec.tip_length / 2, 0, 0]),
         spec.radius * 0.45,
@@ -94,7 +98,11 @@ def build_pencil(scene: sapien.Scene, spec: PencilSpec, name: str = "pencil") ->
     )
     if spec.eraser:
         b.add_cylinder_visual(
-            sapien.Pose([-half + 0.006, 0, 0]), spec.radius * 1.02, 0.006, _mat(spec.eraser_color)
+            sapien.Pose([-half + 0.006, 0, 0]),
+            spec.radius * 1.02,
+            0.006,
+            _mat(spec.eraser_color),
+            name="pencil_eraser",
         )
     b.set_name(name)
     return b.build(name=name)
@@ -155,6 +163,8 @@ SHARPENER_RANGES: dict[str, dict[str, tuple[float, float]]] = {
 aspect 1.3-1.6) with a smaller hole."""
 
 
+SHARPENER_PARTS = ("sharpener_body", "sharpener_body", "sharpener_hole")
+"""Part names of the wall, rim and funnel plate of each side (visual shape names)."""
 FUNNEL_M = 0.01
 """The hole's top edge is chamfered 45 degrees this deep and wide: a tip released up to
 ~1 cm off the hole slides in."""
@@ -199,13 +209,21 @@ def build_sharpener(
                 [plate, hole + c, c * np.sqrt(0.5)],
             ),
         ]
-        for R_part, centre, half in parts:
+        # the wall and rim are body (the hole's inner faces are labelled geometrically,
+        # InsertPencil.refine_part_labels); the funnel plate is the hole's mouth
+        for (R_part, centre, half), part in zip(parts, SHARPENER_PARTS):
             T = pose(R_part, R @ np.asarray(centre, dtype=np.float64))
             b.add_box_collision(_spose(T), half, material=phys)
-            b.add_box_visual(_spose(T), half, mat)
+            b.add_box_visual(_spose(T), half, mat, name=part)
         if spec.round_outer:  # a visual flourish: posts on the corners
             corner = R @ np.array([outer, lateral, height / 2])
-            b.add_cylinder_visual(_spose(pose(rot_y(np.pi / 2), corner)), 0.006, height / 2, mat)
+            b.add_cylinder_visual(
+                _spose(pose(rot_y(np.pi / 2), corner)),
+                0.006,
+                height / 2,
+                mat,
+                name="sharpener_body",
+            )
     b.set_name(name)
     return b.build_static(name=name)
 
@@ -301,12 +319,14 @@ def build_mug(scene: sapien.Scene, spec: MugSpec, name: str = "mug") -> sapien.E
         half = [spec.wall / 2, seg_half, hz]
         b.add_box_collision(_spose(T), half, material=phys, density=500)
         color = spec.stripe_color if (spec.stripe_color and k % 2) else spec.color
-        b.add_box_visual(_spose(T), half, _mat(color))
+        b.add_box_visual(_spose(T), half, _mat(color), name="mug_body")
     bottom = pose(rot_y(np.pi / 2), [0, 0, spec.wall / 2])
     b.add_cylinder_collision(
         _spose(bottom), spec.radius - 0.001, spec.wall / 2, material=phys, density=500
     )
-    b.add_cylinder_visual(_spose(bottom), spec.radius - 0.001, spec.wall / 2, _mat(spec.color))
+    b.add_cylinder_visual(
+        _spose(bottom), spec.radius - 0.001, spec.wall / 2, _mat(spec.color), name="mug_body"
+    )
     path = spec.handle_path()
     for p, q in zip(path[:-1], path[1:]):
         d = q - p
@@ -317,7 +337,9 @@ def build_mug(scene: sapien.Scene, spec: MugSpec, name: str = "mug") -> sapien.E
         b.add_capsule_collision(
             _spose(T), spec.handle_thickness / 2, length / 2, material=phys, density=500
         )
-        b.add_capsule_visual(_spose(T), spec.handle_thickness / 2, length / 2, _mat(spec.color))
+        b.add_capsule_visual(
+            _spose(T), spec.handle_thickness / 2, length / 2, _mat(spec.color), name="mug_handle"
+        )
     b.set_name(name)
     return b.build(name=name)
 
@@ -394,15 +416,17 @@ def build_mug_tree(scene: sapien.Scene, spec: MugTreeSpec, name: str = "mug_tree
     mat = _mat(spec.color)
     pole = pose(rot_y(-np.pi / 2), [0, 0, spec.pole_height / 2])
     b.add_cylinder_collision(_spose(pole), spec.pole_radius, spec.pole_height / 2, material=phys)
-    b.add_cylinder_visual(_spose(pole), spec.pole_radius, spec.pole_height / 2, mat)
+    b.add_cylinder_visual(
+        _spose(pole), spec.pole_radius, spec.pole_height / 2, mat, name="tree_pole"
+    )
     base = pose(rot_y(-np.pi / 2), [0, 0, 0.006])
     b.add_cylinder_collision(_spose(base), 0.07, 0.006, material=phys)
-    b.add_cylinder_visual(_spose(base), 0.07, 0.006, mat)
+    b.add_cylinder_visual(_spose(base), 0.07, 0.006, mat, name="tree_base")
     start, tip = spec.branch_segment()
     c = (start + tip) / 2
     half = float(np.linalg.norm(tip - start)) / 2
     T = pose(rot_y(-spec.branch_tilt), c)
     b.add_capsule_collision(_spose(T), spec.branch_radius, half, material=phys)
-    b.add_capsule_visual(_spose(T), spec.branch_radius, half, mat)
+    b.add_capsule_visual(_spose(T), spec.branch_radius, half, mat, name="tree_branch")
     b.set_name(name)
     return b.build_static(name=name)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import sapien
@@ -26,6 +26,9 @@ from gendp_protocols.rotations import ee_action_from_pose
 from gendp_sim.poses import interpolate_pose
 from gendp_sim.robot import SimArm
 from gendp_sim.scene import Workcell
+
+if TYPE_CHECKING:
+    from gendp_sim.labels import PartLabeler
 
 SPLITS = ("train", "test")
 SETTLE_STEPS = 5
@@ -66,6 +69,10 @@ class Task(ABC):
     ranges (disjoint between train and test) with its own seed."""
     home_q: ClassVar[np.ndarray] = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])
     """ALOHA's start pose (the gym-aloha keyframe) for every arm."""
+    parts: ClassVar[dict[str, tuple[str, ...]]] = {}
+    """The task's objects and their semantic parts, in label-id order after the common
+    ``background``, ``table``, ``robot`` (:func:`gendp_sim.labels.part_table`); each part
+    name is the name of the objects' visual shapes that show it."""
 
     def __init__(self) -> None:
         self.cell: Workcell | None = None
@@ -175,10 +182,41 @@ class Task(ABC):
         """Scripted expert: yields one ee-pose action (10 per arm) per control step."""
 
     def meta(self) -> dict[str, Any]:
-        """JSON-able description of the current instance (stored with episodes)."""
+        """JSON-able description of the current instance (stored with episodes), with the
+        task's part-label names (label id = position in the list)."""
         from dataclasses import asdict
 
-        return {"task": self.name, "instance": asdict(self.instance)}
+        from gendp_sim.labels import part_table
+
+        return {
+            "task": self.name,
+            "instance": asdict(self.instance),
+            "part_labels": list(part_table(type(self)).names),
+        }
+
+    # ------------------------------------------------------------ part labels
+    def part_labeler(self) -> PartLabeler:
+        """The labeler of the current scene (build it after :meth:`reset`)."""
+        from gendp_sim.labels import PartLabeler, part_table
+
+        robot = [link.entity for arm in self.cell.arms for link in arm.articulation.get_links()]
+        return PartLabeler(
+            self.cell.scene,
+            part_table(type(self)),
+            ground=self.cell.ground,
+            robot_entities=robot,
+            refine=self.refine_part_labels,
+        )
+
+    def refine_part_labels(
+        self, labels: np.ndarray, entity_ids: np.ndarray, world: np.ndarray
+    ) -> None:
+        """Relabel pixels in place from geometry where no visual shape carries the part.
+
+        labels: (H, W) uint8; entity_ids: (H, W) the entity ``per_scene_id`` per pixel;
+        world: (H, W, 3) world points. The base task has nothing to refine.
+        """
+        return None
 
 
 class WaypointMotion:

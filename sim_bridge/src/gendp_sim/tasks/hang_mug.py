@@ -36,6 +36,10 @@ class MugInstance:
 class HangMug(Task):
     name = "hang_mug"
     max_steps = 240
+    parts = {
+        "mug": ("mug_body", "mug_handle"),
+        "mug_tree": ("tree_pole", "tree_base", "tree_branch"),
+    }
 
     def make_instance(self, instance_seed: int) -> MugInstance:
         rng = np.random.default_rng([instance_seed, 11])

@@ -45,6 +45,10 @@ class PencilInstance:
 class InsertPencil(Task):
     name = "insert_pencil"
     max_steps = 200
+    parts = {
+        "pencil": ("pencil_body", "pencil_tip", "pencil_eraser"),
+        "sharpener": ("sharpener_body", "sharpener_hole"),
+    }
     place_offset: tuple[float, float] = (0.0, 0.0)
     """xy error (m) the expert adds where it lowers the tip (to test how forgiving it is)."""
 
@@ -68,6 +72,25 @@ class InsertPencil(Task):
         self.sharpener.set_pose(
             sapien.Pose(pose(rot_z(rng.uniform(-0.4, 0.4)), s).astype(np.float32))
         )
+
+    def refine_part_labels(
+        self, labels: np.ndarray, entity_ids: np.ndarray, world: np.ndarray
+    ) -> None:
+        """The hole: sharpener pixels inside the funnel's top opening in xy (the inner
+        faces of the walls are the same boxes as the body)."""
+        from gendp_sim.labels import part_table
+
+        table = part_table(type(self))
+        on = entity_ids == self.sharpener.per_scene_id
+        if not on.any():
+            return
+        T_inv = np.linalg.inv(entity_pose(self.sharpener))
+        local = world[on] @ T_inv[:3, :3].T + T_inv[:3, 3]
+        opening = self.instance.sharpener.hole_half + FUNNEL_M + 0.001
+        inside = np.abs(local[:, :2]).max(axis=1) < opening
+        sub = labels[on]
+        sub[inside] = table.id("sharpener_hole")
+        labels[on] = sub
 
     # --------------------------------------------------------------- checks
     milestones = ("lifted", "upright", "in_hole", "released")

@@ -1,0 +1,136 @@
+"""Part labels from the simulator: which named part every pixel of a camera shows.
+
+Ground truth for training and evaluating descriptors (what a "pencil tip" is on an
+instance never seen), never policy input: label images are not part of any
+:class:`~gendp_protocols.Observation` and never travel to the server.
+
+The label ids of a task are one table, :func:`part_table` (built from the task's
+``parts``): ``0 background`` (nothing hit), ``1 table``, ``2 robot`` (every link of every
+arm), then the task's parts in the order the task lists them. Objects name their parts
+on their visual shapes (``objects.py`` gives every visual a part name); a part no shape
+can carry (the sharpener's hole is the inside of the same wall boxes) is labelled
+geometrically by :meth:`gendp_sim.tasks.base.Task.refine_part_labels`.
+
+SAPIEN 3's ``Segmentation`` picture is uint32 (H, W, 4): [0] the render shape's
+``per_scene_id``, [1] the entity's; 0 where nothing was hit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import sapien
+
+COMMON_PARTS = ("background", "table", "robot")
+"""Label ids 0, 1, 2 of every task."""
+BACKGROUND, TABLE, ROBOT = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class PartTable:
+    """The label ids of one task: ``names[i]`` is label ``i``; ``objects`` groups the
+    task's parts by object (``{"pencil": ("pencil_body", "pencil_tip", ...)}``)."""
+
+    task: str
+    names: tuple[str, ...]
+    objects: dict[str, tuple[str, ...]]
+
+    def __post_init__(self) -> None:
+        if len(set(self.names)) != len(self.names):
+            raise ValueError(f"part names of {self.task}: duplicates in {self.names}")
+        if len(self.names) > 255:
+            raise ValueError(f"part names of {self.task}: {len(self.names)} do not fit uint8")
+
+    def id(self, part: str) -> int:
+        try:
+            return self.names.index(part)
+        except ValueError:
+            raise KeyError(f"{self.task}: no part {part!r} (parts: {self.names})") from None
+
+    def ids_of(self, name: str) -> tuple[int, ...]:
+        """Label ids of a part name or of every part of an object name."""
+        if name in self.objects:
+            return tuple(self.id(p) for p in self.objects[name])
+        return (self.id(name),)
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-able: ``{"names": [...], "objects": {...}}`` (ids are list positions)."""
+        return {"names": list(self.names), "objects": {k: list(v) for k, v in self.objects.items()}}
+
+
+def part_table(task: str | type) -> PartTable:
+    """The label table of a task (a name from ``gendp_sim.tasks.TASKS`` or a Task class)."""
+    if isinstance(task, str):
+        from gendp_sim.tasks import TASKS
+
+        if task not in TASKS:
+            raise ValueError(f"task: unknown {task!r} (known: {', '.join(TASKS)})")
+        task = TASKS[task]
+    parts = tuple(p for group in task.parts.values() for p in group)
+    return PartTable(task.name, COMMON_PARTS + parts, dict(task.parts))
+
+
+Refine = Callable[[np.ndarray, np.ndarray, np.ndarray], None]
+"""``refine(labels (H, W) uint8, entity_ids (H, W) uint32, world (H, W, 3))``, in place."""
+
+
+class PartLabeler:
+    """Maps a camera's ``Segmentation`` picture to a uint8 part-label image (H, W).
+
+    Built for one scene after its objects are placed (ids are per scene): every render
+    shape whose name is a part of ``table`` gets that part; shapes without a part name
+    take their entity's label (the ground is ``table``, robot links ``robot``); anything
+    else is ``background``. ``refine`` then relabels pixels geometrically.
+    """
+
+    def __init__(
+        self,
+        scene: sapien.Scene,
+        table: PartTable,
+        ground: sapien.Entity | None = None,
+        robot_entities: list[sapien.Entity] | None = None,
+        refine: Refine | None = None,
+    ) -> None:
+        self.table = table
+        self.refine = refine
+        shape_ids: dict[int, int] = {}
+        entity_ids: dict[int, int] = {}
+        if ground is not None:
+            entity_ids[ground.per_scene_id] = TABLE
+        for e in robot_entities or []:
+            entity_ids[e.per_scene_id] = ROBOT
+        known = set(table.names[len(COMMON_PARTS) :])
+        for entity in scene.entities:
+            body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
+            if body is None:
+                continue
+            for shape in body.render_shapes:
+                if shape.name in known:
+                    shape_ids[shape.per_scene_id] = table.id(shape.name)
+        self._shape_lut = _lut(shape_ids)
+        self._entity_lut = _lut(entity_ids)
+
+    def label(self, segmentation: np.ndarray, world: np.ndarray | None = None) -> np.ndarray:
+        """segmentation: (H, W, 4) uint32; world: (H, W, 3) float world points of the
+        pixels (needed by ``refine``). Returns (H, W) uint8 label ids."""
+        shape = segmentation[..., 0].astype(np.int64)
+        entity = segmentation[..., 1].astype(np.int64)
+        by_shape = self._shape_lut[np.minimum(shape, len(self._shape_lut) - 1)]
+        by_entity = self._entity_lut[np.minimum(entity, len(self._entity_lut) - 1)]
+        labels = np.where(by_shape > 0, by_shape, by_entity).astype(np.uint8)
+        if self.refine is not None:
+            if world is None:
+                raise ValueError("PartLabeler.label: this task's refine needs world points")
+            self.refine(labels, segmentation[..., 1], world)
+        return labels
+
+
+def _lut(mapping: dict[int, int]) -> np.ndarray:
+    """Lookup array: lut[id] = label for mapped ids, 0 elsewhere (one spare slot at the
+    end catches ids above the largest mapped one)."""
+    lut = np.zeros(max(mapping, default=0) + 2, dtype=np.uint8)
+    for k, v in mapping.items():
+        lut[k] = v
+    return lut

@@ -1,0 +1,125 @@
+"""Part labels from real SAPIEN renders: every named part is seen, on the right object."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gendp_sim.env import SimEnv
+from gendp_sim.labels import COMMON_PARTS, part_table
+from gendp_sim.objects import FUNNEL_M
+from gendp_sim.tasks import TASKS
+from gendp_sim.tasks.base import entity_pose
+
+from tests.sim.test_sim_cameras import back_project
+
+W, H = 320, 240
+MM = 0.001
+
+
+def local_points(frames, labels, part_id: int, T_world_obj: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of every camera's pixels labelled ``part_id``, in the object frame."""
+    pts = []
+    for f, lab in zip(frames, labels):
+        world = back_project(f.depth_m(), f.K, f.T_world_camera)
+        pts.append(world[(lab == part_id) & (f.depth > 0)])
+    p = np.concatenate(pts)
+    T = np.linalg.inv(T_world_obj)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+@pytest.fixture(scope="module", params=sorted(TASKS))
+def labelled(request):
+    env = SimEnv(request.param, W, H)
+    seed = 3
+    if request.param == "insert_pencil":  # a pencil with an eraser (half of them have one)
+        while not env.task.instance_for_episode("test", seed)[1].pencil.eraser:
+            seed += 1
+    env.reset(seed=seed, split="unseen")
+    obs, labels = env.observe_labelled()
+    return env, obs, labels
+
+
+def test_the_table_is_one_list_per_task_and_travels_in_the_episode_meta() -> None:
+    for name, cls in TASKS.items():
+        table = part_table(name)
+        assert table.names[: len(COMMON_PARTS)] == COMMON_PARTS
+        assert table.names[len(COMMON_PARTS) :] == tuple(p for g in cls.parts.values() for p in g)
+        for obj, parts in cls.parts.items():
+            assert table.ids_of(obj) == tuple(table.id(p) for p in parts)
+    env = SimEnv("insert_pencil", render=False)
+    env.reset(seed=0)
+    assert env.meta()["part_labels"] == list(part_table("insert_pencil").names)
+
+
+def test_labels_are_opt_in_and_leave_the_observation_alone(labelled) -> None:
+    env, obs, labels = labelled
+    assert len(labels) == len(obs.cameras)
+    for f, lab in zip(obs.cameras, labels):
+        assert lab.dtype == np.uint8 and lab.shape == f.depth.shape
+    plain = env.observe()  # same scene state, no labels asked for
+    for a, b in zip(obs.cameras, plain.cameras):
+        np.testing.assert_array_equal(a.color, b.color)
+        np.testing.assert_array_equal(a.depth, b.depth)
+    assert "label" not in " ".join(type(obs).model_fields)
+
+
+def test_every_named_part_is_seen_in_some_camera(labelled) -> None:
+    env, _, labels = labelled
+    table = env.part_table()
+    counts = np.bincount(np.concatenate([lab.ravel() for lab in labels]), minlength=256)
+    for part in table.names[1:]:  # background may be hidden by the table everywhere
+        assert counts[table.id(part)] >= 5, f"{part}: {counts[table.id(part)]} pixels"
+    assert counts[len(table.names) :].sum() == 0
+
+
+def test_labels_sit_on_the_right_object(labelled) -> None:
+    env, obs, labels = labelled
+    table, task, frames = env.part_table(), env.task, obs.cameras
+    q = 99  # percentile: depth is quantized to 1 mm and edges mix neighbours
+
+    def part(name: str, entity) -> np.ndarray:
+        return local_points(frames, labels, table.id(name), entity_pose(entity))
+
+    table_pts = part("table", task.manipulated())  # any frame: only z matters (z up)
+    assert np.percentile(np.abs(table_pts[:, 2] - table_pts[:, 2].mean()), q) < 3 * MM
+    if env.task.name == "insert_pencil":
+        spec = task.instance.pencil
+        half = spec.length / 2
+        tip, body, eraser = (
+            part(n, task.pencil) for n in ("pencil_tip", "pencil_body", "pencil_eraser")
+        )
+        for p in (tip, body, eraser):  # on the pencil's cylinder (x along the pencil)
+            assert np.percentile(np.linalg.norm(p[:, 1:], axis=1), q) < spec.radius + 2 * MM
+        assert tip[:, 0].min() > half - spec.tip_length - 2 * MM and tip[:, 0].max() < half + 2 * MM
+        assert eraser[:, 0].max() < -half + 0.012 + 2 * MM
+        assert np.percentile(body[:, 0], 1) > -half - 2 * MM
+        assert np.percentile(body[:, 0], q) < half - spec.tip_length + 2 * MM
+        # the tip's end, projected into a camera that sees the tip, lands on tip pixels
+        tip_end = entity_pose(task.pencil) @ np.array([half - 0.002, 0, 0, 1.0])
+        best = np.inf
+        for f, lab in zip(frames, labels):
+            pc = np.linalg.inv(f.T_world_camera) @ tip_end
+            uv = (f.K @ (pc[:3] / pc[2]))[:2]
+            vs, us = np.nonzero(lab == table.id("pencil_tip"))
+            if len(us):
+                best = min(best, float(np.hypot(us + 0.5 - uv[0], vs + 0.5 - uv[1]).min()))
+        assert best < 3.0, f"nearest tip pixel {best:.1f} px from the projected tip"
+        s = task.instance.sharpener
+        hole, sbody = part("sharpener_hole", task.sharpener), part("sharpener_body", task.sharpener)
+        assert np.abs(hole[:, :2]).max() < s.hole_half + FUNNEL_M + 2 * MM
+        assert np.percentile(np.abs(sbody[:, :2]).max(axis=1), 1) > s.hole_half - 2 * MM
+        assert np.percentile(sbody[:, 2], q) < s.height + 2 * MM
+    else:
+        m, tree = task.instance.mug, task.instance.tree
+        handle, mbody = part("mug_handle", task.mug), part("mug_body", task.mug)
+        assert np.percentile(handle[:, 0], 1) > m.radius - 3 * MM  # the handle is on +x
+        assert np.percentile(np.abs(handle[:, 1]), q) < m.handle_thickness / 2 + 2 * MM
+        assert np.percentile(np.linalg.norm(mbody[:, :2], axis=1), q) < m.radius + 2 * MM
+        branch = part("tree_branch", task.tree)
+        a, b = tree.branch_segment()
+        s = np.clip((branch - a) @ (b - a) / np.dot(b - a, b - a), 0, 1)
+        dist = np.linalg.norm(branch - (a + s[:, None] * (b - a)), axis=1)
+        assert np.percentile(dist, q) < tree.branch_radius + 3 * MM
+        pole = part("tree_pole", task.tree)
+        assert np.percentile(np.linalg.norm(pole[:, :2], axis=1), q) < tree.pole_radius + 2 * MM
+        assert np.percentile(part("tree_base", task.tree)[:, 2], q) < 0.012 + 2 * MM
