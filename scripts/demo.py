@@ -322,20 +322,20 @@ def main() -> int:
 
     # 1. demonstrations
     store = out / "demos.zarr"
-    if args.fresh or not store.exists():
-        if store.exists():
-            import shutil
+    if args.fresh and store.exists():
+        import shutil
 
-            shutil.rmtree(store)
-        run(
-            [str(BIN / "gendp-sim"), "collect", "--task", args.task, "--episodes", str(args.episodes),
-             "--out", str(store), "--workers", str(args.workers), "--split", "train",
-             "--width", str(args.width), "--height", str(args.height),
-             "--record-every", str(args.record_every)],
-            "collect", timings, env,
-        )  # fmt: skip
-    else:
-        log(f"collect: reusing {store} (--fresh to recollect)")
+        shutil.rmtree(store)
+    if store.exists():
+        log(f"collect: resuming {store} to {args.episodes} episodes (--fresh to recollect)")
+    # --resume continues a killed collection to its count (a no-op when it is complete)
+    run(
+        [str(BIN / "gendp-sim"), "collect", "--task", args.task, "--episodes", str(args.episodes),
+         "--out", str(store), "--workers", str(args.workers), "--split", "train",
+         "--width", str(args.width), "--height", str(args.height),
+         "--record-every", str(args.record_every), "--resume"],
+        "collect", timings, env,
+    )  # fmt: skip
 
     # 2. reference descriptors
     refs = out / "references"

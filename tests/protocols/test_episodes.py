@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -10,7 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gendp_protocols.episodes import STATUS_ABORTED, STATUS_RECORDING, EpisodeStore
+from gendp_protocols.episodes import (
+    STATUS_ABORTED,
+    STATUS_DISCARDED,
+    STATUS_EMPTY,
+    STATUS_RECORDING,
+    EpisodeStore,
+)
 from gendp_protocols.messages import Observation, Proprio
 from gendp_protocols.synthetic import synthetic_observation
 
@@ -181,15 +188,21 @@ def test_discard_abort_and_read_only(tmp_path: Path) -> None:
     store = EpisodeStore(tmp_path / "s")
     w = store.begin_episode()
     w.append(*frame(0, 0))
-    w.discard()
-    assert not (tmp_path / "s" / "episode_000000").exists()
+    w.discard("expert failed")
+    # a tombstone: the number stays claimed, the frames are gone
+    folder = tmp_path / "s" / "episode_000000"
+    assert [p.name for p in folder.iterdir()] == ["zarr.json"]
+    assert store.records()[0].status == STATUS_DISCARDED
+    assert store.unfinished() == [] and store.episodes() == []
     with pytest.raises(RuntimeError, match="boom"):
         with store.begin_episode() as w:
             w.append(*frame(0, 0))
             raise RuntimeError("boom")
-    assert store.unfinished() == [(0, STATUS_ABORTED)]  # a discarded number is reused
+    assert store.unfinished() == [(1, STATUS_ABORTED)]  # a discarded number is not reused
     record(store, 0)
-    assert [e.index for e in store.episodes()] == [1]
+    assert [e.index for e in store.episodes()] == [2]
+    with pytest.raises(IndexError, match="discarded"):
+        store.read_observation(0, 0)
     ro = EpisodeStore(tmp_path / "s", mode="r")
     with pytest.raises(PermissionError):
         ro.begin_episode()
@@ -237,3 +250,19 @@ def test_sigkill_mid_episode_keeps_finished_episodes(tmp_path: Path) -> None:
     record(store, 4)
     assert [e.index for e in EpisodeStore(path, mode="r").episodes()] == [0, 1, 2, 4]
     assert_frame_equal(frame(4, 2)[0], store.read_observation(4, 2), color_tol=6.0)
+
+
+def test_a_claim_is_never_shared_or_undone(tmp_path: Path) -> None:
+    store = EpisodeStore(tmp_path / "s")
+    (tmp_path / "s" / "episode_000000").mkdir()  # claimed by a writer killed at once
+    w = store.begin_episode()
+    assert w.index == 1 and store.unfinished() == [(0, STATUS_EMPTY), (1, STATUS_RECORDING)]
+    w.append(*frame(0, 0))
+    # another process rewrote this episode's metadata: finish refuses to mark it
+    meta = tmp_path / "s" / "episode_000001" / "zarr.json"
+    doc = json.loads(meta.read_text())
+    doc["attributes"]["writer"]["token"] = "someone-else"
+    meta.write_text(json.dumps(doc))
+    with pytest.raises(RuntimeError, match="another writer"):
+        w.finish()
+    assert store.episodes() == []

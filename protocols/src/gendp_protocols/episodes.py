@@ -17,12 +17,22 @@ Layout (``store.zarr/`` is a zarr 3 group on the local file system)::
         cameras/<name>/T_world_camera (T, 4, 4) float64
         cameras/<name>/capture_time_ns (T,) int64
 
+Claims: ``begin_episode`` claims the next number with one ``os.mkdir`` (atomic on a
+local file system and on NFS, so it holds across processes and hosts sharing the
+store), then writes the group's ``zarr.json`` into the folder it now owns with one
+atomic file replace; no zarr call ever deletes or re-creates a claimed folder. Numbers
+are never reused: a discarded take keeps its folder as a tombstone (``status:
+"discarded"``, its begin ``meta`` and the reason; the arrays are removed), so nothing
+that could still write to an index ever shares it with a later take. The claim names
+its writer (``writer``: host, pid, a random token) and ``finish`` refuses to mark an
+episode whose ``zarr.json`` names another writer.
+
 Crash safety: ``begin_episode`` writes ``status: "recording"`` before any frame;
 ``finish`` first writes every array, then replaces the group's ``zarr.json`` with
 ``status: "finished"`` in one atomic file replace (zarr's LocalStore writes to a
 temporary file and renames it). Readers list only finished episodes, so a process
-killed mid-episode leaves a skipped ``recording`` group and every finished one intact;
-the next writer simply takes the next number.
+killed mid-episode leaves a ``recording`` group that ``unfinished()`` reports and every
+finished one intact; the next writer simply takes the next number.
 
 Images are written one frame at a time (memory stays flat over long demos); the small
 per-frame arrays are buffered and written every ``flush_every`` frames and at finish.
@@ -34,7 +44,9 @@ import asyncio
 import json
 import os
 import re
+import secrets
 import shutil
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +66,8 @@ FORMAT_VERSION = 1
 STATUS_RECORDING = "recording"
 STATUS_FINISHED = "finished"
 STATUS_ABORTED = "aborted"
+STATUS_DISCARDED = "discarded"
+STATUS_EMPTY = "empty"  # a claimed folder whose zarr.json was never written (killed at once)
 _EPISODE_RE = re.compile(r"^episode_(\d{6,})$")
 _PROPRIO_FIELDS = ("joint_pos", "ee_pose", "gripper", "T_world_base")
 
@@ -147,6 +161,18 @@ class EpisodeInfo:
     name: str = ""
 
 
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One claimed episode number and what became of it (see ``EpisodeStore.records``)."""
+
+    index: int
+    status: str
+    meta: dict[str, Any]
+
+
+_NOT_UNFINISHED = (STATUS_FINISHED, STATUS_DISCARDED)
+
+
 @dataclass
 class _Layout:
     """What the first frame fixed: array paths -> (per-frame shape, dtype)."""
@@ -217,6 +243,7 @@ class EpisodeWriter:
         self._capacity = 0
         self.length = 0
         self._done = False
+        self._writer = dict(group.attrs.get("writer") or {})
 
     # -- writing ----------------------------------------------------------------
     def append(self, obs: Observation, action: np.ndarray | None = None) -> int:
@@ -268,16 +295,27 @@ class EpisodeWriter:
             length=self.length,
             finished_time_ns=time.time_ns(),
         )
+        self._check_owner()
         self.group.attrs.put(attrs)  # one atomic replace of zarr.json: the finish marker
         self._done = True
         return _info(self.index, self.group.basename, attrs)
 
-    def discard(self) -> None:
-        """Delete this episode's data (a failed take)."""
+    def discard(self, reason: str = "") -> None:
+        """Drop this take's data (a failed take). The folder stays as a tombstone
+        (``status: "discarded"``, begin meta, ``reason``) so its number is never reused."""
+        if self._done:
+            return
         self._done = True
-        self.group.attrs.update(status=STATUS_ABORTED)
-        path = Path(self.group.store.root) / self.group.path  # type: ignore[attr-defined]
-        shutil.rmtree(path, ignore_errors=True)
+        self._check_owner()
+        attrs = dict(self.group.attrs)
+        attrs.update(status=STATUS_DISCARDED, discarded_time_ns=time.time_ns())
+        if reason:
+            attrs["reason"] = str(reason)[:2000]
+        self.group.attrs.put(attrs)  # one atomic replace: readers never see it as finished
+        root = Path(self.group.store.root) / self.group.path  # type: ignore[attr-defined]
+        for child in root.iterdir():
+            if child.is_dir():
+                shutil.rmtree(child, ignore_errors=True)
 
     def __enter__(self) -> EpisodeWriter:
         return self
@@ -293,6 +331,18 @@ class EpisodeWriter:
             self._done = True
             self._flush()
             self.group.attrs.update(status=STATUS_ABORTED, error=f"{exc_type.__name__}: {exc}")
+
+    def _check_owner(self) -> None:
+        """Refuse to write a marker into an episode this writer does not own."""
+        path = Path(self.group.store.root) / self.group.path / "zarr.json"  # type: ignore[attr-defined]
+        try:
+            writer = json.loads(path.read_text()).get("attributes", {}).get("writer")
+        except (OSError, ValueError) as e:
+            raise RuntimeError(f"episode {self.index}: its zarr.json is unreadable ({e})") from e
+        if writer != self._writer:
+            raise RuntimeError(
+                f"episode {self.index} is claimed by another writer ({writer}), not {self._writer}"
+            )
 
     # -- internals -----------------------------------------------------------------
     def _create(self, obs: Observation, frame: dict[str, Any]) -> None:
@@ -432,24 +482,33 @@ class EpisodeStore:
             raise PermissionError(f"{self.path} is open read-only")
         meta = _json_meta(meta or {}, "meta")
         index = max(self._all_indices(), default=-1) + 1
-        while True:  # claim the directory atomically, in case another writer raced us
+        while True:  # claim a number atomically: exactly one writer's mkdir succeeds
             name = f"episode_{index:06d}"
             try:
                 os.mkdir(self.path / name)
                 break
             except FileExistsError:
                 index += 1
-        group = self.root.create_group(
-            name,
-            overwrite=True,
-            attributes={
-                "status": STATUS_RECORDING,
-                "meta": meta,
-                "action_space": meta.get("action_space"),
-                "started_time_ns": time.time_ns(),
-                "color_codec": self.color_codec,
+        attrs = {
+            "status": STATUS_RECORDING,
+            "meta": meta,
+            "action_space": meta.get("action_space"),
+            "started_time_ns": time.time_ns(),
+            "color_codec": self.color_codec,
+            "writer": {
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "token": secrets.token_hex(8),
             },
-        )
+        }
+        # The folder is ours: write its group metadata inside it (temp file + rename)
+        # instead of zarr's create_group(overwrite=True), which deletes and re-creates
+        # the folder and so lets another writer's mkdir take the same number.
+        folder = self.path / name
+        tmp = folder / f".zarr.json.{secrets.token_hex(4)}.tmp"
+        tmp.write_text(json.dumps({"zarr_format": 3, "node_type": "group", "attributes": attrs}))
+        os.replace(tmp, folder / "zarr.json")
+        group = zarr.open_group(str(folder), mode="r+")
         return EpisodeWriter(group, index, self.color_codec, self.jpeg_quality, self.flush_every)
 
     # -- listing -------------------------------------------------------------------
@@ -478,13 +537,26 @@ class EpisodeStore:
         return out
 
     def unfinished(self) -> list[tuple[int, str]]:
-        """(index, status) of episodes that were never finished (crashed or aborted)."""
+        """(index, status) of episodes that were never finished: ``recording`` (its
+        writer crashed or is still writing), ``aborted`` (left by an exception),
+        ``empty`` (claimed, killed before its metadata). Discarded takes are not listed
+        (see ``records``)."""
+        return [(r.index, r.status) for r in self.records() if r.status not in _NOT_UNFINISHED]
+
+    def records(self) -> list[EpisodeRecord]:
+        """Every claimed number in order, whatever its status (finished, recording,
+        aborted, discarded, empty), with its begin/finish ``meta``: what a resumed
+        collection reads to skip seeds already tried."""
         out = []
         for i in self._all_indices():
-            attrs = self._status(i) or {}
-            status = attrs.get("status", "corrupt")
-            if status != STATUS_FINISHED:
-                out.append((i, status))
+            attrs = self._status(i)
+            if attrs is None:
+                exists = (self.path / f"episode_{i:06d}" / "zarr.json").exists()
+                out.append(EpisodeRecord(i, "corrupt" if exists else STATUS_EMPTY, {}))
+            else:
+                out.append(
+                    EpisodeRecord(i, attrs.get("status", "corrupt"), dict(attrs.get("meta", {})))
+                )
         return out
 
     def __len__(self) -> int:

@@ -70,6 +70,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--record-every", type=int, default=1, help="record every k-th control step")
     c.add_argument("--keep-failures", action="store_true")
     c.add_argument("--color-codec", default="jpeg", choices=["jpeg", "zstd"])
+    c.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an existing store to --episodes kept episodes, skipping seeds "
+        "already tried (without it, a non-empty --out is refused)",
+    )
+    c.add_argument(
+        "--max-attempts", type=int, default=None, help="most takes to try (default 2N + 10)"
+    )
+    c.add_argument(
+        "--inject-fault",
+        action="append",
+        default=[],
+        metavar="SEED:raise|exit",
+        help="testing: make the take of SEED raise, or its worker process die",
+    )
 
     r = sub.add_parser("run", help="closed loop against a running server")
     _common(r)
@@ -101,7 +117,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from gendp_sim.collect import CollectConfig, collect
+    from gendp_sim.collect import CollectConfig, CollectionShort, collect
+
+    faults = {}
+    for spec in args.inject_fault:
+        seed, _, kind = spec.partition(":")
+        if kind not in ("raise", "exit") or not seed.lstrip("-").isdigit():
+            print(f"--inject-fault {spec!r}: want SEED:raise or SEED:exit", file=sys.stderr)
+            return 2
+        faults[int(seed)] = kind
 
     cfg = CollectConfig(
         task=args.task,
@@ -113,11 +137,22 @@ def _collect(args: argparse.Namespace) -> int:
         record_every=args.record_every,
         keep_failures=args.keep_failures,
         color_codec=args.color_codec,
+        faults=faults,
     )
-    results = collect(cfg, args.episodes, args.workers, args.seed_start)
-    ok = sum(r.success for r in results)
-    failed = [r.seed for r in results if not r.success]
-    print(json.dumps({"episodes": len(results), "successes": ok, "failed_seeds": failed}))
+    try:
+        results = collect(
+            cfg, args.episodes, args.workers, args.seed_start, args.resume, args.max_attempts
+        )
+    except (FileExistsError, CollectionShort) as e:
+        print(f"gendp-sim collect: {e}", file=sys.stderr)
+        return 1
+    summary = {
+        "takes": len(results),
+        "kept": sum(r.status == "kept" for r in results),
+        "successes": sum(r.success for r in results),
+        **{k: [r.seed for r in results if r.status == k] for k in ("failed", "error", "crashed")},
+    }
+    print(json.dumps(summary))
     return 0
 
 
