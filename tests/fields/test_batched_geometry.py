@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from gendp_protocols.synthetic import synthetic_observation
 from gendp_server.fields import FieldsConfig
+from gendp_server.fields.backbones import RGB_DESCRIPTOR_SPACE
 from gendp_server.fields.pipeline import EmptyPointCloud, FieldsPipeline
 from gendp_server.fields.references import ReferenceDescriptors
 
@@ -23,7 +24,7 @@ def observations():
 
 def _refs() -> ReferenceDescriptors:
     rng = np.random.default_rng(3)
-    return ReferenceDescriptors(["a", "b"], rng.normal(size=(2, 3)), "rgb")
+    return ReferenceDescriptors(["a", "b"], rng.normal(size=(2, 3)), RGB_DESCRIPTOR_SPACE)
 
 
 @pytest.mark.parametrize(

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from gendp_server.fields import FieldsConfig, FieldsPipeline, ReferenceDescriptors, RgbBackbone
+from gendp_server.fields.backbones import RGB_CENTRE, RGB_DESCRIPTOR_SPACE
 from gendp_server.fields.fusion import (
     bilinear_taps,
     fuse_colors,
@@ -133,6 +134,10 @@ def test_colour_fusion_equals_the_reference() -> None:
     for normalization in ("count", "weight_sum"):
         ref = reference(proj, rgb, (H, W), 1.0, "gendp", normalization)
         torch.testing.assert_close(fuse_colors(proj, images, normalization), ref, atol=TOL, rtol=0)
+        # the rgb backbone's centred colour: zero padding and views without a hit included
+        ref = reference(proj, rgb - RGB_CENTRE, (H, W), 1.0, "gendp", normalization)
+        got = fuse_colors(proj, images, normalization, centre=RGB_CENTRE)
+        torch.testing.assert_close(got, ref, atol=TOL, rtol=0)
 
 
 @pytest.mark.parametrize("sampling", ["gendp", "geometric"])
@@ -141,7 +146,7 @@ def test_pipeline_gather_and_reference_agree_on_the_analytic_scene(small_obs, sa
     (with the rgb backbone the gather reads the uint8 images, no backbone call)."""
     cfg = FieldsConfig(num_points=600, feature_sampling=sampling)
     rng = np.random.default_rng(0)
-    refs = ReferenceDescriptors(["a", "b"], rng.uniform(0, 1, (2, 3)), "rgb")
+    refs = ReferenceDescriptors(["a", "b"], rng.uniform(-0.5, 0.5, (2, 3)), RGB_DESCRIPTOR_SPACE)
     outs = {
         fusion: FieldsPipeline(cfg, refs, backbone=RgbBackbone(), fusion=fusion).compute(
             [small_obs, small_obs], with_colors=True, with_descriptors=True

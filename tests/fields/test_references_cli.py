@@ -10,7 +10,13 @@ import pytest
 from gendp_protocols.codec import encode
 from gendp_protocols.synthetic import default_cameras
 from gendp_server.fields import ReferenceDescriptors, ReferenceMismatch
+from gendp_server.fields.backbones import RGB_CENTRE, RGB_DESCRIPTOR_SPACE
 from gendp_server.fields.cli import main
+
+
+def centred(color) -> np.ndarray:
+    """The rgb backbone's descriptor of a uint8 colour."""
+    return np.asarray(color, np.float32) / 255 - RGB_CENTRE
 
 
 def test_reference_file_roundtrip_and_mismatch(tmp_path) -> None:
@@ -35,6 +41,15 @@ def test_reference_file_roundtrip_and_mismatch(tmp_path) -> None:
         ReferenceDescriptors.load(tmp_path / "missing")
     with pytest.raises(ValueError, match="names"):
         ReferenceDescriptors(["a"], np.zeros((2, 3)), "rgb")
+
+
+def test_references_of_the_retired_uncentred_rgb_are_refused(tmp_path) -> None:
+    from gendp_server.fields import FieldsConfig, FieldsPipeline
+
+    ReferenceDescriptors(["pencil"], np.full((1, 3), 0.6, np.float32), "rgb").save(tmp_path / "r")
+    old = ReferenceDescriptors.load(tmp_path / "r")
+    with pytest.raises(ReferenceMismatch, match="retired.*centred"):
+        FieldsPipeline(FieldsConfig(), old)
 
 
 @pytest.fixture(scope="module")
@@ -78,10 +93,10 @@ def test_make_references_from_json_and_cli_points(scene, scene_images, tmp_path,
         ]
     )
     assert rc == 0
-    refs = ReferenceDescriptors.load(out, descriptor_space="rgb", feature_dim=3)
+    refs = ReferenceDescriptors.load(out, descriptor_space=RGB_DESCRIPTOR_SPACE, feature_dim=3)
     assert refs.names == [o.name for o in scene.objects[:2]]
-    for m, obj in enumerate(scene.objects[:2]):
-        np.testing.assert_allclose(refs.descriptors[m], np.array(obj.color) / 255, atol=0.02)
+    for m, obj in enumerate(scene.objects[:2]):  # the rgb descriptor is the centred colour
+        np.testing.assert_allclose(refs.descriptors[m], centred(obj.color), atol=0.02)
         assert len(refs.sources[obj.name]) == 2  # averaged over both images
     previews = sorted(out.glob("preview_*.png"))
     assert len(previews) == 2 and iio.imread(previews[0]).ndim == 3
@@ -100,7 +115,7 @@ def test_make_references_from_json_and_cli_points(scene, scene_images, tmp_path,
     )
     assert rc == 0
     r2 = ReferenceDescriptors.load(tmp_path / "r2")
-    np.testing.assert_allclose(r2.descriptors[0], np.array(scene.objects[2].color) / 255, atol=0.01)
+    np.testing.assert_allclose(r2.descriptors[0], centred(scene.objects[2].color), atol=0.01)
     with pytest.raises(ValueError, match="outside"):
         main(
             [
@@ -148,7 +163,7 @@ def test_pictures_from_an_observation_file(scene, tmp_path, capsys) -> None:
     (tmp_path / "obs.msgpack").write_bytes(encode(obs))
     # references for two of the objects, made through the command
     refs = ReferenceDescriptors(
-        ["red", "green"], np.array([[220, 30, 30], [30, 200, 40]], np.float32) / 255, "rgb"
+        ["red", "green"], centred([[220, 30, 30], [30, 200, 40]]), RGB_DESCRIPTOR_SPACE
     )
     refs.save(tmp_path / "refs")
     rc = main(

@@ -12,6 +12,7 @@ from gendp_server.fields import (
     ReferenceDescriptors,
     WorkspaceBox,
 )
+from gendp_server.fields.backbones import RGB_CENTRE, RGB_DESCRIPTOR_SPACE
 from gendp_server.fields.fusion import project_and_weigh
 
 from tests.fields.conftest import surface_interior
@@ -20,8 +21,9 @@ from tests.fields.conftest import surface_interior
 def colour_references(scene) -> ReferenceDescriptors:
     return ReferenceDescriptors(
         names=[o.name for o in scene.objects],
-        descriptors=np.array([o.color for o in scene.objects], dtype=np.float32) / 255.0,
-        descriptor_space="rgb",
+        descriptors=np.array([o.color for o in scene.objects], dtype=np.float32) / 255.0
+        - RGB_CENTRE,
+        descriptor_space=RGB_DESCRIPTOR_SPACE,
     )
 
 
@@ -47,7 +49,7 @@ def test_rgb_backbone_fuses_the_true_surface_colour(scene, scene_obs, rgb_out) -
     _, sid = scene.surface_distance(out.points.astype(np.float64))
     interior = surface_interior(scene, scene_obs, out.points.astype(np.float64), sid)
     assert interior.sum() > 500
-    true = scene.colors[sid].astype(np.float32) / 255.0
+    true = scene.colors[sid].astype(np.float32) / 255.0 - RGB_CENTRE  # the centred colour
     err = np.abs(out.descriptors - true).max(axis=1)
     assert np.percentile(err[interior], 99) < 2.5 / 255, err[interior].max()
     # the fused uint8 colour of interior points is the object's colour
@@ -184,3 +186,14 @@ def test_cache_key_covers_every_setting(scene) -> None:
         {"backbone": {"kind": "dinov2", "model": "x", "weights_sha256": "b" * 64}}
     )
     assert a.cache_key() != b.cache_key()
+
+
+def test_rgb_channels_are_not_constant(scene, rgb_out) -> None:
+    """Issue 24: with the uncentred colour every channel was ~1 on every point. Centred, a
+    colour channel is high on its object and low on objects of other colours."""
+    _, out = rgb_out
+    _, sid = scene.surface_distance(out.points.astype(np.float64))
+    for m, _obj in enumerate(scene.objects):
+        own, other = out.semantic[sid == m + 1, m], out.semantic[(sid > 0) & (sid != m + 1), m]
+        assert np.median(own) > 0.95 and np.median(other) < 0.5, (out.channels[m], own, other)
+        assert out.semantic[:, m].std() > 0.2, out.channels[m]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from gendp_server.fields.backbones import RGB_DESCRIPTOR_SPACE
 from gendp_server.policy import CheckpointError, load_checkpoint
 from gendp_server.policy.summary import describe_checkpoint
 from gendp_server.policy.testing import create_random_checkpoint
@@ -164,10 +165,13 @@ def test_default_random_checkpoint_carries_fields_and_references(tmp_path: Path)
     assert isinstance(fc, FieldsConfig) and fc.num_points == 40 and fc.backbone.kind == "rgb"
     refs = pol.reference_descriptors()
     assert isinstance(refs, ReferenceDescriptors)
-    assert refs.descriptor_space == "rgb" and refs.descriptors.shape == (2, 3)
+    assert refs.descriptor_space == RGB_DESCRIPTOR_SPACE and refs.descriptors.shape == (2, 3)
     # a ReferenceDescriptors given in comes back with its metadata
     given = ReferenceDescriptors(
-        names=["a"], descriptors=np.ones((1, 3)), descriptor_space="rgb", backbone_model="x"
+        names=["a"],
+        descriptors=np.ones((1, 3)),
+        descriptor_space=RGB_DESCRIPTOR_SPACE,
+        backbone_model="x",
     )
     d2 = create_random_checkpoint(tmp_path / "given", num_points=40, references=given)
     back = load_checkpoint(d2).reference_descriptors()

@@ -15,6 +15,7 @@ import torch
 import yaml
 from gendp_protocols.episodes import EpisodeStore
 from gendp_server.fields import ReferenceDescriptors
+from gendp_server.fields.backbones import RGB_DESCRIPTOR_SPACE
 from gendp_server.policy import load_checkpoint
 from gendp_server.policy.config import preset_config
 from gendp_server.policy.diffusion import DiffusionPolicy
@@ -116,7 +117,7 @@ def test_torchrun_two_processes_match_single_process(tmp_path: Path) -> None:
     its own field cache on rank 0) and ends where an uninterrupted single-process run ends."""
     store_path = write_store(tmp_path / "store.zarr")
     refs = ReferenceDescriptors(
-        names=["red", "green"], descriptors=np.eye(3)[:2], descriptor_space="rgb"
+        names=["red", "green"], descriptors=np.eye(3)[:2], descriptor_space=RGB_DESCRIPTOR_SPACE
     ).save(tmp_path / "refs")
     settings = {
         "base": "tiny",

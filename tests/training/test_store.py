@@ -11,6 +11,7 @@ import torch
 import yaml
 from gendp_protocols.episodes import EpisodeStore
 from gendp_server.fields import FieldsConfig, FieldsPipeline, ReferenceDescriptors
+from gendp_server.fields.backbones import RGB_DESCRIPTOR_SPACE
 from gendp_server.policy import load_checkpoint
 from gendp_server.training.cli import main
 from gendp_server.training.config import load_train_config
@@ -31,7 +32,7 @@ def store_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def references(tmp_path_factory: pytest.TempPathFactory) -> Path:
     refs = ReferenceDescriptors(
-        names=["red", "green"], descriptors=np.eye(3)[:2], descriptor_space="rgb"
+        names=["red", "green"], descriptors=np.eye(3)[:2], descriptor_space=RGB_DESCRIPTOR_SPACE
     )
     return refs.save(tmp_path_factory.mktemp("refs") / "refs")
 
@@ -66,7 +67,7 @@ def test_field_cache_reused_and_invalidated(
 
     # other reference descriptors -> recomputed too
     other = ReferenceDescriptors(
-        names=["red", "blue"], descriptors=np.eye(3)[[0, 2]], descriptor_space="rgb"
+        names=["red", "blue"], descriptors=np.eye(3)[[0, 2]], descriptor_space=RGB_DESCRIPTOR_SPACE
     )
     pipe = FieldsPipeline(FieldsConfig(**FIELDS), other)
     _, stats = load_store_data(store, cfg, cache, pipe, progress=False)

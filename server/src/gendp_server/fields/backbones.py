@@ -1,4 +1,5 @@
-"""Feature backbones behind one interface: ``rgb``, ``dinov2`` (transformers), ``onnx``.
+"""Feature backbones behind one interface: ``rgb`` (weight-free stand-in), ``dinov2``
+(transformers), ``onnx``.
 
 A backbone turns a batch of RGB images (N, H, W, 3) uint8 into a dense feature map
 (N, C, h, w) float32 on the pipeline's device. ``descriptor_space`` names the feature
@@ -64,21 +65,39 @@ class Backbone(ABC):
         """images: (N, H, W, 3) uint8 (any device). Returns (N, C, h, w) float32 on the device."""
 
 
+RGB_CENTRE = 0.5
+"""The rgb backbone's feature is ``colour / 255 - RGB_CENTRE`` (mid-grey at the origin)."""
+RGB_DESCRIPTOR_SPACE = "rgb-centred"
+"""The rgb backbone's descriptor space. Until FIELDS_CODE_VERSION 2 the feature was the
+uncentred colour in [0, 1] (space ``rgb``); references made there are refused."""
+
+
 class RgbBackbone(Backbone):
-    """The pixel colour in [0, 1] as a 3-D feature at full resolution (no weights)."""
+    """The weight-free stand-in: the pixel colour centred on mid-grey as a 3-D feature.
+
+    ``colour / 255 - 0.5`` in [-0.5, 0.5]^3 at full resolution, no weights, no download.
+    Centred so that the cosine of two descriptors means something: it compares the
+    directions of two colours away from grey (hue and light/dark), and opposite colours
+    get 0 after the clamp. The uncentred colour lay in the positive octant, where the
+    cosine of almost any two colours is close to 1, so every semantic channel was nearly
+    constant (issue 24). It is *not* a semantic descriptor: it tells parts apart only by
+    their colour, so on instances coloured differently from the references it carries
+    little (``scripts/separation.py`` measures it).
+    """
 
     kind = "rgb"
-    descriptor_space = "rgb"
+    descriptor_space = RGB_DESCRIPTOR_SPACE
     feature_dim = 3
     weights_sha256 = None
     sampling_prescale = 1.0
+    centre = RGB_CENTRE
 
     def __init__(self, device: str | torch.device = "cpu") -> None:
         self.device = torch.device(device)
 
     def extract(self, images: torch.Tensor) -> torch.Tensor:
         x = images.to(self.device, non_blocking=True)
-        return x.permute(0, 3, 1, 2).float().div_(255.0)
+        return x.permute(0, 3, 1, 2).float().div_(255.0).sub_(self.centre)
 
 
 def vit_pixel_values(

@@ -24,7 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gendp_server.fields.backbones import Dinov2Backbone, export_dinov2_onnx, load_backbone
+from gendp_server.fields.backbones import (
+    Dinov2Backbone,
+    RgbBackbone,
+    export_dinov2_onnx,
+    load_backbone,
+)
 from gendp_server.fields.config import BackboneConfig, FieldsConfig
 from gendp_server.fields.reference_maker import (
     Picks,
@@ -211,10 +216,11 @@ def cmd_pictures(args: argparse.Namespace) -> int:
         from gendp_protocols.synthetic import SyntheticScene
 
         scene = SyntheticScene()
+        colors = np.array([o.color for o in scene.objects], dtype=np.float32)
         refs = ReferenceDescriptors(
             names=[o.name for o in scene.objects],
-            descriptors=np.array([o.color for o in scene.objects], dtype=np.float32) / 255.0,
-            descriptor_space="rgb",
+            descriptors=colors / 255.0 - RgbBackbone.centre,
+            descriptor_space=RgbBackbone.descriptor_space,
             backbone_model="rgb",
         )
     obs, stem = _observation(args)

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 if TYPE_CHECKING:
     from gendp_server.fields.references import ReferenceDescriptors
 
-FIELDS_CODE_VERSION = "2"
+FIELDS_CODE_VERSION = "3"
 """Bump when a change in this package changes the numbers it produces."""
 
 
@@ -29,7 +29,8 @@ class _Strict(BaseModel):
 class BackboneConfig(_Strict):
     """Which feature extractor turns an RGB image into a dense feature map.
 
-    kind: ``rgb`` (the pixel colour in [0, 1], 3-D, no weights), ``dinov2`` (through
+    kind: ``rgb`` (the weight-free stand-in: the pixel colour centred on mid-grey,
+    ``colour / 255 - 0.5``, 3-D, no weights; not semantic), ``dinov2`` (through
     ``transformers``; ``model`` is a hub id such as ``facebook/dinov2-large`` or a local
     directory), ``onnx`` (``model`` is the path of an exported DINOv2 ``.onnx``).
     input_hw: the (height, width) the image is resized to before the ViT; both must be

@@ -321,17 +321,24 @@ def fuse_colors(
     images: torch.Tensor,
     normalization: Literal["count", "weight_sum"] = "count",
     mode: Literal["gendp", "geometric"] = "gendp",
+    centre: float = 0.0,
 ) -> torch.Tensor:
-    """Fused pixel colour in [0, 1], sampled at full resolution (prescale 1).
+    """Fused pixel colour ``colour / 255 - centre``, sampled at full resolution (prescale 1).
 
     images: (B, V, H, W, 3) uint8, read where the taps fall (no float copy of the images).
     Returns (B, K, 3) float32; equals ``fuse_descriptors`` of ``sample_features`` of the
-    images divided by 255 (what the rgb backbone's features are).
+    images divided by 255 minus ``centre`` (the rgb backbone's features with its centre;
+    0 gives the colour in [0, 1]). The centre is subtracted once per unit of tap weight, so
+    taps outside the image (zero padding) and points with no valid view match the
+    reference path exactly.
     """
     B, V, H, W, _ = images.shape
     K = proj.weight.shape[2]
     taps = fusion_taps(proj, (H, W), (H, W), 1.0, mode, normalization)
-    return (gather_sum(images.reshape(B * V * H * W, 3), taps) / 255.0).reshape(B, K, 3)
+    fused = gather_sum(images.reshape(B * V * H * W, 3), taps) / 255.0
+    if centre:
+        fused = fused - centre * taps.weight.sum(dim=1, keepdim=True)
+    return fused.reshape(B, K, 3)
 
 
 def surface_distance(

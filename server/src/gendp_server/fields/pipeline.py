@@ -444,8 +444,8 @@ class FieldsPipeline:
         t0 = time.perf_counter()
         B, V = len(observations), views[0].depth.shape[0]
         images = torch.from_numpy(np.concatenate([v.images for v in views]))  # (B*V, H, W, 3)
-        # the rgb backbone's feature is the colour / 255: the gather reads it straight from
-        # the uint8 images, so no float copy of every image is made
+        # the rgb backbone's feature is colour / 255 - centre: the gather reads it straight
+        # from the uint8 images, so no float copy of every image is made
         rgb_direct = self.fusion != "reference" and isinstance(self.backbone, RgbBackbone)
         feats = None if rgb_direct else self.backbone.extract(images)
         if self.device.type == "cuda":
@@ -461,7 +461,9 @@ class FieldsPipeline:
         prescale = self.backbone.sampling_prescale
         if feats is None:
             rgb_u8 = images.to(self.device).reshape(B, V, *images.shape[1:])
-            descriptors = fuse_colors(proj, rgb_u8, cfg.normalization, cfg.feature_sampling)
+            descriptors = fuse_colors(
+                proj, rgb_u8, cfg.normalization, cfg.feature_sampling, self.backbone.centre
+            )
         elif self.fusion == "gather" or (
             self.fusion == "auto" and feats.shape[1] >= GATHER_MIN_CHANNELS
         ):

@@ -20,6 +20,16 @@ DESCRIPTORS_FILE = "descriptors.safetensors"
 META_FILE = "references.json"
 
 
+RETIRED_SPACES = {
+    "rgb": (
+        ". The 'rgb' space is retired: the rgb backbone's colour is centred on mid-grey "
+        "since fields code version 3 ('rgb-centred'), so references and checkpoints made "
+        "with the uncentred colour must be made (and trained) again"
+    ),
+}
+"""Descriptor spaces no backbone produces any more, with what to tell the user."""
+
+
 class ReferenceMismatch(ValueError):
     """References made in another descriptor space (backbone) or with another dimension."""
 
@@ -70,7 +80,7 @@ class ReferenceDescriptors:
                 f"references.descriptor_space: made with {self.descriptor_space!r} "
                 f"({self.backbone_model or 'unknown model'}), the backbone is "
                 f"{descriptor_space!r}; make the references again with this backbone "
-                "(gendp-fields make-references)"
+                "(gendp-fields make-references)" + RETIRED_SPACES.get(self.descriptor_space, "")
             )
         if self.feature_dim != feature_dim:
             raise ReferenceMismatch(

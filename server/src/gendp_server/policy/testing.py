@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from pydantic import ValidationError
 
+from gendp_server.fields.backbones import RGB_DESCRIPTOR_SPACE
 from gendp_server.fields.config import FieldsConfig
 from gendp_server.fields.references import ReferenceDescriptors
 from gendp_server.policy.checkpoint import (
@@ -77,8 +78,9 @@ def create_random_checkpoint(
         fields if fields is not None else FieldsConfig(num_points=config.num_points)
     )
     if references is None and m > 0:
-        space = ((fields_dict or {}).get("backbone") or {}).get("kind", "random")
-        dim = reference_dim or (3 if space == "rgb" else 384)
+        kind = ((fields_dict or {}).get("backbone") or {}).get("kind", "random")
+        space = RGB_DESCRIPTOR_SPACE if kind == "rgb" else kind
+        dim = reference_dim or (3 if kind == "rgb" else 384)
         gen = torch.Generator().manual_seed(seed)
         vecs = torch.randn(m, dim, generator=gen)
         vecs = (vecs / vecs.norm(dim=-1, keepdim=True)).numpy()
