@@ -1,0 +1,377 @@
+"""Do the semantic fields tell parts apart? Measured from outside, on the simulator's labels.
+
+    .venv/bin/python scripts/separation.py --task insert_pencil --split unseen --episodes 6 \\
+        --backbone rgb --out reports/separation/insert_pencil-rgb
+    ... --references docs/demo-report/insert_pencil/references   (references of a demo run)
+    ... --config reports/demo/insert_pencil/train_config.yaml     (its fields settings)
+
+For each episode seed of the split it renders the scene in SAPIEN at the given expert
+steps (``--steps``, the scripted expert drives the scene between them), runs the
+project's own fields pipeline (back-projection, crop, voxel, robot removal, surface
+filter, FPS, backbone, D3Fields fusion, semantic fields) on colour + depth only, and
+labels every scene point with the part it lies on from the simulator's part-label images
+(``SimEnv.observe_labelled``; the pipeline never sees them): the point is projected into
+every camera (the fusion's pixel rule) and takes the label of the view whose depth agrees
+best, within ``--label-tol-m``; points no view agrees on are left out. Gripper model points
+appended by the pipeline are left out (they are not on a rendered surface).
+
+Per reference channel it reports the ROC AUC of the channel's value on its part's points
+(a part name or an object name of ``gendp_sim.labels.part_table``) against every other
+labelled point (0.5 = no information, 1 = perfect; the Mann-Whitney rank formula with
+ties counted half), pooled over all frames and per frame (median, min), the channel's
+standard deviation over all points, and its mean on each part. Without ``--references``
+the references are made like the demo's, but picked from the labels: in the first frame
+of train-split episode 0, in every camera that sees the part, the pixel deepest inside the
+part's mask (largest distance to its border). Writes ``separation.json`` and
+``SEPARATION.md`` to ``--out``.
+
+It needs both the sim bridge and the server (torch), so it lives in ``scripts/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+DEFAULT_CHANNELS: dict[str, dict[str, str]] = {
+    "insert_pencil": {"pencil": "pencil", "sharpener": "sharpener"},
+    "hang_mug": {"mug_handle": "mug_handle", "branch": "tree_branch"},
+}
+"""The demo's reference channels per task and the part (or object) each one should find."""
+
+
+def demo_fields_config():
+    """The demo preset's fields settings (scripts/demo.py): K = 512, every 2nd pixel, the
+    table dropped (z from 3 mm), the arm removed, 48 gripper points."""
+    from gendp_server.fields.config import FieldsConfig
+
+    return FieldsConfig(
+        num_points=512,
+        pixel_stride=2,
+        workspace={"z": (0.003, 0.5)},
+        remove_robot_radius_m=0.02,
+        gripper_points_per_arm=48,
+    )
+
+
+def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties counted half (Mann-Whitney U)."""
+    n_pos, n_neg = len(positive), len(negative)
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    scores = np.concatenate([positive, negative]).astype(np.float64)
+    _, inverse, counts = np.unique(scores, return_inverse=True, return_counts=True)
+    # average rank (1-based) of each distinct value, then of each score
+    ends = np.cumsum(counts)
+    avg_rank = ends - (counts - 1) / 2.0
+    ranks = avg_rank[inverse]
+    u = ranks[:n_pos].sum() - n_pos * (n_pos + 1) / 2.0
+    return float(u / (n_pos * n_neg))
+
+
+def point_labels(
+    points: np.ndarray, cameras: list, labels: list[np.ndarray], tol_m: float
+) -> np.ndarray:
+    """Label (N,) int of each world point (N, 3): the label image's pixel where the point
+    projects (rounded, like the fusion) in the view whose depth agrees best; -1 where no
+    view's depth is within ``tol_m``."""
+    best_err = np.full(len(points), np.inf)
+    out = np.full(len(points), -1, dtype=np.int64)
+    for cam, lab in zip(cameras, labels):
+        T = np.linalg.inv(cam.T_world_camera)
+        pc = points @ T[:3, :3].T + T[:3, 3]
+        z = pc[:, 2]
+        safe = np.where(z > 1e-6, z, 1e-6)
+        u = np.round(cam.K[0, 0] * pc[:, 0] / safe + cam.K[0, 2]).astype(np.int64)
+        v = np.round(cam.K[1, 1] * pc[:, 1] / safe + cam.K[1, 2]).astype(np.int64)
+        H, W = lab.shape
+        inside = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        depth = cam.depth_m()
+        err = np.full(len(points), np.inf)
+        observed = depth[v[inside], u[inside]]
+        err[inside] = np.where(observed > 0, np.abs(observed - z[inside]), np.inf)
+        better = (err < best_err) & (err <= tol_m)
+        out[better] = lab[v[better], u[better]]
+        best_err = np.minimum(best_err, np.where(better, err, np.inf))
+    return out
+
+
+def label_picks(
+    frames: list, labels: list[np.ndarray], table, channels: dict[str, str], image_paths: list[str]
+) -> dict[str, dict[int, list[tuple[float, float]]]]:
+    """Per channel and camera the pixel deepest inside the part's mask (cameras that see
+    fewer than 4 of its pixels are skipped)."""
+    import cv2
+
+    picks: dict[str, dict[int, list[tuple[float, float]]]] = {}
+    for name, part in channels.items():
+        ids = list(table.ids_of(part))
+        for i, lab in enumerate(labels):
+            mask = np.isin(lab, ids) & (frames[i].depth > 0)
+            if mask.sum() < 4:
+                continue
+            inner = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+            v, u = np.unravel_index(int(np.argmax(inner)), inner.shape)
+            picks.setdefault(name, {})[i] = [(float(u), float(v))]
+        if name not in picks:
+            raise SystemExit(f"separation: the reference part {part!r} is seen in no camera")
+    return picks
+
+
+def frames_of_episode(env, seed: int, split: str, steps: list[int]):
+    """(step, observation, label images) at each of ``steps`` of the expert's episode."""
+    env.reset(seed=seed, split=split)
+    expert = env.task.expert()
+    step = 0
+    for target in sorted(steps):
+        while step < target:
+            action = next(expert, None)
+            if action is None:
+                break
+            env.step(action)
+            step += 1
+        obs, labels = env.observe_labelled()
+        yield step, obs, labels
+
+
+def make_label_references(args, backbone, channels: dict[str, str], out: Path):
+    from gendp_server.fields.reference_maker import make_references
+    from gendp_sim.env import SimEnv
+
+    env = SimEnv(args.task, args.width, args.height)
+    env.reset(seed=0, split="train")
+    obs, labels = env.observe_labelled()
+    images = [c.color for c in obs.cameras]
+    names = [f"train-seed0/{c.name}" for c in obs.cameras]
+    picks = label_picks(obs.cameras, labels, env.part_table(), channels, names)
+    refs = make_references(
+        backbone,
+        images,
+        picks,
+        image_names=names,
+        feature_sampling=args.fields_config.feature_sampling,
+        backbone_model=args.model or args.backbone,
+    )
+    refs.save(out / "references")
+    return refs
+
+
+def summarize(
+    channels: dict[str, str],
+    table,
+    per_frame: list[dict[str, Any]],
+    sem_all: np.ndarray,
+    lab_all: np.ndarray,
+) -> dict[str, Any]:
+    rows = {}
+    for m, (name, part) in enumerate(channels.items()):
+        ids = list(table.ids_of(part))
+        pos = np.isin(lab_all, ids)
+        aucs = [f["auc"][name] for f in per_frame if np.isfinite(f["auc"][name])]
+        rows[name] = {
+            "part": part,
+            "auc": roc_auc(sem_all[pos, m], sem_all[~pos, m]),
+            "auc_per_frame_median": float(np.median(aucs)) if aucs else float("nan"),
+            "auc_per_frame_min": float(np.min(aucs)) if aucs else float("nan"),
+            "std": float(sem_all[:, m].std()),
+            "mean_on_part": float(sem_all[pos, m].mean()) if pos.any() else float("nan"),
+            "mean_elsewhere": float(sem_all[~pos, m].mean()) if (~pos).any() else float("nan"),
+            "n_part_points": int(pos.sum()),
+            "mean_by_label": {
+                table.names[k]: float(sem_all[lab_all == k, m].mean()) for k in np.unique(lab_all)
+            },
+        }
+    return rows
+
+
+def write_markdown(out: Path, result: dict[str, Any]) -> Path:
+    lines = [
+        f"# Semantic-field separation: {result['task']}, {result['split']} split, "
+        f"backbone `{result['backbone']}`",
+        "",
+        f"`{result['command']}`",
+        "",
+        f"{result['n_episodes']} episodes (seeds {result['seeds'][0]}..{result['seeds'][-1]}) x "
+        f"steps {result['steps']} = {result['n_frames']} frames, {result['image_size']} images, "
+        f"K = {result['fields']['num_points']} (scene points only, "
+        f"{result['n_labelled_points']} labelled, {result['n_unlabelled_points']} left out: no "
+        f"view's depth within {result['label_tol_m']} m). References: {result['references']} "
+        f"(descriptor space `{result['descriptor_space']}`). Ground truth: the simulator's "
+        "part labels. Commit " + result["commit"] + ".",
+        "",
+        "| channel | its part | ROC AUC (pooled) | per-frame median / min | std | mean on part "
+        "| mean elsewhere | part points |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, r in result["channels"].items():
+        lines.append(
+            f"| {name} | {r['part']} | {r['auc']:.3f} | {r['auc_per_frame_median']:.3f} / "
+            f"{r['auc_per_frame_min']:.3f} | {r['std']:.3f} | {r['mean_on_part']:.3f} | "
+            f"{r['mean_elsewhere']:.3f} | {r['n_part_points']} |"
+        )
+    labels = sorted({k for r in result["channels"].values() for k in r["mean_by_label"]})
+    lines += [
+        "",
+        "Mean channel value by the label of the point:",
+        "",
+        "| channel | " + " | ".join(labels) + " |",
+        "| --- | " + " | ".join("---" for _ in labels) + " |",
+    ]
+    for name, r in result["channels"].items():
+        cells = [f"{r['mean_by_label'][k]:.3f}" if k in r["mean_by_label"] else "" for k in labels]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    counts = result["label_counts"]
+    lines += ["", "Points per label: " + ", ".join(f"{k} {v}" for k, v in counts.items()), ""]
+    path = out / "SEPARATION.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def git_commit() -> str:
+    """The short commit of the checkout, with ``+dirty`` when the tree has changes."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return (head or "unknown") + ("+dirty" if dirty else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="insert_pencil", choices=sorted(DEFAULT_CHANNELS))
+    ap.add_argument("--split", default="unseen")
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument(
+        "--steps", type=int, nargs="+", default=[0, 60, 120], help="expert steps to render"
+    )
+    ap.add_argument("--backbone", default="rgb", choices=["rgb", "dinov2", "onnx"])
+    ap.add_argument("--model", default="", help="hub id, local directory or .onnx path")
+    ap.add_argument("--config", help="fields settings (YAML/JSON, a 'fields' key or the config)")
+    ap.add_argument("--references", help="reference directory (default: picked from labels)")
+    ap.add_argument(
+        "--channel",
+        action="append",
+        metavar="NAME=PART",
+        help="reference channel and the part or object it should find (default: the demo's)",
+    )
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--label-tol-m", type=float, default=0.01)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+
+    import torch
+    from gendp_server.fields.backbones import load_backbone
+    from gendp_server.fields.cli import load_config
+    from gendp_server.fields.config import BackboneConfig
+    from gendp_server.fields.pipeline import FieldsPipeline
+    from gendp_server.fields.references import ReferenceDescriptors
+    from gendp_sim.env import SimEnv
+    from gendp_sim.labels import part_table
+    from gendp_sim.tasks.base import split_name
+
+    torch.set_num_threads(1)
+    t_start = time.monotonic()
+    cfg = load_config(args.config) if args.config else demo_fields_config()
+    bb = BackboneConfig(kind=args.backbone, model=args.model)
+    cfg = cfg.model_copy(update={"backbone": bb})
+    args.fields_config = cfg
+    backbone = load_backbone(bb)
+    table = part_table(args.task)
+    channels = dict(DEFAULT_CHANNELS[args.task])
+    if args.channel:
+        channels = dict(c.split("=", 1) for c in args.channel)
+    for part in channels.values():
+        table.ids_of(part)  # a KeyError names the task's parts
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.references:
+        refs = ReferenceDescriptors.load(args.references)
+        missing = [n for n in channels if n not in refs.names]
+        if missing:
+            raise SystemExit(f"separation: references {args.references} lack {missing}")
+        ref_note = f"`{args.references}`"
+    else:
+        refs = make_label_references(args, backbone, channels, args.out)
+        ref_note = "picked from the labels of train seed 0 (one pixel per camera)"
+    pipe = FieldsPipeline(cfg, refs, backbone=backbone)  # refuses references of another space
+    order = [refs.names.index(n) for n in channels]
+
+    env = SimEnv(args.task, args.width, args.height)
+    split = split_name(args.split)
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    per_frame, sems, labs = [], [], []
+    n_unlabelled = 0
+    for seed in seeds:
+        for step, obs, labels in frames_of_episode(env, seed, split, args.steps):
+            out = pipe.compute([obs])[0]
+            n = out.n_scene_points
+            lab = point_labels(
+                out.points[:n].astype(np.float64), obs.cameras, labels, args.label_tol_m
+            )
+            sem = out.semantic[:n][:, order]
+            keep = lab >= 0
+            n_unlabelled += int((~keep).sum())
+            sem, lab = sem[keep], lab[keep]
+            aucs = {}
+            for m, (name, part) in enumerate(channels.items()):
+                pos = np.isin(lab, list(table.ids_of(part)))
+                aucs[name] = roc_auc(sem[pos, m], sem[~pos, m])
+            per_frame.append({"seed": seed, "step": step, "n_points": int(len(lab)), "auc": aucs})
+            sems.append(sem)
+            labs.append(lab)
+            print(json.dumps(per_frame[-1]), flush=True)
+    sem_all, lab_all = np.concatenate(sems), np.concatenate(labs)
+    commit = git_commit()
+    result = {
+        "task": args.task,
+        "split": split,
+        "backbone": args.backbone + (f" ({args.model})" if args.model else ""),
+        "descriptor_space": backbone.descriptor_space,
+        "command": " ".join(["scripts/separation.py", *(argv or sys.argv[1:])]),
+        "commit": commit,
+        "seeds": seeds,
+        "steps": sorted(args.steps),
+        "n_episodes": len(seeds),
+        "n_frames": len(per_frame),
+        "image_size": f"{args.width}x{args.height}",
+        "fields": cfg.model_dump(mode="json"),
+        "references": ref_note,
+        "label_tol_m": args.label_tol_m,
+        "label_table": table.to_dict(),
+        "n_labelled_points": int(len(lab_all)),
+        "n_unlabelled_points": n_unlabelled,
+        "label_counts": {
+            table.names[k]: int(c) for k, c in zip(*np.unique(lab_all, return_counts=True))
+        },
+        "channels": summarize(channels, table, per_frame, sem_all, lab_all),
+        "per_frame": per_frame,
+        "seconds": round(time.monotonic() - t_start, 1),
+    }
+    (args.out / "separation.json").write_text(json.dumps(result, indent=2))
+    md = write_markdown(args.out, result)
+    for name, r in result["channels"].items():
+        print(f"{name:>12} ({r['part']}): AUC {r['auc']:.3f}  std {r['std']:.3f}")
+    print(f"wrote {md} and separation.json in {result['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
