@@ -57,3 +57,11 @@ def test_foreign_keys_are_refused() -> None:
         Keys().robot_id_of("other/robots/r/obs")
     with pytest.raises(ValueError):
         Keys().server_id_of("gendp/robots/r/obs")
+
+
+def test_robot_ids_are_recovered_from_liveliness_keys() -> None:
+    k = Keys(prefix="a/b")
+    assert k.alive_robot_id_of(k.alive_robot("robot_7")) == "robot_7"
+    for foreign in ("a/b/alive/servers/s1", "gendp/alive/robots/r", "a/b/alive/robots/x/y"):
+        with pytest.raises(ValueError):
+            k.alive_robot_id_of(foreign)

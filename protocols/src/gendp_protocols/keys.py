@@ -74,6 +74,10 @@ class Keys:
         return f"{self.prefix}/alive/servers/{_check_id('server id', server_id)}"
 
     def alive_robot(self, robot_id: str) -> str:
+        """Liveliness token of one robot's zenoh client, declared by each ``PolicyClient``
+        for its lifetime. A server ends the robot's transport claim when it disappears
+        (the client closed, or its session did), so the robot may come back over gRPC at
+        once."""
         return f"{self.prefix}/alive/robots/{_check_id('robot id', robot_id)}"
 
     # Wildcards, for servers and viewers.
@@ -98,6 +102,14 @@ class Keys:
         if not key.startswith(head):
             raise ValueError(f"key {key!r} is not under {head!r}")
         return key[len(head) :].split("/", 1)[0]
+
+    def alive_robot_id_of(self, key: str) -> str:
+        """The robot id of a ``{prefix}/alive/robots/{id}`` liveliness key; ValueError when
+        the key is not one or names no valid robot id."""
+        head = f"{self.prefix}/alive/robots/"
+        if not key.startswith(head):
+            raise ValueError(f"key {key!r} is not under {head!r}")
+        return check_robot_id(key[len(head) :])
 
     def server_id_of(self, key: str) -> str:
         """The server id at the end of a liveliness or info key."""

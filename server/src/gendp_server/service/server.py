@@ -9,7 +9,9 @@ built: the robots' :class:`~gendp_server.service.sessions.SessionRegistry`, the
 :class:`~gendp_server.service.worker.InferenceWorker` (with replica ownership as its one
 filter), and the frontends start taking frames (``ready``). :meth:`PolicyServer.stop`
 (``stopping``) stops intake, lets the worker finish the batch in progress, withdraws the
-liveliness token and closes the frontends.
+liveliness token and closes the frontends. A robot's transport claim
+(:class:`~gendp_server.service.transport_claims.TransportClaims`) ends when the frontend
+holding it reports the robot gone (zenoh token deleted, last gRPC stream closed).
 
 The frontends (:mod:`~gendp_server.service.frontends.zenoh`,
 :mod:`~gendp_server.service.frontends.grpc`) turn their transport's messages into intake
@@ -162,9 +164,20 @@ class PolicyServer:
         self.worker.start()
         if self.zenoh is not None:
             accept = self.replicas.accept if self.replicas is not None else None
-            self.zenoh.serve(self.intake, self.worker, st.streaming, st.request, accept)
+            self.zenoh.serve(
+                self.intake,
+                self.worker,
+                st.streaming,
+                st.request,
+                accept,
+                robot_gone=lambda robot_id: self._release(robot_id, "zenoh", "token_gone"),
+            )
         if self.grpc is not None:
-            self.grpc.serve(self.intake, self.worker)
+            self.grpc.serve(
+                self.intake,
+                self.worker,
+                stream_closed=lambda robot_id: self._release(robot_id, "grpc", "stream_closed"),
+            )
         self._set_state("ready")
         log_event(
             log,
@@ -242,6 +255,14 @@ class PolicyServer:
 
     def _claim(self, obs: Observation, transport: str) -> None:
         self.claims.admit(obs.robot_id, transport)
+
+    def _release(self, robot_id: str, transport: str, reason: str) -> None:
+        """The robot left ``transport`` (its zenoh token disappeared, its last gRPC stream
+        closed): end its claim if that transport holds it, so that it may come back over
+        the other one at once."""
+        if self.claims.release(robot_id, transport):
+            self.metrics.count("claims_released")
+            log_event(log, "claim_released", robot_id=robot_id, transport=transport, reason=reason)
 
     def _warm_up(self) -> None:
         assert self.pipeline is not None

@@ -4,10 +4,19 @@ Sessions (history ring, episode, pending frame) are keyed by robot id alone, for
 transport. So that a frame arriving over the other transport can never enter a robot's
 history, clear its episode or supersede its pending frame, admission asks
 :meth:`TransportClaims.admit` after a frame has passed its checks: the first transport
-that brings a valid frame for a robot id holds that id until the robot has been silent on
-it for ``idle_s`` (the session idle time, after which the session itself is gone); frames
-for the id on the other transport meanwhile are refused with ``conflict``, naming the
-transport that holds it. Sessions stay keyed by robot id (``sessions.py`` unchanged).
+that brings a valid frame for a robot id holds that id; frames for the id on the other
+transport meanwhile are refused with ``conflict``, naming the transport that holds it.
+
+A claim ends with its robot: the frontends call :meth:`TransportClaims.release` when the
+robot's connection on the holding transport goes away (its zenoh liveliness token
+``{prefix}/alive/robots/{id}`` disappears; the last gRPC ``Stream`` that brought frames
+for it closes), so the robot may come back over the other transport at once. A release
+names its transport and ends only a claim that transport holds: one transport's
+disconnect never frees an id the other one holds. Where no such signal comes (a zenoh
+publisher without a token, unary gRPC calls, a link that dies without closing), the claim
+expires after the robot has been silent on it for ``idle_s`` (the session idle time,
+after which the session itself is gone). Sessions stay keyed by robot id
+(``sessions.py`` unchanged).
 """
 
 from __future__ import annotations
@@ -40,7 +49,8 @@ class TransportClaims:
                 raise ProtocolError(
                     "robot_id",
                     f"robot {robot_id!r} is being served over {held[0]}; frames for it over "
-                    f"{transport} are refused until it has been silent for {self.idle_s:g} s",
+                    f"{transport} are refused until that robot disconnects or has been "
+                    f"silent for {self.idle_s:g} s",
                     CONFLICT,
                 )
             self._held[robot_id] = (transport, t)
@@ -49,6 +59,18 @@ class TransportClaims:
                 self._held = {
                     r: (tr, seen) for r, (tr, seen) in self._held.items() if t - seen < self.idle_s
                 }
+
+    def release(self, robot_id: str, transport: str, now: float | None = None) -> bool:
+        """End ``robot_id``'s claim if ``transport`` holds it (its robot disconnected from
+        that transport); a claim held by another transport is left as it is. Returns
+        whether a live claim ended (False also for one that had expired already)."""
+        t = time.monotonic() if now is None else now
+        with self._lock:
+            held = self._held.get(robot_id)
+            if held is None or held[0] != transport:
+                return False
+            del self._held[robot_id]
+            return t - held[1] < self.idle_s
 
     def holder(self, robot_id: str, now: float | None = None) -> str | None:
         """The transport holding ``robot_id``, or None."""

@@ -14,7 +14,11 @@ in the same process (the same intake, sessions and worker):
   observations enter the robot's session exactly like zenoh ones (latest wins: an unserved
   frame is replaced by a newer one); each frame carries its stream as ``reply_to``, so its
   chunk goes back on the stream it came from. A stream the server ends because it stops
-  ends with ``UNAVAILABLE`` (reconnect), not ``OK``.
+  ends with ``UNAVAILABLE`` (reconnect), not ``OK``. When a stream has closed (the call
+  terminated, cancelled or not, and its reader has admitted its last frame), every robot
+  it brought frames for that no other open stream still serves is handed to
+  ``stream_closed(robot_id)`` (the server ends the robot's gRPC claim). A unary ``Infer``
+  returning ends nothing.
 
 Admission is the server's :class:`~gendp_server.service.intake.Intake`, as for zenoh; every
 handler turns every failure into a status with ``gendp-error-bin``.
@@ -71,6 +75,11 @@ SERVICE_NAME = "gendp.v1.PolicyService"
 ROBOT_ID_METADATA = "gendp-robot-id"
 _STREAM_END = object()
 _SERVER_STOPPING = object()
+MAX_STREAM_ROBOTS = 64
+"""Robots one stream is remembered for (a stream without ``gendp-robot-id`` may carry any
+id); the claims of robots beyond it end by the idle expiry alone."""
+StreamClosed = Callable[[str], None]
+"""``stream_closed(robot_id)``: the last open stream that brought frames for it closed."""
 
 
 class _PendingInfer:
@@ -102,6 +111,10 @@ class _StreamSink:
     def __init__(self) -> None:
         self.out: queue.Queue[Any] = queue.Queue()
         self.open = True
+        self.robots: set[str] = set()
+        """Robots this stream brought admitted frames for (at most MAX_STREAM_ROBOTS)."""
+        self.ends_left = 2
+        """The call terminating and the reader finishing: the stream is closed after both."""
 
     def send(self, reply: pb.StreamReply) -> None:
         if self.open:
@@ -148,6 +161,9 @@ class GrpcFrontend:
         self.port: int | None = None
         self._lock = threading.Lock()
         self._sinks: set[_StreamSink] = set()
+        self._stream_robots: dict[str, int] = {}
+        """Robot id -> open streams that brought admitted frames for it."""
+        self.stream_closed: StreamClosed | None = None
         self._accepting = True
         self.guard = IdentityGuard(bound=st.grpc.mutual)
         self.set_state(self._state)
@@ -173,9 +189,15 @@ class GrpcFrontend:
         log_event(log, "grpc_listening", address=f"{host}:{port}", mode=st.grpc.mode)
         return port
 
-    def serve(self, intake: Intake, worker: InferenceWorker) -> None:
-        """Admit observations through ``intake`` and queue requests on ``worker``."""
-        self.intake, self.worker = intake, worker
+    def serve(
+        self,
+        intake: Intake,
+        worker: InferenceWorker,
+        stream_closed: StreamClosed | None = None,
+    ) -> None:
+        """Admit observations through ``intake`` and queue requests on ``worker``; tell
+        ``stream_closed`` about robots whose last stream closed."""
+        self.intake, self.worker, self.stream_closed = intake, worker, stream_closed
 
     def set_state(self, state: ServerState) -> None:
         self._state = state
@@ -337,6 +359,8 @@ class GrpcFrontend:
         sink = _StreamSink()
         with self._lock:
             self._sinks.add(sink)
+        if not context.add_callback(lambda: self._stream_part_ended(sink)):
+            self._stream_part_ended(sink)  # the call has terminated already
         reader = threading.Thread(
             target=self._read_stream,
             args=(requests, sink, robot, context),
@@ -376,12 +400,48 @@ class GrpcFrontend:
                 result = self._admit(payload, robot, context, "stream", sink)
                 if isinstance(result, Error):
                     sink.error(result)
+                else:
+                    self._stream_serves(sink, result.obs.robot_id)
         except grpc.RpcError:
             pass  # the client went away
         except Exception:
             log.exception("grpc_stream_reader_failed")
         finally:
             sink.out.put(_STREAM_END)
+            self._stream_part_ended(sink)
+
+    def _stream_serves(self, sink: _StreamSink, robot_id: str) -> None:
+        """``sink``'s stream brought an admitted frame for ``robot_id``."""
+        with self._lock:
+            if robot_id in sink.robots or len(sink.robots) >= MAX_STREAM_ROBOTS:
+                return
+            sink.robots.add(robot_id)
+            self._stream_robots[robot_id] = self._stream_robots.get(robot_id, 0) + 1
+
+    def _stream_part_ended(self, sink: _StreamSink) -> None:
+        """The call terminated, or the reader finished; after both the stream is closed and
+        its robots that no other open stream serves are handed to ``stream_closed``."""
+        gone: list[str] = []
+        with self._lock:
+            sink.ends_left -= 1
+            if sink.ends_left != 0:
+                return
+            for r in sink.robots:
+                n = self._stream_robots.get(r, 0) - 1
+                if n > 0:
+                    self._stream_robots[r] = n
+                else:
+                    self._stream_robots.pop(r, None)
+                    gone.append(r)
+            sink.robots.clear()
+        callback = self.stream_closed
+        for r in gone:
+            if callback is None:
+                break
+            try:
+                callback(r)
+            except Exception:
+                log.exception("grpc_stream_closed_callback_failed")
 
 
 def _metadata_robot(context: grpc.ServicerContext) -> str | None:

@@ -9,6 +9,14 @@ key names; a refused one is answered with its :class:`Error` (on the robot's err
 or as the query's error reply; a key naming no valid robot is counted and logged only). An
 admitted frame carries its ``reply_to``: the query (``infer``), or the robot's actions and
 errors keys (streamed). zenoh's callback threads never raise.
+
+Robots leaving: with a ``robot_gone`` callback, :meth:`serve` also watches the robots'
+liveliness tokens ``{prefix}/alive/robots/*`` (each ``PolicyClient`` declares its robot's
+for its lifetime) and calls ``robot_gone(robot_id)`` when one disappears (the server ends
+the robot's zenoh claim). zenoh runs each subscriber's callbacks on its own thread, so a
+frame the robot sent just before it closed can finish admission after the token's
+deletion was seen; a frame for that robot admitted within :data:`GONE_GRACE_S` of the
+deletion (and before a new token of the id appears) calls ``robot_gone`` again.
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -32,6 +41,14 @@ log = logging.getLogger("gendp_server.service.zenoh")
 
 Accept = Callable[[str, str], bool]
 """``accept(robot_id, "obs" | "infer")``: False when another replica serves the robot."""
+RobotGone = Callable[[str], None]
+"""``robot_gone(robot_id)``: the robot's zenoh liveliness token disappeared."""
+
+GONE_GRACE_S = 2.0
+"""How long after a robot's token disappeared a frame of it admitted late (sent before the
+robot closed, admitted after the deletion was seen) still counts as gone."""
+MAX_GONE = 4096
+"""Most recently gone robots remembered for :data:`GONE_GRACE_S` (memory bound)."""
 
 
 class _QueryReply:
@@ -94,6 +111,10 @@ class ZenohFrontend:
         self.intake: Intake | None = None
         self.worker: InferenceWorker | None = None
         self.accept: Accept | None = None
+        self.robot_gone: RobotGone | None = None
+        self._gone: OrderedDict[str, float] = OrderedDict()
+        """Robot id -> when its token disappeared (monotonic), for :data:`GONE_GRACE_S`."""
+        self._gone_lock = threading.Lock()
         self._info_queryable: Any = None
         self._intake_entities: list[Any] = []
         self._token: Any = None
@@ -116,11 +137,20 @@ class ZenohFrontend:
         streaming: bool = True,
         request: bool = True,
         accept: Accept | None = None,
+        robot_gone: RobotGone | None = None,
     ) -> None:
-        """Take observations (``streaming``) and ``infer`` queries (``request``), then
-        declare the server's liveliness token."""
+        """Take observations (``streaming``) and ``infer`` queries (``request``), watch the
+        robots' liveliness tokens (with ``robot_gone``), then declare the server's
+        liveliness token."""
         assert self.session is not None, "open() first"
         self.intake, self.worker, self.accept = intake, worker, accept
+        self.robot_gone = robot_gone
+        if robot_gone is not None:
+            self._intake_entities.append(
+                self.session.liveliness().declare_subscriber(
+                    self.keys.all_alive_robots(), self._on_robot_liveliness
+                )
+            )
         if streaming:
             self._intake_entities.append(
                 self.session.declare_subscriber(self.keys.all_obs(), self._on_obs)
@@ -210,6 +240,8 @@ class ZenohFrontend:
             )
             if isinstance(result, Error):
                 self._put_error(result)
+            else:
+                self._gone_again(robot_id)
         except Exception:  # never raise into zenoh
             log.exception("obs_callback_failed")
 
@@ -230,6 +262,7 @@ class ZenohFrontend:
                 reply.error(result)
                 return
             assert result.session is not None and result.frame is not None
+            self._gone_again(robot_id)
             self.worker.submit_request(result.session, result.frame)
         except ProtocolError as e:
             _reply_err(
@@ -247,6 +280,39 @@ class ZenohFrontend:
                     server_id=self.server_id,
                 ),
             )
+
+    def _on_robot_liveliness(self, sample: zenoh.Sample) -> None:
+        try:
+            robot_id = self.keys.alive_robot_id_of(str(sample.key_expr))
+            now = time.monotonic()
+            with self._gone_lock:
+                if sample.kind != zenoh.SampleKind.DELETE:
+                    self._gone.pop(robot_id, None)  # a (new) token of this id: alive again
+                    return
+                self._gone[robot_id] = now
+                self._gone.move_to_end(robot_id)
+                while self._gone and (
+                    len(self._gone) > MAX_GONE
+                    or now - next(iter(self._gone.values())) > GONE_GRACE_S
+                ):
+                    self._gone.popitem(last=False)
+            if self.robot_gone is not None:
+                self.robot_gone(robot_id)
+        except ValueError:
+            log.debug("liveliness key names no valid robot: %s", sample.key_expr)
+        except Exception:  # never raise into zenoh
+            log.exception("robot_liveliness_callback_failed")
+
+    def _gone_again(self, robot_id: str) -> None:
+        """A frame of ``robot_id`` was just admitted: if its token disappeared less than
+        :data:`GONE_GRACE_S` ago, the frame was sent before the robot left (see the module
+        docstring), so the robot counts as gone once more."""
+        if self.robot_gone is None:
+            return
+        with self._gone_lock:
+            gone = self._gone.get(robot_id)
+        if gone is not None and time.monotonic() - gone < GONE_GRACE_S:
+            self.robot_gone(robot_id)
 
     def _on_info(self, query: zenoh.Query) -> None:
         try:
