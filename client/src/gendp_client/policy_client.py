@@ -41,6 +41,8 @@ from gendp_protocols import (
 )
 from gendp_protocols.messages import PROTOCOL_MAJOR
 
+from gendp_client.scheduling import ActionScheduler, DelayEstimator
+
 log = logging.getLogger(__name__)
 
 INCOMPATIBLE_SERVER = "incompatible_server"
@@ -176,6 +178,9 @@ class PolicyClient:
         self.on_server = on_server
         self.on_server_switch = on_server_switch
         self.counters: Counter[str] = Counter()
+        self.delay = DelayEstimator()
+        """Round trips (capture -> chunk in hand) of this robot's chunks; its p90 is the delay
+        :meth:`with_prefix` commits to."""
         self._seen_chunks: OrderedDict[tuple[str, int], str] = OrderedDict()
         self._chunk_server: str | None = None
 
@@ -368,6 +373,20 @@ class PolicyClient:
         self._obs_pub.put(encode(obs, self.compression))
         self._count("obs_published")
 
+    def with_prefix(
+        self, obs: Observation, scheduler: ActionScheduler, now_ns: int | None = None
+    ) -> Observation:
+        """``obs`` carrying the committed prefix (protocol 1.2, real-time chunking): the
+        actions ``scheduler`` will execute from ``now_ns`` (default: ``obs``'s capture
+        time) until ``now_ns`` + :attr:`delay` (p90 of recent round trips), which it then
+        commits to executing. ``obs`` unchanged when nothing is scheduled; a server older
+        than 1.2 ignores the prefix (its chunks are then unconditioned)."""
+        now = obs.capture_time_ns if now_ns is None else now_ns
+        prefix = scheduler.commit_prefix(now, self.delay.estimate_s())
+        if prefix is None:
+            return obs
+        return obs.model_copy(update={"committed_prefix": prefix})
+
     def infer(self, obs: Observation, timeout_s: float = 2.0) -> ActionChunk:
         """Ask for one chunk synchronously through the ``.../infer`` queryable.
 
@@ -398,6 +417,7 @@ class PolicyClient:
                 ) from None
             if isinstance(msg, Error):
                 raise ServerError(msg)
+            self.delay.record_chunk(msg, time.time_ns())
             self._record_chunk(msg)
             self._note_chunk_server(msg)
             return msg
@@ -463,6 +483,7 @@ class PolicyClient:
             return
         if not self._first_chunk(chunk):
             return
+        self.delay.record_chunk(chunk, time.time_ns())
         self._record_chunk(chunk)
         self._note_chunk_server(chunk)
         cb = self.on_chunk

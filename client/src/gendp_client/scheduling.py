@@ -14,6 +14,14 @@ in the past are dropped. Overlapping chunks are blended:
 ``t``, when the newest chunk answers an observation older than ``expiry_s``, or when a
 chunk would be started after its ``expires_time_ns``. ``counters`` say why it held.
 
+Real-time chunking (protocol 1.2): :meth:`ActionScheduler.commit_prefix` returns the
+actions the robot will execute between now and now + the delay estimate (a
+:class:`~gendp_protocols.messages.CommittedPrefix` to send with the observation) and commits
+to them: until the prefix's last committed action, ``action_at`` executes the prefix
+whatever chunks arrive; after it, the chunks as the mode says ("latest": the new chunk from
+its first step after the prefix). :class:`DelayEstimator` gives the delay: a high
+percentile of the last N capture -> chunk round trips.
+
 Pure numpy and thread-safe (``add`` is usually called from a zenoh callback,
 ``action_at`` from the control loop).
 """
@@ -27,7 +35,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from gendp_protocols import ACTION_SPACES, ActionChunk, ServerInfo
+from gendp_protocols import ACTION_SPACES, ActionChunk, CommittedPrefix, ServerInfo
 
 SchedulerMode = Literal["ensemble", "latest"]
 HoldReason = Literal["no_chunk", "not_started", "exhausted", "expired", "stale"]
@@ -63,6 +71,43 @@ class _Scheduled:
         if i0 + 1 >= len(self.actions) or frac <= 0.0:
             return self.actions[i0].copy()
         return (1.0 - frac) * self.actions[i0] + frac * self.actions[i0 + 1]
+
+
+class DelayEstimator:
+    """The delay before a new chunk can be executed: the ``percentile`` (default p90) of the
+    last ``window`` measured round trips (capture time of an observation -> its chunk in
+    hand), ``default_s`` until one is measured."""
+
+    def __init__(self, window: int = 20, percentile: float = 90.0, default_s: float = 0.3) -> None:
+        if window < 1 or not 0 <= percentile <= 100 or default_s < 0:
+            raise ValueError("DelayEstimator: window >= 1, percentile in [0, 100], default_s >= 0")
+        self.window = window
+        self.percentile = percentile
+        self.default_s = default_s
+        self._samples: list[float] = []
+        self._lock = threading.Lock()
+
+    def record(self, round_trip_s: float) -> None:
+        if not math.isfinite(round_trip_s) or round_trip_s < 0:
+            return
+        with self._lock:
+            self._samples.append(round_trip_s)
+            del self._samples[: max(0, len(self._samples) - self.window)]
+
+    def record_chunk(self, chunk: ActionChunk, received_ns: int) -> None:
+        """One round trip: ``chunk`` arrived at ``received_ns`` (same clock as capture)."""
+        self.record((received_ns - chunk.obs_capture_time_ns) * 1e-9)
+
+    @property
+    def count(self) -> int:
+        with self._lock:
+            return len(self._samples)
+
+    def estimate_s(self) -> float:
+        with self._lock:
+            if not self._samples:
+                return self.default_s
+            return float(np.percentile(self._samples, self.percentile))
 
 
 class ActionScheduler:
@@ -115,6 +160,7 @@ class ActionScheduler:
         self._newest_capture_ns: int | None = None
         self._last_drop: HoldReason = "exhausted"
         self._order = 0
+        self._committed: _Scheduled | None = None
 
     @classmethod
     def for_server(cls, info: ServerInfo, **kwargs: object) -> ActionScheduler:
@@ -173,6 +219,7 @@ class ActionScheduler:
             self._chunks.clear()
             self._newest_capture_ns = None
             self._last_drop = "exhausted"
+            self._committed = None
 
     @property
     def num_chunks(self) -> int:
@@ -193,21 +240,95 @@ class ActionScheduler:
             active = sorted(
                 (s for s in self._chunks if s.start_ns <= t_ns), key=lambda s: s.age_key
             )
+            committed = self._committed
+            if committed is not None and committed.start_ns <= t_ns <= committed.end_ns:
+                self.counters["actions"] += 1
+                self.counters["prefix_actions"] += 1
+                self.last_hold_reason = None
+                return committed.interpolate(t_ns).astype(np.float32)
+            if committed is not None and t_ns > committed.end_ns:
+                self._committed = None
             if not active:
                 return self._hold("not_started")
-            if self.mode == "latest":
-                newest = active[-1]
-                newest.started = True
-                action = newest.interpolate(t_ns)
-            else:
-                w = np.exp(-self.ensemble_k * np.arange(len(active)))
-                stacked = np.stack([s.interpolate(t_ns) for s in active])
-                for s in active:
-                    s.started = True
-                action = (w[:, None] * stacked).sum(0) / w.sum()
+            for s in active:
+                s.started = True
+            action = self._blend(active, t_ns)
             self.counters["actions"] += 1
             self.last_hold_reason = None
             return action.astype(np.float32)
+
+    def _blend(self, active: list[_Scheduled], t_ns: int) -> np.ndarray:
+        """The mode's action at ``t_ns`` from ``active`` (oldest first), no side effects."""
+        if self.mode == "latest":
+            return active[-1].interpolate(t_ns)
+        w = np.exp(-self.ensemble_k * np.arange(len(active)))
+        stacked = np.stack([s.interpolate(t_ns) for s in active])
+        return (w[:, None] * stacked).sum(0) / w.sum()
+
+    # ------------------------------------------------------------------ real-time chunking
+    def commit_prefix(
+        self, now_ns: int, delay_s: float, overlap: bool = True
+    ) -> CommittedPrefix | None:
+        """The actions the robot will execute from ``now_ns`` until a chunk answering an
+        observation captured now can arrive (``delay_s`` later), and the commitment to
+        execute exactly them (see the module docstring). None when nothing is scheduled
+        then (no chunk yet, or it holds): send the observation without a prefix.
+
+        The prefix is on the grid of the newest chunk executing at ``now_ns``: from its last
+        step at or before ``now_ns`` to its first step at or after ``now_ns + delay_s``
+        (committed), then, with ``overlap``, the rest of what the scheduler would execute
+        (RTC's soft target). Values are what :meth:`action_at` would return then."""
+        with self._lock:
+            if self._newest_capture_ns is None:
+                return None
+            chunks = [s for s in self._chunks if s.start_ns <= now_ns <= s.end_ns]
+            if not chunks:
+                return None
+            chunks.sort(key=lambda s: s.age_key)
+            grid = chunks[-1]
+            k0 = int(math.floor((now_ns - grid.start_ns) / grid.step_ns + 1e-9))
+            k1 = int(math.ceil((now_ns + delay_s * 1e9 - grid.start_ns) / grid.step_ns - 1e-9))
+            last = len(grid.actions) - 1
+            k1 = min(max(k1, k0), last)
+            k_end = last if overlap else k1
+            times = [grid.start_ns + round(k * grid.step_ns) for k in range(k0, k_end + 1)]
+            actions = []
+            for t in times:
+                committed = self._committed
+                if committed is not None and committed.start_ns <= t <= committed.end_ns:
+                    actions.append(committed.interpolate(t))
+                    continue
+                active = sorted(
+                    (s for s in self._chunks if s.start_ns <= t <= s.end_ns),
+                    key=lambda s: s.age_key,
+                )
+                actions.append(self._blend(active, t) if active else grid.interpolate(t))
+            arr = np.asarray(actions, dtype=np.float32)
+            n_committed = k1 - k0 + 1
+            step = grid.step_ns
+            self._committed = _Scheduled(
+                chunk=grid.chunk,
+                actions=arr[:n_committed].astype(np.float64),
+                start_ns=times[0],
+                step_ns=step,
+                end_ns=times[n_committed - 1],
+                order=0,
+                started=True,
+            )
+            self.counters["prefixes_committed"] += 1
+            return CommittedPrefix(
+                actions=arr,
+                start_time_ns=times[0],
+                dt=step * 1e-9,
+                committed_steps=n_committed,
+                delay_ms=delay_s * 1e3,
+            )
+
+    @property
+    def committed_until_ns(self) -> int | None:
+        """Time of the last committed prefix action still to execute (None: none)."""
+        with self._lock:
+            return None if self._committed is None else self._committed.end_ns
 
     def _drop_past(self, t_ns: int) -> None:
         kept: list[_Scheduled] = []

@@ -15,8 +15,9 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-PROTOCOL_VERSION = "1.1"
-"""1.1 adds ``Observation.history_only``."""
+PROTOCOL_VERSION = "1.2"
+"""1.1 adds ``Observation.history_only``; 1.2 ``Observation.committed_prefix`` and
+``ActionChunk.prefix_steps`` (real-time chunking)."""
 PROTOCOL_MAJOR = 1
 
 ARM_JOINTS = 6
@@ -150,6 +151,49 @@ class Proprio(WireMessage):
         return None if v is None else check_array(v, _FLOAT, (None,), finite=True)
 
 
+class CommittedPrefix(WireMessage):
+    """The actions a robot will execute before a chunk answering this observation can
+    arrive (since 1.2, ``Observation.committed_prefix``; real-time chunking).
+
+    actions: (n, D) float in the chunk's action space, action ``k`` for ``start_time_ns +
+    k * dt * 1e9``. The first ``committed_steps`` (default: all n) are committed: the robot
+    executes them whatever the server answers. Rows after them, when sent, are the rest
+    of the plan the robot would follow (RTC's overlap: a soft target, never binding).
+    ``delay_ms``: the delay estimate the client used (e.g. p90 of its recent
+    capture -> chunk round trips), for logs and metrics.
+    """
+
+    actions: np.ndarray
+    start_time_ns: int = Field(ge=0)
+    dt: float = Field(gt=0, allow_inf_nan=False)
+    committed_steps: int | None = Field(default=None, ge=1)
+    delay_ms: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+
+    @field_validator("actions")
+    @classmethod
+    def _actions(cls, v: Any) -> np.ndarray:
+        v = check_array(v, _FLOAT, (None, None), finite=True)
+        if v.shape[0] < 1 or v.shape[1] < 1:
+            raise ValueError(f"shape {tuple(v.shape)} holds no action")
+        return v
+
+    @model_validator(mode="after")
+    def _committed(self) -> CommittedPrefix:
+        if self.committed_steps is not None and self.committed_steps > self.actions.shape[0]:
+            raise ValueError(
+                f"committed_steps: {self.committed_steps} > the {self.actions.shape[0]} "
+                "actions sent"
+            )
+        return self
+
+    @property
+    def n_committed(self) -> int:
+        return self.actions.shape[0] if self.committed_steps is None else self.committed_steps
+
+    def action_time_ns(self, k: int) -> int:
+        return self.start_time_ns + round(k * self.dt * 1e9)
+
+
 class Observation(WireMessage):
     """Bridge -> server, on ``{prefix}/robots/{robot_id}/obs`` (or the ``infer`` query).
 
@@ -159,6 +203,10 @@ class Observation(WireMessage):
     ``history_only`` (since 1.1): the server keeps this frame in the robot's history for
     the observation horizon but never answers it with a chunk nor runs a forward for it;
     False (and a sender older than 1.1) means a chunk for every streamed observation.
+    ``committed_prefix`` (since 1.2, optional): the actions the robot executes before the
+    answer can arrive; a server that conditions on it (``ActionChunk.prefix_steps > 0``)
+    makes the chunk continue them. None (and a sender older than 1.2, and a server older
+    than 1.2, which drops the key unread) means an unconditioned chunk.
     """
 
     TYPE: ClassVar[str] = "Observation"
@@ -171,6 +219,7 @@ class Observation(WireMessage):
     demo_action: np.ndarray | None = None
     demo_action_space: str | None = None
     history_only: bool = False
+    committed_prefix: CommittedPrefix | None = None
 
     @field_validator("demo_action")
     @classmethod
@@ -197,6 +246,8 @@ class ActionChunk(WireMessage):
     actions: (H, D) float32; action ``i`` is meant for ``start_time_ns + i * dt * 1e9``.
     ``expires_time_ns``: a bridge must not start executing this chunk after it.
     ``timings``: per-stage server time in milliseconds (``fields``, ``policy``, ...).
+    ``prefix_steps`` (since 1.2): how many leading actions were conditioned to reproduce the
+    observation's ``committed_prefix`` (0: not conditioned, or an older server).
     """
 
     TYPE: ClassVar[str] = "ActionChunk"
@@ -213,6 +264,7 @@ class ActionChunk(WireMessage):
     expires_time_ns: int | None = Field(default=None, gt=0)
     server_id: str = ""
     timings: dict[str, float] = Field(default_factory=dict)
+    prefix_steps: int = Field(default=0, ge=0)
 
     @field_validator("actions")
     @classmethod

@@ -44,6 +44,15 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--policy-backend", choices=["torch", "onnx"], help="onnx: ONNX Runtime on the CPU"
     )
+    s.add_argument(
+        "--prefix-mode", choices=["none", "inpaint", "rtc"],
+        help="how chunks honour an observation's committed prefix (default inpaint)",
+    )  # fmt: skip
+    s.add_argument("--prefix-beta", type=float, help="rtc guidance clip (default 5)")
+    s.add_argument(
+        "--prefix-decay-steps", type=int,
+        help="rtc: steps after the frozen ones guided with decaying weights",
+    )  # fmt: skip
     s.add_argument("--max-batch", type=int)
     s.add_argument("--batch-window-s", type=float, help="wait this long to batch robots")
     s.add_argument("--torch-threads", type=int, help="torch CPU threads (default: torch's)")
@@ -151,6 +160,19 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
         from gendp_server.service.grpc_security import GrpcSecurity
 
         updates["grpc"] = GrpcSecurity.model_validate({**settings.grpc.model_dump(), **g})
+    p = {
+        k: v
+        for k, v in (
+            ("mode", getattr(args, "prefix_mode", None)),
+            ("beta", getattr(args, "prefix_beta", None)),
+            ("decay_steps", getattr(args, "prefix_decay_steps", None)),
+        )
+        if v is not None
+    }
+    if p:
+        from gendp_server.service.config import PrefixSettings
+
+        updates["prefix"] = PrefixSettings.model_validate({**settings.prefix.model_dump(), **p})
     if getattr(args, "replicas", None) or getattr(args, "assign", None):
         updates["replicas"] = _replica_flags(settings.replicas, args.assign or [])
     z = {

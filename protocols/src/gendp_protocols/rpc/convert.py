@@ -97,7 +97,35 @@ def observation_to_pb(obs: Observation, compression: Compression = RAW) -> pb.Ob
             getattr(m.proprio, name).CopyFrom(array_to_pb(getattr(p, name)))
     if obs.demo_action is not None:
         m.demo_action.CopyFrom(array_to_pb(obs.demo_action))
+    cp = obs.committed_prefix
+    if cp is not None:
+        m.committed_prefix.CopyFrom(
+            pb.CommittedPrefix(
+                actions=array_to_pb(cp.actions),
+                start_time_ns=cp.start_time_ns,
+                dt=cp.dt,
+                committed_steps=cp.committed_steps or 0,
+                delay_ms=cp.delay_ms,
+            )
+        )
     return m
+
+
+def _prefix_from_pb(
+    m: pb.Observation, max_bytes: int, budget: DecodeBudget
+) -> dict[str, Any] | None:
+    if not m.HasField("committed_prefix"):
+        return None
+    p = m.committed_prefix
+    if not p.HasField("actions"):
+        raise ProtocolError("committed_prefix.actions", "Field required")
+    return {
+        "actions": array_from_pb(p.actions, "committed_prefix.actions", max_bytes, budget),
+        "start_time_ns": p.start_time_ns,
+        "dt": p.dt,
+        "committed_steps": p.committed_steps or None,
+        "delay_ms": p.delay_ms,
+    }
 
 
 def observation_from_pb(m: pb.Observation, max_bytes: int = DEFAULT_MAX_BYTES) -> Observation:
@@ -140,6 +168,7 @@ def _observation_from_pb(m: pb.Observation, max_bytes: int) -> Observation:
         "demo_action": _opt(m, "demo_action", "demo_action", max_bytes, budget),
         "demo_action_space": m.demo_action_space or None,
         "history_only": m.history_only,
+        "committed_prefix": _prefix_from_pb(m, max_bytes, budget),
     }
     return _validate(Observation, body)
 
@@ -158,6 +187,7 @@ def chunk_to_pb(c: ActionChunk) -> pb.ActionChunk:
         expires_time_ns=c.expires_time_ns or 0,
         server_id=c.server_id,
         timings=dict(c.timings),
+        prefix_steps=c.prefix_steps,
     )
 
 
@@ -177,6 +207,7 @@ def chunk_from_pb(m: pb.ActionChunk, max_bytes: int = DEFAULT_MAX_BYTES) -> Acti
         "expires_time_ns": m.expires_time_ns or None,
         "server_id": m.server_id,
         "timings": dict(m.timings),
+        "prefix_steps": m.prefix_steps,
     }
     return _validate(ActionChunk, body)
 

@@ -46,8 +46,22 @@ class Proprio(_message.Message):
     T_world_base: NdArray
     def __init__(self, joint_pos: _Optional[_Union[NdArray, _Mapping]] = ..., ee_pose: _Optional[_Union[NdArray, _Mapping]] = ..., gripper: _Optional[_Union[NdArray, _Mapping]] = ..., T_world_base: _Optional[_Union[NdArray, _Mapping]] = ...) -> None: ...
 
+class CommittedPrefix(_message.Message):
+    __slots__ = ("actions", "start_time_ns", "dt", "committed_steps", "delay_ms")
+    ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    START_TIME_NS_FIELD_NUMBER: _ClassVar[int]
+    DT_FIELD_NUMBER: _ClassVar[int]
+    COMMITTED_STEPS_FIELD_NUMBER: _ClassVar[int]
+    DELAY_MS_FIELD_NUMBER: _ClassVar[int]
+    actions: NdArray
+    start_time_ns: int
+    dt: float
+    committed_steps: int
+    delay_ms: float
+    def __init__(self, actions: _Optional[_Union[NdArray, _Mapping]] = ..., start_time_ns: _Optional[int] = ..., dt: _Optional[float] = ..., committed_steps: _Optional[int] = ..., delay_ms: _Optional[float] = ...) -> None: ...
+
 class Observation(_message.Message):
-    __slots__ = ("protocol_version", "robot_id", "episode_id", "seq", "capture_time_ns", "cameras", "proprio", "demo_action", "demo_action_space", "history_only")
+    __slots__ = ("protocol_version", "robot_id", "episode_id", "seq", "capture_time_ns", "cameras", "proprio", "demo_action", "demo_action_space", "history_only", "committed_prefix")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -58,6 +72,7 @@ class Observation(_message.Message):
     DEMO_ACTION_FIELD_NUMBER: _ClassVar[int]
     DEMO_ACTION_SPACE_FIELD_NUMBER: _ClassVar[int]
     HISTORY_ONLY_FIELD_NUMBER: _ClassVar[int]
+    COMMITTED_PREFIX_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     robot_id: str
     episode_id: str
@@ -68,10 +83,11 @@ class Observation(_message.Message):
     demo_action: NdArray
     demo_action_space: str
     history_only: bool
-    def __init__(self, protocol_version: _Optional[str] = ..., robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., seq: _Optional[int] = ..., capture_time_ns: _Optional[int] = ..., cameras: _Optional[_Iterable[_Union[CameraFrame, _Mapping]]] = ..., proprio: _Optional[_Union[Proprio, _Mapping]] = ..., demo_action: _Optional[_Union[NdArray, _Mapping]] = ..., demo_action_space: _Optional[str] = ..., history_only: _Optional[bool] = ...) -> None: ...
+    committed_prefix: CommittedPrefix
+    def __init__(self, protocol_version: _Optional[str] = ..., robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., seq: _Optional[int] = ..., capture_time_ns: _Optional[int] = ..., cameras: _Optional[_Iterable[_Union[CameraFrame, _Mapping]]] = ..., proprio: _Optional[_Union[Proprio, _Mapping]] = ..., demo_action: _Optional[_Union[NdArray, _Mapping]] = ..., demo_action_space: _Optional[str] = ..., history_only: _Optional[bool] = ..., committed_prefix: _Optional[_Union[CommittedPrefix, _Mapping]] = ...) -> None: ...
 
 class ActionChunk(_message.Message):
-    __slots__ = ("protocol_version", "robot_id", "episode_id", "obs_seq", "obs_capture_time_ns", "start_time_ns", "dt", "actions", "action_space", "expires_time_ns", "server_id", "timings")
+    __slots__ = ("protocol_version", "robot_id", "episode_id", "obs_seq", "obs_capture_time_ns", "start_time_ns", "dt", "actions", "action_space", "expires_time_ns", "server_id", "timings", "prefix_steps")
     class TimingsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -91,6 +107,7 @@ class ActionChunk(_message.Message):
     EXPIRES_TIME_NS_FIELD_NUMBER: _ClassVar[int]
     SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    PREFIX_STEPS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     robot_id: str
     episode_id: str
@@ -103,7 +120,8 @@ class ActionChunk(_message.Message):
     expires_time_ns: int
     server_id: str
     timings: _containers.ScalarMap[str, float]
-    def __init__(self, protocol_version: _Optional[str] = ..., robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., obs_seq: _Optional[int] = ..., obs_capture_time_ns: _Optional[int] = ..., start_time_ns: _Optional[int] = ..., dt: _Optional[float] = ..., actions: _Optional[_Union[NdArray, _Mapping]] = ..., action_space: _Optional[str] = ..., expires_time_ns: _Optional[int] = ..., server_id: _Optional[str] = ..., timings: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    prefix_steps: int
+    def __init__(self, protocol_version: _Optional[str] = ..., robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., obs_seq: _Optional[int] = ..., obs_capture_time_ns: _Optional[int] = ..., start_time_ns: _Optional[int] = ..., dt: _Optional[float] = ..., actions: _Optional[_Union[NdArray, _Mapping]] = ..., action_space: _Optional[str] = ..., expires_time_ns: _Optional[int] = ..., server_id: _Optional[str] = ..., timings: _Optional[_Mapping[str, float]] = ..., prefix_steps: _Optional[int] = ...) -> None: ...
 
 class Error(_message.Message):
     __slots__ = ("code", "field", "message", "robot_id", "seq", "server_id", "episode_id")

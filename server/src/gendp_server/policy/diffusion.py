@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
@@ -11,6 +13,7 @@ from gendp_server.policy.config import DP3EncoderConfig, PolicyConfig
 from gendp_server.policy.normalizer import LinearNormalizer
 from gendp_server.policy.pointnet import DP3PointNet
 from gendp_server.policy.pointnet2 import PointNet2Encoder
+from gendp_server.policy.prefix import PrefixMode, rtc_guidance_scale
 from gendp_server.policy.unet import ConditionalUnet1D
 
 
@@ -48,6 +51,21 @@ def make_inference_scheduler(config: PolicyConfig) -> DDPMScheduler | DDIMSchedu
     if n.inference_scheduler == "ddim":
         return DDIMScheduler(set_alpha_to_one=True, steps_offset=0, **kwargs)
     return DDPMScheduler(variance_type="fixed_small", **kwargs)
+
+
+@dataclass
+class PrefixGuide:
+    """A batch's committed prefixes for `DiffusionPolicy.sample` (see `policy.prefix`).
+
+    target: (B, H, D) in data units; weights: (B, H) (1 frozen, decaying overlap, 0 free;
+    a row of zeros leaves that robot's chunk unconditioned); frozen: (B, H) bool.
+    """
+
+    mode: PrefixMode
+    target: torch.Tensor
+    weights: torch.Tensor
+    frozen: torch.Tensor
+    beta: float = 5.0
 
 
 class DiffusionPolicy(nn.Module):
@@ -130,8 +148,15 @@ class DiffusionPolicy(nn.Module):
         return F.mse_loss(pred, target)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Global condition ``(B, G)`` -> normalized actions ``(B, H, D)``."""
+    def sample(
+        self,
+        cond: torch.Tensor,
+        generator: torch.Generator | None = None,
+        prefix: PrefixGuide | None = None,
+    ) -> torch.Tensor:
+        """Global condition ``(B, G)`` -> normalized actions ``(B, H, D)``. ``prefix``
+        (normalized here) conditions the chunk on committed actions: ``inpaint`` or
+        ``rtc``; None or mode ``none`` samples exactly as without it."""
         c = self.config
         x = torch.randn(
             (cond.shape[0], c.horizon, c.action_dim),
@@ -141,14 +166,78 @@ class DiffusionPolicy(nn.Module):
         )
         sched = self.inference_scheduler
         sched.set_timesteps(self.num_inference_steps, device=cond.device)
+        if prefix is None or prefix.mode == "none":
+            for t in sched.timesteps:
+                out = self.denoiser(x, t, cond)
+                x = sched.step(out, t, x, generator=generator).prev_sample
+            return x
+        y = self.normalizer.normalize(prefix.target.to(x))
+        if prefix.mode == "inpaint":
+            m = prefix.frozen.to(x)[..., None]
+            for t in sched.timesteps:
+                noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+                x = m * sched.add_noise(y, noise, t.reshape(1)) + (1 - m) * x
+                out = self.denoiser(x, t, cond)
+                x = sched.step(out, t, x, generator=generator).prev_sample
+            return m * y + (1 - m) * x
+        if prefix.mode != "rtc":
+            raise ValueError(f"prefix mode {prefix.mode!r} is not none, inpaint or rtc")
+        w = prefix.weights.to(x)[..., None]
+        exact = isinstance(self.denoiser, ConditionalUnet1D)
         for t in sched.timesteps:
-            out = self.denoiser(x, t, cond)
+            a = float(sched.alphas_cumprod[int(t)])
+            out, x0, vjp = self._guided_x0(x, t, cond, y, w, a, exact)
+            delta = rtc_guidance_scale(a, prefix.beta) * vjp
+            # never step past the target: a barely trained denoiser's Jacobian is about
+            # I / sqrt(a) at high noise, which with the clip would overshoot many times
+            err = (w * (y - x0)).flatten(1).norm(dim=1)
+            norm = delta.flatten(1).norm(dim=1)
+            delta = delta * (err / norm.clamp_min(1e-12)).clamp(max=1.0)[:, None, None]
+            if c.noise.prediction_type == "epsilon":
+                out = out - (a**0.5 / max(1.0 - a, 1e-12) ** 0.5) * delta
+            else:
+                out = out + delta
             x = sched.step(out, t, x, generator=generator).prev_sample
         return x
 
+    def _guided_x0(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        cond: torch.Tensor,
+        y: torch.Tensor,
+        w: torch.Tensor,
+        a: float,
+        exact: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(model output, predicted x0, VJP ``W (y - x0)^T dx0/dx``). ``exact`` pulls the
+        error back through the torch denoiser; otherwise (ONNX Runtime: no autograd) the
+        network's Jacobian is left out, ``dx0/dx ~ I / sqrt(a)``."""
+        eps_type = self.config.noise.prediction_type == "epsilon"
+
+        def to_x0(out: torch.Tensor, xt: torch.Tensor) -> torch.Tensor:
+            if eps_type:
+                return (xt - (1.0 - a) ** 0.5 * out) / a**0.5
+            return out
+
+        if not exact:
+            out = self.denoiser(x, t, cond)
+            x0 = to_x0(out, x)
+            return out, x0, w * (y - x0) / a**0.5
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            out = self.denoiser(xg, t, cond)
+            x0 = to_x0(out, xg)
+            (vjp,) = torch.autograd.grad(x0, xg, grad_outputs=(w * (y - x0)).detach())
+        return out.detach(), x0.detach(), vjp
+
     @torch.no_grad()
     def predict_actions(
-        self, point_inputs: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        point_inputs: torch.Tensor,
+        generator: torch.Generator | None = None,
+        prefix: PrefixGuide | None = None,
     ) -> torch.Tensor:
-        """``(B, To, K, 3+M) -> (B, H, D)`` actions in data units."""
-        return self.normalizer.unnormalize(self.sample(self.encode(point_inputs), generator))
+        """``(B, To, K, 3+M) -> (B, H, D)`` actions in data units (``prefix``: see `sample`)."""
+        cond = self.encode(point_inputs)
+        return self.normalizer.unnormalize(self.sample(cond, generator, prefix))

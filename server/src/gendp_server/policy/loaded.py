@@ -23,9 +23,10 @@ from gendp_server.policy.checkpoint import (
     validate_fields_config,
 )
 from gendp_server.policy.config import ActionSpace, PolicyConfig
-from gendp_server.policy.diffusion import DiffusionPolicy
+from gendp_server.policy.diffusion import DiffusionPolicy, PrefixGuide
 from gendp_server.policy.normalizer import LinearNormalizer
 from gendp_server.policy.onnx_runtime import attach_onnx
+from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget
 
 
 class LoadedPolicy:
@@ -46,8 +47,11 @@ class LoadedPolicy:
         references: tuple[list[str], np.ndarray] | None,
         path: Path,
         seed: int = 0,
+        prefix: PrefixConditioning | None = None,
     ) -> None:
         self.config = config
+        self.prefix = prefix or PrefixConditioning()
+        """How a committed prefix is honoured (``none``, ``inpaint``, ``rtc``)."""
         self.model = model
         self.device = device
         self.path = path
@@ -94,12 +98,42 @@ class LoadedPolicy:
         self,
         point_inputs: torch.Tensor | np.ndarray,
         generator: torch.Generator | None = None,
+        prefixes: list[PrefixTarget | None] | None = None,
     ) -> np.ndarray:
-        """``(B, To, K, 3+M)`` -> ``(B, H, D)`` float32 actions in data units."""
+        """``(B, To, K, 3+M)`` -> ``(B, H, D)`` float32 actions in data units.
+
+        ``prefixes`` (one per row, None for a robot that sent none): committed prefixes on
+        the chunk's grid (`gendp_server.policy.prefix.align_prefix`), honoured as
+        ``self.prefix.mode`` says; without any, sampling is exactly as before."""
         x = torch.as_tensor(point_inputs, dtype=torch.float32).to(self.device)
-        with torch.inference_mode():
-            out = self.model.predict_actions(x, generator or self.generator)
+        guide = self._guide(prefixes, x.shape[0])
+        grad = guide is not None and guide.mode == "rtc"
+        with torch.inference_mode(not grad), torch.no_grad():
+            out = self.model.predict_actions(x, generator or self.generator, guide)
         return out.float().cpu().numpy()
+
+    def _guide(self, prefixes: list[PrefixTarget | None] | None, b: int) -> PrefixGuide | None:
+        if self.prefix.mode == "none" or not prefixes or all(p is None for p in prefixes):
+            return None
+        if len(prefixes) != b:
+            raise ValueError(f"prefixes: {len(prefixes)} for a batch of {b}")
+        h, d = self.horizon, self.action_dim
+        target = np.zeros((b, h, d), np.float32)
+        weights = np.zeros((b, h), np.float32)
+        frozen = np.zeros((b, h), bool)
+        for i, p in enumerate(prefixes):
+            if p is None:
+                continue
+            if p.actions.shape != (h, d):
+                raise ValueError(f"prefixes[{i}]: shape {p.actions.shape} != ({h}, {d})")
+            target[i], weights[i], frozen[i] = p.actions, p.weights, p.frozen
+        return PrefixGuide(
+            mode=self.prefix.mode,
+            target=torch.from_numpy(target).to(self.device),
+            weights=torch.from_numpy(weights).to(self.device),
+            frozen=torch.from_numpy(frozen).to(self.device),
+            beta=self.prefix.beta,
+        )
 
     def executed(self, chunk: np.ndarray) -> np.ndarray:
         """The executed part ``(..., n_action_steps, D)`` of a full chunk ``(..., H, D)``."""
@@ -152,12 +186,15 @@ def load_checkpoint(
     seed: int = 0,
     backend: Literal["torch", "onnx"] = "torch",
     onnx_dir: str | os.PathLike[str] | None = None,
+    prefix: PrefixConditioning | None = None,
 ) -> LoadedPolicy:
     """Load a checkpoint directory for inference (EMA weights, eval mode, on ``device``).
 
     Verifies the sha256 of every weight file, the config schema and that the weights match
     the architecture key by key. ``backend="onnx"`` (CPU only) runs the denoiser (and the
     DP3 encoder) in ONNX Runtime (`gendp_server.policy.onnx_runtime.attach_onnx`).
+    ``prefix``: how committed prefixes are honoured (default ``inpaint``; see
+    `gendp_server.policy.prefix`).
     """
     if backend not in ("torch", "onnx"):
         raise ValueError(f"backend: {backend!r} is not 'torch' or 'onnx'")
@@ -188,4 +225,4 @@ def load_checkpoint(
             model.set_num_inference_steps(num_inference_steps)
         except ValueError as e:
             raise ValueError(f"num_inference_steps: {e}") from e
-    return LoadedPolicy(cfg, model, dev, refs, d, seed=seed)
+    return LoadedPolicy(cfg, model, dev, refs, d, seed=seed, prefix=prefix)

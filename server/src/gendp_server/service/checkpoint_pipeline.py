@@ -10,6 +10,7 @@ import torch
 from gendp_protocols.messages import Observation
 from gendp_server.fields import FieldsPipeline
 from gendp_server.policy import LoadedPolicy, load_checkpoint
+from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget
 from gendp_server.service.pipeline import FrameFeatures, PipelineSpec
 
 
@@ -20,6 +21,8 @@ class CheckpointPipeline:
     def __init__(self, policy: LoadedPolicy, fields: FieldsPipeline) -> None:
         self.policy = policy
         self.fields = fields
+        self.prefix: PrefixConditioning = policy.prefix
+        """How committed prefixes are honoured (the policy's setting)."""
         cfg = policy.config
         p = cfg.policy
         if fields.config.num_points != p.num_points:
@@ -56,8 +59,11 @@ class CheckpointPipeline:
         device: str = "cpu",
         num_inference_steps: int | None = None,
         backend: Literal["torch", "onnx"] = "torch",
+        prefix: PrefixConditioning | None = None,
     ) -> CheckpointPipeline:
-        policy = load_checkpoint(checkpoint, device, num_inference_steps, backend=backend)
+        policy = load_checkpoint(
+            checkpoint, device, num_inference_steps, backend=backend, prefix=prefix
+        )
         fields_cfg = policy.fields_config()
         if fields_cfg is None:
             raise ValueError(
@@ -73,6 +79,10 @@ class CheckpointPipeline:
             for o in outs
         ]
 
-    def predict(self, histories: list[list[FrameFeatures]]) -> np.ndarray:
+    def predict(
+        self,
+        histories: list[list[FrameFeatures]],
+        prefixes: list[PrefixTarget | None] | None = None,
+    ) -> np.ndarray:
         x = np.stack([np.stack([f.policy_input for f in h]) for h in histories])
-        return self.policy.predict(torch.from_numpy(x))
+        return self.policy.predict(torch.from_numpy(x), prefixes=prefixes)

@@ -15,7 +15,7 @@ from gendp_protocols.codec import DEFAULT_MAX_BYTES
 from gendp_protocols.keys import DEFAULT_PREFIX
 from gendp_server.service.grpc_security import GrpcSecurity
 from gendp_server.service.replicas import ReplicaSettings
-from pydantic import Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -25,6 +25,23 @@ from pydantic_settings import (
 
 DEFAULT_GRPC_PORT = 50051
 """The conventional gRPC port."""
+
+
+class PrefixSettings(BaseModel):
+    """How the sampler honours an observation's committed prefix (protocol 1.2, real-time
+    chunking; see ``gendp_server.policy.prefix``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["none", "inpaint", "rtc"] = "inpaint"
+    """``none``: ignore it; ``inpaint``: overwrite the frozen steps at each denoising step
+    (free); ``rtc``: soft-masked guidance through the denoiser's vector-Jacobian product
+    (a backward pass per step with torch; ONNX Runtime leaves the network's Jacobian out)."""
+    beta: float = Field(default=5.0, gt=0, allow_inf_nan=False)
+    """RTC's guidance clip."""
+    decay_steps: int | None = Field(default=None, ge=0)
+    """RTC: steps after the frozen ones guided with exponentially decaying weights toward
+    the rest of the client's plan; None: as many as the plan covers."""
 
 
 def default_zenoh() -> SessionConfig:
@@ -56,6 +73,9 @@ class ServerSettings(BaseSettings):
     """``onnx`` runs the denoiser (and a DP3 encoder) in ONNX Runtime, CPU only: the export
     is made beside the checkpoint on first use (``bench/policy.py``: about 3x faster than
     eager torch for the small presets on a few cores)."""
+    prefix: PrefixSettings = Field(default_factory=PrefixSettings)
+    """Committed-prefix conditioning (``--prefix-mode``, ``--prefix-beta``,
+    ``--prefix-decay-steps``; env ``GENDP_SERVER_PREFIX__MODE``)."""
     zenoh: SessionConfig = Field(default_factory=default_zenoh)
     """zenoh session (see :class:`gendp_client.session.SessionConfig`); ``mode: client`` with
     ``connect`` joins a router instead."""

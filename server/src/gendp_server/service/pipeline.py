@@ -95,5 +95,10 @@ class Pipeline(Protocol):
 
     def predict(self, histories: list[list[FrameFeatures]]) -> np.ndarray:
         """One batched policy step: ``B`` histories of ``obs_horizon`` frames (oldest first)
-        -> (B, horizon, action_dim) float32 unnormalized actions."""
+        -> (B, horizon, action_dim) float32 unnormalized actions.
+
+        A pipeline with a ``prefix`` attribute (a
+        :class:`~gendp_server.policy.prefix.PrefixConditioning` whose mode is not ``none``)
+        also takes ``prefixes=`` (one ``PrefixTarget`` or None per history): the robots'
+        committed prefixes on their chunks' grids, which the chunks must continue."""
         ...

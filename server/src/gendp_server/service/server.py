@@ -197,8 +197,14 @@ class PolicyServer:
 
         st = self.settings
         t = time.perf_counter()
+        from gendp_server.policy.prefix import PrefixConditioning
+
         pipeline = CheckpointPipeline.load(
-            st.checkpoint, st.resolved_device(), st.num_inference_steps, st.policy_backend
+            st.checkpoint,
+            st.resolved_device(),
+            st.num_inference_steps,
+            st.policy_backend,
+            prefix=PrefixConditioning(**st.prefix.model_dump()),
         )
         log_event(
             log,

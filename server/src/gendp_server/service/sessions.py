@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from gendp_protocols.errors import RESOURCE_EXHAUSTED, ProtocolError
-from gendp_protocols.messages import ActionChunk, Error, Observation
+from gendp_protocols.messages import ActionChunk, CommittedPrefix, Error, Observation
 from gendp_server.service.pipeline import FrameFeatures
 
 
@@ -49,6 +49,8 @@ class Frame:
     decode_ms: float = 0.0
     reply_to: ReplyTo | None = None
     """Where this frame's answer goes, until the worker takes the frame (:meth:`take_reply`)."""
+    prefix: CommittedPrefix | None = None
+    """The observation's committed prefix (protocol 1.2), kept after ``obs`` is released."""
 
     def take_reply(self) -> ReplyTo | None:
         """Hand the reply over to the job serving this frame (the history keeps no transport
@@ -162,7 +164,13 @@ class SessionRegistry:
         if obs.history_only:
             reply_to = None
         frame = Frame(
-            obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms, reply_to=reply_to
+            obs.seq,
+            obs.capture_time_ns,
+            received_ns,
+            obs,
+            decode_ms=decode_ms,
+            reply_to=reply_to,
+            prefix=obs.committed_prefix,
         )
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)
@@ -184,7 +192,13 @@ class SessionRegistry:
         """Add the observation of an ``infer`` request to its robot's history (not pending).
         Returns (session, frame, new episode); raises like :meth:`receive`."""
         frame = Frame(
-            obs.seq, obs.capture_time_ns, received_ns, obs, decode_ms=decode_ms, reply_to=reply_to
+            obs.seq,
+            obs.capture_time_ns,
+            received_ns,
+            obs,
+            decode_ms=decode_ms,
+            reply_to=reply_to,
+            prefix=obs.committed_prefix,
         )
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)

@@ -89,6 +89,7 @@ def check_observation(
             raise ProtocolError(f"cameras[{i}].T_world_camera", "pose is not finite", INVALID_FIELD)
         _check_intrinsics(cam, f"cameras[{i}].K")
     _check_proprio(obs.proprio, spec)
+    _check_prefix(obs, spec)
     _check_depth_in_workspace(obs, spec)
     now_ns = time.time_ns() if now_ns is None else now_ns
     if max_future_s is not None and obs.capture_time_ns > now_ns + max_future_s * 1e9:
@@ -101,6 +102,31 @@ def check_observation(
         )
     if max_age_s is not None:
         check_stale(obs.capture_time_ns, max_age_s, now_ns)
+
+
+MAX_PREFIX_CHUNKS = 4
+"""A committed prefix may hold at most this many chunks' worth of actions."""
+
+
+def _check_prefix(obs: Observation, spec: PipelineSpec) -> None:
+    """The committed prefix (protocol 1.2) is in the chunk's action space and bounded."""
+    p = obs.committed_prefix
+    if p is None:
+        return
+    n, d = p.actions.shape
+    if d != spec.action_dim:
+        raise ProtocolError(
+            "committed_prefix.actions",
+            f"actions have dimension {d}, the policy's {spec.action_space} actions "
+            f"{spec.action_dim}",
+            INVALID_FIELD,
+        )
+    if n > MAX_PREFIX_CHUNKS * spec.horizon:
+        raise ProtocolError(
+            "committed_prefix.actions",
+            f"{n} actions, more than {MAX_PREFIX_CHUNKS} chunks of {spec.horizon}",
+            INVALID_FIELD,
+        )
 
 
 def check_stale(capture_time_ns: int, max_age_s: float, now_ns: int | None = None) -> None:

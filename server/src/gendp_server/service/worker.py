@@ -26,6 +26,7 @@ from typing import Literal
 import numpy as np
 from gendp_protocols.errors import INFERENCE_FAILED, NOT_READY, ProtocolError
 from gendp_protocols.messages import ActionChunk, Error, FieldsDebug
+from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget, align_prefix
 from gendp_server.service.logs import log_event
 from gendp_server.service.metrics import ServiceMetrics
 from gendp_server.service.pipeline import Pipeline, PipelineSpec
@@ -49,6 +50,8 @@ class Job:
     """Taken from the frame (:meth:`Frame.take_reply`); None when nobody waits (tests)."""
     history: list[Frame] = field(default_factory=list)
     error: str | None = None
+    prefix: PrefixTarget | None = None
+    """The frame's committed prefix on the chunk's grid, when the pipeline honours it."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,8 @@ class InferenceWorker:
         self.offset_ns = int(round(config.action_offset_s * 1e9))
         self.expiry_ns = int(round(config.chunk_expiry_s * 1e9))
         self.max_obs_age_s = config.max_obs_age_s
+        self.prefix: PrefixConditioning | None = getattr(pipeline, "prefix", None)
+        """How the pipeline honours committed prefixes (None or ``none``: it does not)."""
         self.requests: deque[Job] = deque()
         self._stale: list[tuple[Job, ProtocolError]] = []
         self._stop = False
@@ -275,6 +280,8 @@ class InferenceWorker:
         self._compute_fields(jobs)
         t1 = time.perf_counter()
         live = [j for j in jobs if j.error is None]
+        for job in live:
+            self._align_prefix(job)
         actions = self._predict(live)
         t2 = time.perf_counter()
         fields_ms, policy_ms = (t1 - t0) * 1e3, (t2 - t1) * 1e3
@@ -292,6 +299,22 @@ class InferenceWorker:
             except Exception as e:  # this robot's chunk only; the others still get theirs
                 field_name = e.field if isinstance(e, ProtocolError) else "deliver"
                 self._job_failed(job, "deliver", e, field_name)
+
+    def _align_prefix(self, job: Job) -> None:
+        """Put the frame's committed prefix on its chunk's grid (horizon step
+        ``obs_horizon - 1`` is the chunk's first action, at capture time + offset)."""
+        prefix, job.frame.prefix = job.frame.prefix, None  # the history keeps none
+        if prefix is None or self.prefix is None or self.prefix.mode == "none":
+            return
+        spec = self.spec
+        job.prefix = align_prefix(
+            prefix,
+            job.frame.capture_time_ns + self.offset_ns,
+            spec.dt,
+            spec.horizon,
+            spec.obs_horizon - 1,
+            self.prefix.decay_steps,
+        )
 
     def _deliver(
         self, job: Job, pred: np.ndarray, start_ns: int, timings: dict[str, float]
@@ -321,6 +344,7 @@ class InferenceWorker:
             action_space=spec.action_space,
             expires_time_ns=start_time + self.expiry_ns,
             server_id=self.server_id,
+            prefix_steps=0 if job.prefix is None else int(job.prefix.frozen[s:].sum()),
             timings={
                 "decode": frame.decode_ms,
                 "queue": queue_ms,
@@ -393,7 +417,7 @@ class InferenceWorker:
         if not jobs:
             return []
         try:
-            out = self.pipeline.predict([[f.features for f in j.history] for j in jobs])  # type: ignore[misc]
+            out = self._policy_step(jobs)
             return list(self._check_actions(out, len(jobs)))
         except Exception as e:
             if len(jobs) == 1:
@@ -402,12 +426,18 @@ class InferenceWorker:
         results = []
         for job in jobs:
             try:
-                out = self.pipeline.predict([[f.features for f in job.history]])  # type: ignore[misc]
+                out = self._policy_step([job])
                 results.append(self._check_actions(out, 1)[0])
             except Exception as e:
                 self._job_failed(job, "policy", e)
                 results.append(np.empty(0))
         return results
+
+    def _policy_step(self, jobs: list[Job]) -> np.ndarray:
+        histories = [[f.features for f in j.history] for j in jobs]
+        if all(j.prefix is None for j in jobs):
+            return self.pipeline.predict(histories)  # type: ignore[arg-type]
+        return self.pipeline.predict(histories, prefixes=[j.prefix for j in jobs])  # type: ignore[arg-type,call-arg]
 
     def _check_actions(self, out: np.ndarray, n: int) -> np.ndarray:
         want = (n, self.spec.horizon, self.spec.action_dim)
