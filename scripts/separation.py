@@ -262,8 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--steps", type=int, nargs="+", default=[0, 60, 120], help="expert steps to render"
     )
-    ap.add_argument("--backbone", default="rgb", choices=["rgb", "dinov2", "onnx"])
-    ap.add_argument("--model", default="", help="hub id, local directory or .onnx path")
+    ap.add_argument("--backbone", default="rgb", choices=["rgb", "dinov2", "onnx", "learned"])
+    ap.add_argument(
+        "--model", default="", help="hub id, local directory, .onnx path or learned backbone dir"
+    )
     ap.add_argument("--config", help="fields settings (YAML/JSON, a 'fields' key or the config)")
     ap.add_argument("--references", help="reference directory (default: picked from labels)")
     ap.add_argument(

@@ -3,6 +3,7 @@
 gendp-sim collect --task insert_pencil --episodes 100 --out data/pencil.zarr --workers 2
 gendp-sim run --task insert_pencil --connect tcp/127.0.0.1:7447
 gendp-sim eval --task insert_pencil --split unseen --episodes 20 [--policy expert]
+gendp-sim labelled-frames --task insert_pencil --split train --episodes 8 --out frames.npz
 """
 
 from __future__ import annotations
@@ -35,7 +36,16 @@ def _server_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--server-id", default=None)
     p.add_argument("--connect-timeout", type=float, default=30.0)
     p.add_argument("--infer-timeout", type=float, default=30.0)
-    p.add_argument("--scheduler", default="latest", choices=["latest", "ensemble"])
+    p.add_argument(
+        "--execution",
+        "--scheduler",
+        dest="execution",
+        default="latest",
+        choices=["latest", "ensemble", "rtc", "inpaint"],
+        help="how chunks are executed: latest, ensemble (sync and async); rtc, inpaint "
+        "(async: real-time chunking, each frame carries the committed prefix; the server "
+        "must serve that --prefix-mode, checked against its info)",
+    )
     p.add_argument(
         "--replan-steps",
         type=int,
@@ -70,6 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--record-every", type=int, default=1, help="record every k-th control step")
     c.add_argument("--keep-failures", action="store_true")
     c.add_argument("--color-codec", default="jpeg", choices=["jpeg", "zstd"])
+    c.add_argument(
+        "--labels",
+        action="store_true",
+        help="also store each camera's part-label image (descriptor training data)",
+    )
     c.add_argument(
         "--resume",
         action="store_true",
@@ -108,6 +123,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--workers", type=int, default=1, help="expert only: parallel processes")
 
+    lf = sub.add_parser(
+        "labelled-frames",
+        help="colour, depth and part labels of expert episodes to npz (descriptor training)",
+    )
+    _common(lf)
+    lf.add_argument("--episodes", type=int, required=True)
+    lf.add_argument("--steps", type=int, nargs="+", default=[0, 60, 120], help="expert steps")
+    lf.add_argument("--out", required=True, help="output .npz")
+
     g = sub.add_parser("gallery", help="PNG grid of train and unseen instances, one camera")
     g.add_argument("--task", required=True, choices=sorted(TASKS))
     g.add_argument("--out", required=True)
@@ -138,6 +162,7 @@ def _collect(args: argparse.Namespace) -> int:
         keep_failures=args.keep_failures,
         color_codec=args.color_codec,
         faults=faults,
+        labels=args.labels,
     )
     try:
         results = collect(
@@ -168,6 +193,8 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
     from gendp_client.policy_client import PolicyClient
     from gendp_client.session import SessionConfig, open_session
 
+    if args.execution in ("rtc", "inpaint") and args.mode != "async":
+        raise SystemExit(f"--execution {args.execution}: with --mode async only")
     cfg = SessionConfig.from_env()
     if args.connect:
         cfg = cfg.model_copy(update={"connect": args.connect})
@@ -176,22 +203,31 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
         client = PolicyClient(session, args.robot_id, server_id=args.server_id)
         try:
             info = client.connect(timeout_s=args.connect_timeout)
+            if args.mode == "async":
+                from gendp_sim.rollout import check_prefix_mode
+
+                try:
+                    check_prefix_mode(info, args.execution)
+                except ValueError as e:
+                    raise SystemExit(f"gendp-sim: {e}") from None
             h, w = info.image_size
             env = SimEnv(args.task, args.width or w, args.height or h, robot_id=args.robot_id)
             for i, s in enumerate(seeds):
                 every = gif_every if i < gif_eps else 0
                 if args.mode == "async":
                     r, stats = run_async_policy_rollout(
-                        env, client, s, args.split, args.real_time_factor, args.scheduler,
+                        env, client, s, args.split, args.real_time_factor, args.execution,
                         args.expiry, every, args.max_steps,
                     )  # fmt: skip
                     args.async_stats.append(stats)
+                    line = {**_episode_line(r), "mode": "async", **stats.summary()}
                 else:
                     r = run_policy_rollout(
-                        env, client, s, args.split, args.scheduler, args.infer_timeout,
+                        env, client, s, args.split, args.execution, args.infer_timeout,
                         every, args.max_steps, args.replan_steps,
                     )  # fmt: skip
-                print(json.dumps(_episode_line(r)), flush=True)
+                    line = {**_episode_line(r), "mode": "sync", "execution": args.execution}
+                print(json.dumps(line), flush=True)
                 results.append(r)
         finally:
             client.close()
@@ -256,6 +292,8 @@ def _report(args: argparse.Namespace, results: list, default_out: str | None) ->
     table["mode"] = (
         getattr(args, "mode", "sync") if getattr(args, "policy", "server") != "expert" else "expert"
     )
+    if table["mode"] != "expert":
+        table["execution"] = args.execution
     if getattr(args, "async_stats", None):
         table["async"] = async_summary(args.async_stats)
     out = args.out or default_out
@@ -272,6 +310,16 @@ def main(argv: list[str] | None = None) -> int:
     args.async_stats = []
     if args.command == "collect":
         return _collect(args)
+    if args.command == "labelled-frames":
+        from gendp_sim.labelled_frames import render_labelled_frames, write_labelled_frames
+
+        seeds = list(range(args.seed_start, args.seed_start + args.episodes))
+        arrays = render_labelled_frames(
+            args.task, args.split, seeds, args.steps, args.width or 320, args.height or 240
+        )
+        out = write_labelled_frames(args.out, arrays)
+        print(f"wrote {len(arrays['color'])} labelled images ({args.task}, {args.split}) to {out}")
+        return 0
     if args.command == "gallery":
         from gendp_sim.gallery import write_gallery
 

@@ -1,5 +1,6 @@
 """Feature backbones behind one interface: ``rgb`` (weight-free stand-in), ``dinov2``
-(transformers), ``onnx``.
+(transformers), ``onnx``, ``learned`` (a small dense descriptor net trained on the
+simulator's part labels, :mod:`gendp_server.fields.descriptor_net`).
 
 A backbone turns a batch of RGB images (N, H, W, 3) uint8 into a dense feature map
 (N, C, h, w) float32 on the pipeline's device. ``descriptor_space`` names the feature
@@ -298,6 +299,88 @@ class OnnxBackbone(Backbone):
         return torch.from_numpy(np.ascontiguousarray(out)).to(self.device)
 
 
+LEARNED_SPACE_PREFIX = "learned@"
+
+
+def learned_weights_dir(model: str | Path) -> Path:
+    """The directory of a learned backbone (``model`` is it or its weights file)."""
+    from gendp_server.fields.descriptor_net import META_FILE, WEIGHTS_FILE
+
+    p = Path(model).expanduser()
+    if p.name in (WEIGHTS_FILE, META_FILE):
+        p = p.parent
+    return p
+
+
+class LearnedBackbone(Backbone):
+    """A :class:`~gendp_server.fields.descriptor_net.DenseDescriptorNet` on CPU torch.
+
+    Runs at the camera's own resolution (fully convolutional, output stride 4), so
+    ``input_hw`` and ``prescale`` of the config are not used. ``descriptor_space`` is
+    ``learned@`` + the first 16 hex digits of the weights file's sha256: references made
+    with another network (or another training run) are refused.
+    """
+
+    kind = "learned"
+    sampling_prescale = 1.0
+
+    def __init__(
+        self,
+        net: torch.nn.Module,
+        meta,
+        weights_sha256: str,
+        path: Path,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
+        self.meta = meta
+        self.path = path
+        self.feature_dim = int(meta.spec.descriptor_dim)
+        self.weights_sha256 = weights_sha256
+        self.descriptor_space = LEARNED_SPACE_PREFIX + weights_sha256[:16]
+
+    @classmethod
+    def from_dir(cls, model: str | Path, device: str | torch.device = "cpu") -> LearnedBackbone:
+        from gendp_server.fields.descriptor_net import (
+            META_FILE,
+            WEIGHTS_FILE,
+            load_descriptor_net,
+        )
+
+        d = learned_weights_dir(model)
+        for name in (WEIGHTS_FILE, META_FILE):
+            if not (d / name).is_file():
+                raise BackboneUnavailable(
+                    f"backbone.model: {d / name} does not exist; a learned backbone is a "
+                    f"directory with {WEIGHTS_FILE} and {META_FILE} (train one with "
+                    "`gendp-fields train-backbone --frames FRAMES.npz --out DIR`)"
+                )
+        try:
+            net, meta = load_descriptor_net(d)
+        except Exception as e:
+            raise BackboneUnavailable(
+                f"backbone.model: cannot load the learned backbone in {d} "
+                f"({type(e).__name__}: {e}); the file is corrupt or not one "
+                "`gendp-fields train-backbone` wrote"
+            ) from None
+        return cls(net, meta, sha256_files([d / WEIGHTS_FILE]), d, device)
+
+    @classmethod
+    def load(cls, cfg: BackboneConfig, device: str | torch.device = "cpu") -> LearnedBackbone:
+        bb = cls.from_dir(cfg.model, device)
+        if cfg.weights_sha256 and cfg.weights_sha256 != bb.weights_sha256:
+            raise BackboneUnavailable(
+                f"backbone.weights_sha256: {bb.path} is {bb.weights_sha256[:16]}..., the "
+                f"config expects {cfg.weights_sha256[:16]}... (another training run)"
+            )
+        return bb
+
+    @torch.inference_mode()
+    def extract(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net.forward_uint8(images.to(self.device, non_blocking=True)).float()
+
+
 def load_backbone(cfg: BackboneConfig, device: str | torch.device = "cpu") -> Backbone:
     """The backbone a config names, loaded on ``device``."""
     if cfg.kind == "rgb":
@@ -306,7 +389,9 @@ def load_backbone(cfg: BackboneConfig, device: str | torch.device = "cpu") -> Ba
         return Dinov2Backbone.load(cfg, device)
     if cfg.kind == "onnx":
         return OnnxBackbone.load(cfg, device)
-    raise ValueError(f"backbone.kind: unknown {cfg.kind!r} (rgb, dinov2, onnx)")
+    if cfg.kind == "learned":
+        return LearnedBackbone.load(cfg, device)
+    raise ValueError(f"backbone.kind: unknown {cfg.kind!r} (rgb, dinov2, onnx, learned)")
 
 
 def export_dinov2_onnx(backbone: Dinov2Backbone, out_path: str | Path, opset: int = 17) -> Path:

@@ -8,6 +8,12 @@
     gendp-fields pictures --episodes store/ --episode 0 --t 10 --config fields.yaml --out pics/
     gendp-fields pictures --synthetic --out pics/
     gendp-fields export-onnx --model facebook/dinov2-small --out dinov2s.onnx
+    gendp-fields train-backbone --frames train.npz --eval-frames unseen.npz --out student/
+    gendp-fields train-backbone ... --teacher dinov2 --model facebook/dinov2-small
+    gendp-fields make-references --backbone learned --model student/ ...
+
+``train.npz`` comes from ``gendp-sim labelled-frames`` (colour, depth, part labels); the
+episode store holds no label images, so ``--episodes`` is not a source of training data.
 
 ``picks.json``: ``{"NAME": {"IMAGE": [[x, y], ...], ...}, ...}`` where IMAGE is an index
 into ``--images``, the path given there, or its file name.
@@ -270,14 +276,64 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_train_backbone(args: argparse.Namespace) -> int:
+    from gendp_server.training.descriptors import (
+        LabelledFrames,
+        TrainSettings,
+        train_descriptor_net,
+    )
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    frames = LabelledFrames.load(args.frames)
+    eval_frames = LabelledFrames.load(args.eval_frames) if args.eval_frames else None
+    teacher = None
+    if args.teacher == "dinov2":
+        if not args.model:
+            raise SystemExit("train-backbone: --teacher dinov2 needs --model (hub id or dir)")
+        H, W = frames.color.shape[1:3]
+        hw = tuple(args.teacher_input_hw or (max(14, H // 14 * 14), max(14, W // 14 * 14)))
+        teacher = Dinov2Backbone.load(
+            BackboneConfig(kind="dinov2", model=args.model, input_hw=hw, prescale=1.0),
+            "cpu",
+        )
+    settings = TrainSettings(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        crop_hw=tuple(args.crop_hw) if args.crop_hw else None,
+        lr=args.lr,
+        objective=args.objective,
+        descriptor_dim=args.dim,
+        widths=tuple(args.widths),
+        seed=args.seed,
+    )
+    res = train_descriptor_net(frames, args.out, settings, eval_frames, teacher)
+    print(
+        f"wrote {args.out} ({res['descriptor_space']}, D={settings.descriptor_dim}); loss "
+        f"{res['first_loss_mean']:.3f} -> {res['last_loss_mean']:.3f} in {res['seconds']} s"
+    )
+    for key in ("train_metrics", "eval_metrics"):
+        if key in res:
+            m = res[key]
+            print(
+                f"  {key}: mIoU {m['miou']:.3f}, mean part accuracy "
+                f"{m['mean_part_accuracy']:.3f}, pixel accuracy {m['pixel_accuracy']:.3f}"
+            )
+    if "teacher_agreement" in res:
+        print(f"  student/teacher cosine: {res['teacher_agreement']['mean_cosine']:.3f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gendp-fields", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     def backbone_args(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--config", help="FieldsConfig JSON/YAML (a 'fields' key or the config)")
-        sp.add_argument("--backbone", choices=["rgb", "dinov2", "onnx"])
-        sp.add_argument("--model", help="hub id, local directory or .onnx path")
+        sp.add_argument("--backbone", choices=["rgb", "dinov2", "onnx", "learned"])
+        sp.add_argument(
+            "--model", help="hub id, local directory, .onnx path or learned backbone directory"
+        )
         sp.add_argument("--input-hw", type=int, nargs=2, metavar=("H", "W"))
         sp.add_argument("--prescale", type=float)
         sp.add_argument("--device", default="cpu")
@@ -310,6 +366,24 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--prescale", type=float, default=0.5)
     ex.add_argument("--min-cosine", type=float, default=0.999)
     ex.set_defaults(func=cmd_export_onnx)
+
+    tb = sub.add_parser("train-backbone", help="train the learned dense descriptor backbone")
+    tb.add_argument("--frames", required=True, help="npz of gendp-sim labelled-frames (train)")
+    tb.add_argument("--eval-frames", help="npz of held-out (unseen-split) labelled frames")
+    tb.add_argument("--out", required=True, help="output directory (the backbone)")
+    tb.add_argument("--steps", type=int, default=1500)
+    tb.add_argument("--batch-size", type=int, default=8)
+    tb.add_argument("--crop-hw", type=int, nargs=2, metavar=("H", "W"))
+    tb.add_argument("--lr", type=float, default=3e-3)
+    tb.add_argument("--objective", default="both", choices=["prototype", "contrastive", "both"])
+    tb.add_argument("--dim", type=int, default=16, help="descriptor dimension D")
+    tb.add_argument("--widths", type=int, nargs=4, default=(8, 16, 32, 32))
+    tb.add_argument("--teacher", choices=["dinov2"], help="distil this teacher's features")
+    tb.add_argument("--model", help="the teacher's hub id or local directory")
+    tb.add_argument("--teacher-input-hw", type=int, nargs=2, metavar=("H", "W"))
+    tb.add_argument("--seed", type=int, default=0)
+    tb.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    tb.set_defaults(func=cmd_train_backbone)
     return p
 
 

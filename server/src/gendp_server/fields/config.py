@@ -32,7 +32,10 @@ class BackboneConfig(_Strict):
     kind: ``rgb`` (the weight-free stand-in: the pixel colour centred on mid-grey,
     ``colour / 255 - 0.5``, 3-D, no weights; not semantic), ``dinov2`` (through
     ``transformers``; ``model`` is a hub id such as ``facebook/dinov2-large`` or a local
-    directory), ``onnx`` (``model`` is the path of an exported DINOv2 ``.onnx``).
+    directory), ``onnx`` (``model`` is the path of an exported DINOv2 ``.onnx``),
+    ``learned`` (``model`` is the directory ``gendp-fields train-backbone`` wrote: a
+    small dense descriptor net trained on the simulator's part labels; it runs at the
+    camera's resolution, so ``input_hw`` and ``prescale`` are not used).
     input_hw: the (height, width) the image is resized to before the ViT; both must be
     multiples of the patch size (GenDP: 336x448 -> a 24x32 patch grid).
     prescale: resize factor applied first (GenDP: 0.5, 640x480 -> 320x240).
@@ -41,7 +44,7 @@ class BackboneConfig(_Strict):
     checked against the loaded weights when given.
     """
 
-    kind: Literal["rgb", "dinov2", "onnx"] = "rgb"
+    kind: Literal["rgb", "dinov2", "onnx", "learned"] = "rgb"
     model: str = ""
     input_hw: tuple[int, int] = (336, 448)
     prescale: float = Field(0.5, gt=0, le=1)
@@ -53,7 +56,8 @@ class BackboneConfig(_Strict):
         if self.kind != "rgb" and not self.model:
             raise ValueError(
                 f"backbone.model: the {self.kind} backbone needs a model "
-                "(hub id such as facebook/dinov2-small, a local directory, or an .onnx path)"
+                "(hub id such as facebook/dinov2-small, a local directory, an .onnx path, or a "
+                "learned backbone's directory)"
             )
         return self
 
