@@ -266,3 +266,24 @@ def test_a_claim_is_never_shared_or_undone(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="another writer"):
         w.finish()
     assert store.episodes() == []
+
+
+def test_part_labels_are_stored_per_camera_when_given(tmp_path: Path) -> None:
+    store = EpisodeStore(tmp_path / "s")
+    obs, action = frame(0, 0)
+    labels = [np.full(c.depth.shape, 3 + i, np.uint8) for i, c in enumerate(obs.cameras)]
+    with store.begin_episode() as w:
+        w.append(obs, action, labels)
+        with pytest.raises(ValueError, match="labels"):
+            w.append(*frame(0, 1))  # every frame or none
+        bad = [lab[:-1] for lab in labels]
+        with pytest.raises(ValueError, match=r"labels\.camera_0: want uint8"):
+            w.append(*frame(0, 1), bad)
+        w.append(*frame(0, 1), labels)
+    assert store.has_labels(0)
+    got = store.read_labels(0, obs.cameras[1].name)
+    assert got.shape == (2, *obs.cameras[1].depth.shape) and (got == 4).all()
+    record(store, 1)
+    assert not store.has_labels(1)
+    with pytest.raises(KeyError, match="without part labels"):
+        store.read_labels(1, obs.cameras[0].name)

@@ -24,8 +24,9 @@ class _ListWriter:
 def test_collected_episode_round_trips_and_reproduces(tmp_path: Path) -> None:
     out = tmp_path / "pencil.zarr"
     cfg = CollectConfig(
-        task="insert_pencil", out=str(out), width=64, height=48, color_codec="zstd", record_every=4
-    )
+        task="insert_pencil", out=str(out), width=64, height=48, color_codec="zstd",
+        record_every=4, labels=True,
+    )  # fmt: skip
     results = collect(cfg, episodes=1, workers=1, seed_start=3)
     assert [r.success for r in results] == [True]
 
@@ -54,3 +55,8 @@ def test_collected_episode_round_trips_and_reproduces(tmp_path: Path) -> None:
             np.testing.assert_allclose(cam.K, ref.K)
             np.testing.assert_allclose(cam.T_world_camera, ref.T_world_camera)
         np.testing.assert_allclose(stored.proprio.joint_pos, obs.proprio.joint_pos)
+    # the part labels stored beside the frames are the simulator's, frame for frame
+    env.reset(3, "train")
+    _, labels = env.observe_labelled()
+    for cam, lab in zip(info.cameras, labels):
+        np.testing.assert_array_equal(store.read_labels(info.index, cam, 0, 1)[0], lab)

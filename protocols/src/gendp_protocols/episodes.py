@@ -16,6 +16,9 @@ Layout (``store.zarr/`` is a zarr 3 group on the local file system)::
         cameras/<name>/K      (T, 3, 3)    float64
         cameras/<name>/T_world_camera (T, 4, 4) float64
         cameras/<name>/capture_time_ns (T,) int64
+        cameras/<name>/labels (T, H, W)   uint8, optional: per-pixel part labels from the
+                                           simulator (training data for a descriptor
+                                           network; never an Observation field)
 
 Claims: ``begin_episode`` claims the next number with one ``os.mkdir`` (atomic on a
 local file system and on NFS, so it holds across processes and hosts sharing the
@@ -181,8 +184,11 @@ class _Layout:
     cameras: list[str] = field(default_factory=list)
 
 
-def _frame_arrays(obs: Observation, action: np.ndarray | None) -> dict[str, Any]:
-    """Flatten one observation into ``{array path: per-frame value}``."""
+def _frame_arrays(
+    obs: Observation, action: np.ndarray | None, labels: list[np.ndarray] | None = None
+) -> dict[str, Any]:
+    """Flatten one observation (and its per-camera label images) into
+    ``{array path: per-frame value}``."""
     out: dict[str, Any] = {
         "capture_time_ns": np.int64(obs.capture_time_ns),
         "seq": np.int64(obs.seq),
@@ -200,11 +206,22 @@ def _frame_arrays(obs: Observation, action: np.ndarray | None) -> dict[str, Any]
         out[f"{p}/K"] = c.K.astype(np.float64)
         out[f"{p}/T_world_camera"] = c.T_world_camera.astype(np.float64)
         out[f"{p}/capture_time_ns"] = np.int64(c.capture_time_ns)
+    if labels is not None:
+        if len(labels) != len(obs.cameras):
+            raise ValueError(f"labels: {len(labels)} label images for {len(obs.cameras)} cameras")
+        for c, lab in zip(obs.cameras, labels):
+            lab = np.asarray(lab)
+            if lab.dtype != np.uint8 or lab.shape != c.depth.shape:
+                raise ValueError(
+                    f"labels.{c.name}: want uint8 {c.depth.shape} like the depth, "
+                    f"got {lab.dtype} {lab.shape}"
+                )
+            out[f"cameras/{c.name}/labels"] = lab
     return out
 
 
 def _is_image(path: str) -> bool:
-    return path.endswith("/color") or path.endswith("/depth")
+    return path.endswith(("/color", "/depth", "/labels"))
 
 
 def _json_meta(meta: dict[str, Any], what: str) -> dict[str, Any]:
@@ -246,13 +263,19 @@ class EpisodeWriter:
         self._writer = dict(group.attrs.get("writer") or {})
 
     # -- writing ----------------------------------------------------------------
-    def append(self, obs: Observation, action: np.ndarray | None = None) -> int:
-        """Add one frame; ``action`` (D,) defaults to ``obs.demo_action``. Returns its t."""
+    def append(
+        self,
+        obs: Observation,
+        action: np.ndarray | None = None,
+        labels: list[np.ndarray] | None = None,
+    ) -> int:
+        """Add one frame; ``action`` (D,) defaults to ``obs.demo_action``; ``labels``: one
+        uint8 (H, W) part-label image per camera (every frame or none). Returns its t."""
         if self._done:
             raise RuntimeError(f"episode {self.index} is already finished or discarded")
         if action is None:
             action = obs.demo_action
-        frame = _frame_arrays(obs, action)
+        frame = _frame_arrays(obs, action, labels)
         if self._layout is None:
             self._create(obs, frame)
         self._check(obs, frame)
@@ -357,7 +380,7 @@ class EpisodeWriter:
                     else {"serializer": BytesCodec(), "compressors": ZstdCodec(level=3)}
                 )
                 chunks = (1, *value.shape)
-            elif path.endswith("/depth"):
+            elif path.endswith(("/depth", "/labels")):
                 codecs = {
                     "compressors": BloscCodec(
                         cname="zstd", clevel=3, shuffle=BloscShuffle.bitshuffle
@@ -651,6 +674,23 @@ class EpisodeStore:
             {k: small[f"{p}/{k}"][sl].copy() for k in ("K", "T_world_camera", "capture_time_ns")}
         )
         return out
+
+    def has_labels(self, index: int) -> bool:
+        """Whether the episode was recorded with per-camera part labels."""
+        info, g = self._episode(index)
+        return bool(info.cameras) and f"cameras/{info.cameras[0]}/labels" in g
+
+    def read_labels(
+        self, index: int, camera: str, start: int = 0, stop: int | None = None
+    ) -> np.ndarray:
+        """(n, H, W) uint8 part labels of one camera (``KeyError`` when not recorded)."""
+        info, g = self._episode(index)
+        if camera not in info.cameras:
+            raise KeyError(f"camera {camera!r} not in episode {index} (has {info.cameras})")
+        path = f"cameras/{camera}/labels"
+        if path not in g:
+            raise KeyError(f"episode {index} was recorded without part labels")
+        return g[path][self._window(info, start, stop)]
 
     def read_observation(self, index: int, t: int) -> Observation:
         """Frame ``t`` of an episode as the Observation that was recorded (colour

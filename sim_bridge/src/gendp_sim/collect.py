@@ -48,6 +48,8 @@ class CollectConfig:
     record_every: int = 1
     keep_failures: bool = False
     color_codec: str = "jpeg"
+    labels: bool = False
+    """Also store each camera's part-label image (``cameras/<name>/labels``)."""
     faults: dict[int, str] = field(default_factory=dict)
     """Fault injection for tests: seed -> ``"raise"`` (the take raises) or ``"exit"``
     (the worker process dies mid-take)."""
@@ -74,6 +76,7 @@ def run_expert_episode(
     writer: Any | None = None,
     action_space: str = "ee_pose",
     record_every: int = 1,
+    labels: bool = False,
 ) -> tuple[bool, int]:
     """Run the task's expert on one seed, appending frames to ``writer`` if given.
 
@@ -91,8 +94,12 @@ def run_expert_episode(
             break
         if writer is not None and t % record_every == 0:
             recorded = env.joint_action_for(action) if action_space == "joint_pos" else action
-            obs = env.observe(demo_action=recorded, demo_action_space=action_space)
-            writer.append(obs, recorded.astype(np.float32))
+            if labels:
+                obs, images = env.observe_labelled(recorded, action_space)
+                writer.append(obs, recorded.astype(np.float32), images)
+            else:
+                obs = env.observe(demo_action=recorded, demo_action_space=action_space)
+                writer.append(obs, recorded.astype(np.float32))
             frames += 1
         env.step(action, "ee_pose")
     return env.task.judge_end_state(), frames
@@ -117,7 +124,7 @@ def _take(env: SimEnv, store: EpisodeStore, cfg: CollectConfig, seed: int) -> Ep
         if fault == "raise":
             raise RuntimeError(f"injected fault at seed {seed}")
         ok, frames = run_expert_episode(
-            env, seed, cfg.split, writer, cfg.action_space, cfg.record_every
+            env, seed, cfg.split, writer, cfg.action_space, cfg.record_every, cfg.labels
         )
     except Exception as e:
         reason = f"{type(e).__name__}: {e}"
