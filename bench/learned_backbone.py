@@ -1,0 +1,120 @@
+"""Backbone latency on one CPU thread: the learned student beside rgb and DINOv2-small.
+
+    .venv/bin/python bench/learned_backbone.py [--model STUDENT_DIR] [--runs 30]
+        [--dinov2-runs 30] [--out reports/bench/learned_backbone.json]
+
+4 views per call at 320x240 and 640x480 (random uint8 images; latency does not depend on
+the content), ``torch.set_num_threads(1)``, each row timed in one interleaved loop (every
+run times every backbone once, so a busy machine slows all rows alike): median and p90
+(ms) of ``backbone.extract``. Rows: ``rgb`` (the weight-free stand-in), ``learned`` (the
+student of ``--model``, or random weights of the default architecture: latency depends only
+on the architecture), ``dinov2-small`` (random weights of the real ViT-S/14, GenDP's input:
+prescale 0.5 then 336x448). Targets (issue 24): learned <= 15 ms at 320x240 and <= 40 ms at
+640x480. Writes JSON (the load average is in it: on a loaded machine the figures are high).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+TARGET_MS = {"320x240": 15.0, "640x480": 40.0}
+
+
+def dinov2_small():
+    from gendp_server.fields.backbones import Dinov2Backbone
+    from transformers import Dinov2Config, Dinov2Model
+
+    torch.manual_seed(0)
+    cfg = Dinov2Config(hidden_size=384, num_hidden_layers=12, num_attention_heads=6)
+    return Dinov2Backbone(Dinov2Model(cfg).eval(), "0" * 64, (336, 448), 0.5, "cpu", "float32")
+
+
+def learned(model: str | None):
+    from gendp_server.fields.backbones import LearnedBackbone
+    from gendp_server.fields.descriptor_net import (
+        DenseDescriptorNet,
+        DescriptorNetMeta,
+        DescriptorNetSpec,
+    )
+
+    if model:
+        return LearnedBackbone.from_dir(model)
+    spec = DescriptorNetSpec()
+    meta = DescriptorNetMeta(spec, (240, 320), "random")
+    return LearnedBackbone(DenseDescriptorNet(spec), meta, "0" * 64, Path("random"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", help="a trained learned backbone directory")
+    ap.add_argument("--runs", type=int, default=30)
+    ap.add_argument("--dinov2-runs", type=int, default=30)
+    ap.add_argument("--out", type=Path, default=Path("reports/bench/learned_backbone.json"))
+    args = ap.parse_args(argv)
+    from gendp_server.fields.backbones import RgbBackbone
+
+    torch.set_num_threads(1)
+    backbones = {
+        "rgb": RgbBackbone(),
+        "learned": learned(args.model),
+        "dinov2-small": dinov2_small(),
+    }
+    rng = np.random.default_rng(0)
+    rows = []
+    for H, W in ((240, 320), (480, 640)):
+        images = torch.from_numpy(rng.integers(0, 256, (4, H, W, 3), dtype=np.uint8))
+        times: dict[str, list[float]] = {k: [] for k in backbones}
+        for bb in backbones.values():  # warm-up
+            bb.extract(images)
+        for i in range(args.runs):
+            for name, bb in backbones.items():
+                if name == "dinov2-small" and i >= args.dinov2_runs:
+                    continue
+                t = time.perf_counter()
+                bb.extract(images)
+                times[name].append((time.perf_counter() - t) * 1e3)
+        size = f"{W}x{H}"
+        for name, ts in times.items():
+            bb = backbones[name]
+            row = {
+                "backbone": name,
+                "size": size,
+                "runs": len(ts),
+                "median_ms": float(np.median(ts)),
+                "p90_ms": float(np.percentile(ts, 90)),
+                "feature_map": list(bb.extract(images[:1]).shape[1:]),
+                "target_ms": TARGET_MS[size] if name == "learned" else None,
+            }
+            rows.append(row)
+            print(
+                f"{size:>8} {name:>13}: median {row['median_ms']:8.2f} ms  p90 "
+                f"{row['p90_ms']:8.2f} ms  ({row['runs']} runs, features {row['feature_map']})"
+                + (f"  target <= {row['target_ms']:.0f} ms" if row["target_ms"] else "")
+            )
+    result = {
+        "bench": "learned_backbone",
+        "views": 4,
+        "threads": 1,
+        "learned_model": args.model or "random weights, default architecture",
+        "load_average_1_5_15": list(os.getloadavg()),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "rows": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out} (load average {result['load_average_1_5_15']})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,56 @@
+"""The learned backbone trained briefly on a few real train-split renders separates the
+parts on unseen instances better than chance (scripts/separation.py's own measurement)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sapien")
+
+ROOT = Path(__file__).resolve().parents[2]
+W, H = "80", "60"
+
+
+def load_separation():
+    spec = importlib.util.spec_from_file_location("separation", ROOT / "scripts/separation.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_trained_briefly_it_separates_unseen_parts(tmp_path: Path) -> None:
+    from gendp_server.fields.cli import main as fields_main
+    from gendp_sim.cli import main as sim_main
+
+    common = ["--task", "insert_pencil", "--width", W, "--height", H]
+    assert sim_main(["labelled-frames", *common, "--episodes", "2", "--out",
+                     str(tmp_path / "train.npz")]) == 0  # fmt: skip
+    assert sim_main(["labelled-frames", *common, "--split", "unseen", "--episodes", "1",
+                     "--steps", "0", "--out", str(tmp_path / "unseen.npz")]) == 0  # fmt: skip
+    with np.load(tmp_path / "train.npz") as d:
+        assert d["labels"].shape == d["color"].shape[:3] and str(d["split"]) == "train"
+    student = tmp_path / "student"
+    assert fields_main(["train-backbone", "--frames", str(tmp_path / "train.npz"),
+                        "--eval-frames", str(tmp_path / "unseen.npz"), "--out", str(student),
+                        "--steps", "250", "--threads", "1"]) == 0  # fmt: skip
+    res = json.loads((student / "training.json").read_text())
+    ev = res["eval_metrics"]
+    assert ev["split"] == "test" and 0 <= ev["miou"] <= 1 and "pencil_body" in ev["per_part"]
+    assert res["last_loss_mean"] < res["first_loss_mean"]
+    assert (student / "loss.png").is_file() and (student / "part_references").is_dir()
+
+    sep = load_separation()
+    out = tmp_path / "sep"
+    assert sep.main(["--task", "insert_pencil", "--split", "unseen", "--episodes", "2",
+                     "--steps", "0", "60", "--width", W, "--height", H,
+                     "--backbone", "learned", "--model", str(student), "--out", str(out)]) == 0  # fmt: skip
+    result = json.loads((out / "separation.json").read_text())
+    assert result["descriptor_space"] == res["descriptor_space"]
+    aucs = {k: r["auc"] for k, r in result["channels"].items()}
+    print("unseen AUC", aucs, "eval", {k: ev[k] for k in ("miou", "mean_part_accuracy")})
+    assert all(a > 0.6 for a in aucs.values()), aucs
