@@ -133,4 +133,4 @@ def test_async_episode_runs_on_while_the_server_infers(
     table = json.loads((out / "success.json").read_text())
     assert table["mode"] == "async" and table["async"]["real_time_factor"] == 1.0
     assert table["async"]["chunks"] >= 1 and table["async"]["latency_ms_median"] > 0
-    assert "Asynchronous: real-time factor 1" in (out / "success.md").read_text()
+    assert "Asynchronous (latest): real-time factor 1" in (out / "success.md").read_text()

@@ -49,6 +49,7 @@ from gendp_protocols.rpc.status import error_from_rpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from gendp_client.policy_client import NoServer, ServerError, check_compatible, check_robot_of
+from gendp_client.scheduling import ActionScheduler, DelayEstimator, prefixed_observation
 
 log = logging.getLogger(__name__)
 
@@ -156,6 +157,9 @@ class GrpcPolicyClient:
         self._stream_thread: threading.Thread | None = None
         self._stream_call: grpc.RpcContext | None = None
         self.counters: Counter[str] = Counter()
+        self.delay = DelayEstimator()
+        """Round trips (capture -> chunk in hand) of this robot's chunks, as
+        :attr:`PolicyClient.delay`; its p90 is the delay :meth:`with_prefix` commits to."""
         self._health_period_s = health_period_s
         self._monitor = threading.Thread(target=self._monitor_loop, daemon=True, name="grpc-health")
         self._monitor.start()
@@ -253,9 +257,20 @@ class GrpcPolicyClient:
                 ) from None
             raise ServerError(error_from_rpc(e)) from None
         chunk = chunk_from_pb(reply, self.max_bytes)
+        self.delay.record_chunk(chunk, time.time_ns())
         with self._lock:
             self._latest = chunk
         return chunk
+
+    def with_prefix(
+        self,
+        obs: Observation,
+        scheduler: ActionScheduler,
+        now_ns: int | None = None,
+        time_scale: float = 1.0,
+    ) -> Observation:
+        """``obs`` carrying the committed prefix, as :meth:`PolicyClient.with_prefix`."""
+        return prefixed_observation(obs, scheduler, self.delay, now_ns, time_scale)
 
     # ------------------------------------------------------------------ background
     def _requests(self) -> Iterator[pb.Observation]:
@@ -293,6 +308,7 @@ class GrpcPolicyClient:
                 if self.on_error:
                     self.on_error(err)
                 return
+            self.delay.record_chunk(chunk, time.time_ns())
             with self._lock:
                 self._latest = chunk
             self.counters["chunks_received"] += 1

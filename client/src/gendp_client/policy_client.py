@@ -41,7 +41,7 @@ from gendp_protocols import (
 )
 from gendp_protocols.messages import PROTOCOL_MAJOR
 
-from gendp_client.scheduling import ActionScheduler, DelayEstimator
+from gendp_client.scheduling import ActionScheduler, DelayEstimator, prefixed_observation
 
 log = logging.getLogger(__name__)
 
@@ -374,18 +374,20 @@ class PolicyClient:
         self._count("obs_published")
 
     def with_prefix(
-        self, obs: Observation, scheduler: ActionScheduler, now_ns: int | None = None
+        self,
+        obs: Observation,
+        scheduler: ActionScheduler,
+        now_ns: int | None = None,
+        time_scale: float = 1.0,
     ) -> Observation:
         """``obs`` carrying the committed prefix (protocol 1.2, real-time chunking): the
-        actions ``scheduler`` will execute from ``now_ns`` (default: ``obs``'s capture
-        time) until ``now_ns`` + :attr:`delay` (p90 of recent round trips), which it then
-        commits to executing. ``obs`` unchanged when nothing is scheduled; a server older
-        than 1.2 ignores the prefix (its chunks are then unconditioned)."""
-        now = obs.capture_time_ns if now_ns is None else now_ns
-        prefix = scheduler.commit_prefix(now, self.delay.estimate_s())
-        if prefix is None:
-            return obs
-        return obs.model_copy(update={"committed_prefix": prefix})
+        actions ``scheduler`` will execute from ``obs``'s capture until :attr:`delay` (p90 of
+        recent round trips) later, which it then commits to executing
+        (:func:`~gendp_client.scheduling.prefixed_observation`; ``now_ns`` and
+        ``time_scale`` for a scheduler on another clock). ``obs`` unchanged when nothing is
+        scheduled; a server older than 1.2 ignores the prefix (its chunks are then
+        unconditioned)."""
+        return prefixed_observation(obs, scheduler, self.delay, now_ns, time_scale)
 
     def infer(self, obs: Observation, timeout_s: float = 2.0) -> ActionChunk:
         """Ask for one chunk synchronously through the ``.../infer`` queryable.

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from gendp_protocols import ACTION_SPACES, ActionChunk, CommittedPrefix, ServerInfo
+from gendp_protocols import ACTION_SPACES, ActionChunk, CommittedPrefix, Observation, ServerInfo
 
 SchedulerMode = Literal["ensemble", "latest"]
 HoldReason = Literal["no_chunk", "not_started", "exhausted", "expired", "stale"]
@@ -360,3 +360,33 @@ class ActionScheduler:
                 for k, v in self.counters.items()
                 if k.startswith("held_")
             }
+
+
+def prefixed_observation(
+    obs: Observation,
+    scheduler: ActionScheduler,
+    delay: DelayEstimator,
+    now_ns: int | None = None,
+    time_scale: float = 1.0,
+) -> Observation:
+    """``obs`` carrying the committed prefix (protocol 1.2, real-time chunking): the actions
+    ``scheduler`` will execute from the moment ``obs`` was captured until a chunk answering
+    it can arrive, ``delay.estimate_s()`` later, which the scheduler then commits to
+    executing. ``obs`` unchanged when nothing is scheduled then. The one implementation
+    behind ``PolicyClient.with_prefix`` and ``GrpcPolicyClient.with_prefix``.
+
+    ``now_ns``: the capture moment on the scheduler's clock (default ``obs.capture_time_ns``:
+    the scheduler runs on the capture clock, as on a robot). A scheduler on another clock
+    (a simulation's) gives it, and ``time_scale``, its seconds per wall second (the
+    real-time factor: a wall-clock round trip of L costs it L * time_scale); the prefix is
+    moved onto ``obs``'s clock (its steps keep ``dt``), where the server expects it."""
+    if time_scale <= 0:
+        raise ValueError(f"time_scale: {time_scale} must be positive")
+    now = obs.capture_time_ns if now_ns is None else now_ns
+    prefix = scheduler.commit_prefix(now, delay.estimate_s() * time_scale)
+    if prefix is None:
+        return obs
+    shift = obs.capture_time_ns - now
+    if shift:
+        prefix = prefix.model_copy(update={"start_time_ns": max(0, prefix.start_time_ns + shift)})
+    return obs.model_copy(update={"committed_prefix": prefix})

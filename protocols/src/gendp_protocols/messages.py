@@ -317,6 +317,13 @@ class ServerInfo(WireMessage):
     when some depth point lands inside (empty: not known). Added in 1.0 as optional."""
     workspace_frame: str = ""
     """``world``, or ``base`` (the base of the arm the checkpoint names)."""
+    prefix_mode: str = ""
+    """How chunks honour an observation's committed prefix: ``none``, ``inpaint`` or ``rtc``
+    (the server's ``--prefix-mode``); empty: not said (a server older than 1.2, or no
+    model loaded yet). Added in 1.2 as optional."""
+    inject_delay_ms: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+    """Experiments: the delay the server adds before sending each chunk (its
+    ``--inject-delay-ms``; 0: none). Added in 1.2 as optional."""
 
 
 class Error(WireMessage):

@@ -53,6 +53,10 @@ def _parser() -> argparse.ArgumentParser:
         "--prefix-decay-steps", type=int,
         help="rtc: steps after the frozen ones guided with decaying weights",
     )  # fmt: skip
+    s.add_argument(
+        "--inject-delay-ms", type=float,
+        help="experiments only: hold each chunk this long before sending it (default 0: off)",
+    )  # fmt: skip
     s.add_argument("--max-batch", type=int)
     s.add_argument("--batch-window-s", type=float, help="wait this long to batch robots")
     s.add_argument("--torch-threads", type=int, help="torch CPU threads (default: torch's)")
@@ -115,6 +119,7 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "device",
             "num_inference_steps",
             "policy_backend",
+            "inject_delay_ms",
             "max_batch",
             "torch_threads",
             "batch_window_s",

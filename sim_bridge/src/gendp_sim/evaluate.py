@@ -102,17 +102,30 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
 
 def async_summary(stats: list) -> dict[str, Any]:
     """Asynchronous episodes' timing: requested and sustained real-time factor, frame ->
-    chunk latency (median, p90 over every chunk), observations, late steps."""
+    chunk latency (median, p90 over every chunk), observations, late steps; the execution
+    mode, the server's prefix mode and injected delay, the delay estimates the committed
+    prefixes were cut to (median, p90), and the prefix steps the chunks honoured."""
     lat = [x for s in stats for x in s.latency_ms]
-    pct = lambda q: float(np.percentile(lat, q)) if lat else float("nan")  # noqa: E731
+    est = [x for s in stats for x in s.delay_estimate_ms]
+    prefix_steps = [k for s in stats for k in s.prefix_steps]
+    pct = lambda xs, q: float(np.percentile(xs, q)) if xs else float("nan")  # noqa: E731
     return {
         "real_time_factor": stats[0].real_time_factor,
+        "execution": stats[0].execution,
+        "server_prefix_mode": stats[0].server_prefix_mode,
+        "inject_delay_ms": stats[0].inject_delay_ms,
         "sustained_rtf_median": float(np.median([s.sustained_rtf for s in stats])),
-        "latency_ms_median": pct(50),
-        "latency_ms_p90": pct(90),
+        "latency_ms_median": pct(lat, 50),
+        "latency_ms_p90": pct(lat, 90),
         "chunks": len(lat),
         "observations": int(sum(s.observations for s in stats)),
         "late_steps": int(sum(s.late_steps for s in stats)),
+        "prefixes_sent": int(sum(len(s.committed_steps) for s in stats)),
+        "delay_estimate_ms_median": pct(est, 50),
+        "delay_estimate_ms_p90": pct(est, 90),
+        "prefix_steps_total": int(sum(prefix_steps)),
+        "chunks_with_prefix": sum(1 for k in prefix_steps if k > 0),
+        "per_episode": [s.summary() for s in stats],
     }
 
 
@@ -147,10 +160,20 @@ def markdown_table(table: dict[str, Any]) -> str:
         lines.append(f"| {name} " + format_rate(row))
     if table.get("async"):
         a = table["async"]
-        lines += ["", f"Asynchronous: real-time factor {a['real_time_factor']:g} requested, "
+        lines += ["", f"Asynchronous ({a.get('execution', 'latest')}): real-time factor "
+                  f"{a['real_time_factor']:g} requested, "
                   f"{a['sustained_rtf_median']:.2f} sustained (median over episodes); frame -> "
                   f"chunk latency median {a['latency_ms_median']:.0f} ms, p90 "
                   f"{a['latency_ms_p90']:.0f} ms over {a['chunks']} chunks."]  # fmt: skip
+        if a.get("inject_delay_ms"):
+            lines[-1] += f" Server delay injected: +{a['inject_delay_ms']:g} ms."
+        if a.get("prefixes_sent"):
+            lines[-1] += (
+                f" Committed prefixes: {a['prefixes_sent']} sent (delay estimate median "
+                f"{a['delay_estimate_ms_median']:.0f} ms), {a['prefix_steps_total']} prefix "
+                f"steps in {a['chunks_with_prefix']} chunks (server prefix mode "
+                f"{a['server_prefix_mode']})."
+            )
     st = table["steps_to_success"]
     if st["n"]:
         lines += ["", f"Steps to success (strict, control steps of 40 ms): median "

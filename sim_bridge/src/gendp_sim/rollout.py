@@ -278,6 +278,41 @@ def _step_or_hold(env: SimEnv, action: np.ndarray | None, action_space: str) -> 
     return 0
 
 
+EXECUTION_MODES = ("latest", "ensemble", "rtc", "inpaint")
+"""How an asynchronous rollout executes chunks. ``latest``: the newest chunk from its first
+step not yet past; ``ensemble``: overlapping chunks averaged (the scheduler's modes);
+``rtc`` / ``inpaint``: real-time chunking: every observation carries the committed prefix
+(``PolicyClient.with_prefix``: the actions the robot executes until the chunk can arrive,
+from the p90 of measured round trips), the robot executes it, then the new chunk from the
+first step after it (``latest``). Which of the two the chunks honour is the server's
+setting (``--prefix-mode``): the rollout only checks that the server's info says the
+mode asked for, so a table never names a mode the server did not run."""
+
+PREFIX_MODES = ("rtc", "inpaint")
+"""The execution modes that send the committed prefix."""
+
+
+def scheduler_mode_of(execution: str) -> str:
+    """The :class:`ActionScheduler` mode of an execution mode (:data:`EXECUTION_MODES`)."""
+    if execution not in EXECUTION_MODES:
+        raise ValueError(f"execution mode {execution!r}: expected one of {EXECUTION_MODES}")
+    return "ensemble" if execution == "ensemble" else "latest"
+
+
+def check_prefix_mode(info, execution: str) -> None:
+    """Raise ValueError unless a server with ``info`` runs ``execution``'s prefix conditioning
+    (nothing to check for ``latest`` / ``ensemble``: they send no prefix)."""
+    if execution not in PREFIX_MODES:
+        return
+    served = getattr(info, "prefix_mode", "")
+    if served != execution:
+        said = f"serves prefix mode {served!r}" if served else "does not say its prefix mode"
+        raise ValueError(
+            f"execution mode {execution!r}: server {info.server_id} {said}; start it with "
+            f"--prefix-mode {execution} (protocol 1.2)"
+        )
+
+
 @dataclass
 class AsyncStats:
     """What an asynchronous episode measured (wall clock)."""
@@ -291,6 +326,38 @@ class AsyncStats:
     observations: int = 0
     late_steps: int = 0
     """Control steps simulated after their due wall time (the sim fell behind)."""
+    execution: str = "latest"
+    """The execution mode (:data:`EXECUTION_MODES`)."""
+    delay_estimate_ms: list[float] = field(default_factory=list)
+    """rtc / inpaint: the client's delay estimate (wall ms, p90 of recent round trips) each
+    committed prefix was cut to, one per prefix sent."""
+    committed_steps: list[int] = field(default_factory=list)
+    """rtc / inpaint: committed actions of each prefix sent."""
+    prefix_steps: list[int] = field(default_factory=list)
+    """``ActionChunk.prefix_steps`` of each chunk received (steps the server froze to the
+    prefix; 0 without one)."""
+    server_prefix_mode: str = ""
+    """The server's ``prefix_mode`` (its info) during the episode."""
+    inject_delay_ms: float = 0.0
+    """The server's injected delay (its info; experiments)."""
+
+    def summary(self) -> dict:
+        """This episode's figures for its log line: mode, latency p50/p90, delay estimate,
+        prefix steps, sustained real-time factor."""
+        pct = lambda xs, q: round(float(np.percentile(xs, q)), 1) if xs else None  # noqa: E731
+        return {
+            "execution": self.execution,
+            "sustained_rtf": round(self.sustained_rtf, 3),
+            "latency_ms_p50": pct(self.latency_ms, 50),
+            "latency_ms_p90": pct(self.latency_ms, 90),
+            "delay_estimate_ms_median": pct(self.delay_estimate_ms, 50),
+            "prefixes_sent": len(self.committed_steps),
+            "prefix_steps_total": int(sum(self.prefix_steps)),
+            "chunks_with_prefix": sum(1 for k in self.prefix_steps if k > 0),
+            "server_prefix_mode": self.server_prefix_mode,
+            "inject_delay_ms": self.inject_delay_ms,
+            "late_steps": self.late_steps,
+        }
 
 
 def run_async_policy_rollout(
@@ -299,7 +366,7 @@ def run_async_policy_rollout(
     seed: int,
     split: str,
     real_time_factor: float = 1.0,
-    scheduler_mode: str = "latest",
+    execution: str = "latest",
     expiry_s: float | None = 1.0,
     record_every: int = 0,
     max_steps: int | None = None,
@@ -316,6 +383,11 @@ def run_async_policy_rollout(
     that takes L wall seconds costs ``L * real_time_factor`` simulated seconds, the
     delay a robot running at that speed would see. Frames carry their wall capture time
     (the server's freshness check applies as on a robot).
+
+    ``execution`` (:data:`EXECUTION_MODES`): ``rtc`` and ``inpaint`` send each frame with
+    the committed prefix (``client.with_prefix`` on the simulated clock, the measured
+    wall-clock delay scaled by ``real_time_factor``) and need a server whose info says
+    that ``prefix_mode`` (ValueError otherwise, before the episode starts).
     """
     from gendp_client.scheduling import ActionScheduler, IncompatibleChunk
 
@@ -324,11 +396,21 @@ def run_async_policy_rollout(
         raise RuntimeError("run_async_policy_rollout: connect the PolicyClient first")
     if real_time_factor <= 0:
         raise ValueError(f"real_time_factor: {real_time_factor} must be positive")
+    check_prefix_mode(info, execution)
+    with_prefix = execution in PREFIX_MODES
     env.reset(seed, split)
-    scheduler = ActionScheduler.for_server(info, mode=scheduler_mode, expiry_s=expiry_s)
+    scheduler = ActionScheduler.for_server(
+        info, mode=scheduler_mode_of(execution), expiry_s=expiry_s
+    )
     obs_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
     limit = max_steps or env.task.max_steps
-    stats = AsyncStats(real_time_factor, 0.0)
+    stats = AsyncStats(
+        real_time_factor,
+        0.0,
+        execution=execution,
+        server_prefix_mode=getattr(info, "prefix_mode", ""),
+        inject_delay_ms=getattr(info, "inject_delay_ms", 0.0),
+    )
     sent: dict[int, tuple[int, int]] = {}  # obs seq -> (wall capture ns, sim ns)
     lock = threading.Lock()
     chunks = [0]
@@ -346,6 +428,7 @@ def run_async_policy_rollout(
         if chunk.obs_capture_time_ns != wall_ns:
             return
         stats.latency_ms.append((arrived - wall_ns) / 1e6)
+        stats.prefix_steps.append(int(chunk.prefix_steps or 0))
         try:
             scheduler.add(_on_sim_clock(chunk, s_ns))
             chunks[0] += 1
@@ -370,6 +453,12 @@ def run_async_policy_rollout(
             if steps % obs_steps == 0:
                 obs = observe_now(env)
                 wall = obs.capture_time_ns
+                if with_prefix:
+                    estimate_ms = client.delay.estimate_s() * 1e3
+                    obs = client.with_prefix(obs, scheduler, sim_ns(steps), real_time_factor)
+                    if obs.committed_prefix is not None:
+                        stats.delay_estimate_ms.append(estimate_ms)
+                        stats.committed_steps.append(obs.committed_prefix.n_committed)
                 with lock:
                     sent[obs.seq] = (wall, sim_ns(steps))
                 client.publish(obs)

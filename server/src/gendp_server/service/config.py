@@ -76,6 +76,13 @@ class ServerSettings(BaseSettings):
     prefix: PrefixSettings = Field(default_factory=PrefixSettings)
     """Committed-prefix conditioning (``--prefix-mode``, ``--prefix-beta``,
     ``--prefix-decay-steps``; env ``GENDP_SERVER_PREFIX__MODE``)."""
+    inject_delay_ms: float = Field(default=0.0, ge=0, le=10_000, allow_inf_nan=False)
+    """Experiments only (issue 25: success under inference delay): hold every chunk this
+    long after it is computed before it is sent (``--inject-delay-ms``, env
+    ``GENDP_SERVER_INJECT_DELAY_MS``; 0, the default: off). The worker goes on serving
+    meanwhile, so the delay adds latency without costing throughput. Shown in the info
+    reply (``inject_delay_ms``), the ``gendp_inject_delay_seconds`` gauge and each
+    chunk's ``timings["injected_delay"]``; never set it on a robot."""
     zenoh: SessionConfig = Field(default_factory=default_zenoh)
     """zenoh session (see :class:`gendp_client.session.SessionConfig`); ``mode: client`` with
     ``connect`` joins a router instead."""

@@ -79,6 +79,12 @@ class ServiceMetrics:
             ["robot_id"],
             registry=self.registry,
         )
+        self.inject_delay = Gauge(
+            "gendp_inject_delay_seconds",
+            "Experiments: delay added before each chunk is sent (settings.inject_delay_ms; "
+            "0 when off)",
+            registry=self.registry,
+        )
         self.events = Counter(
             "gendp_events", "Other service events, by name", ["event"], registry=self.registry
         )

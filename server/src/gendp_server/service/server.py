@@ -60,6 +60,7 @@ def worker_config(settings: ServerSettings, spec: PipelineSpec) -> WorkerConfig:
         debug_fields=settings.debug_fields,
         batch_window_s=settings.batch_window_s,
         max_obs_age_s=settings.max_obs_age_s,
+        inject_delay_s=settings.inject_delay_ms * 1e-3,
     )
 
 
@@ -79,6 +80,7 @@ class PolicyServer:
         self.keys = Keys(settings.key_prefix)
         self.server_id = settings.server_id
         self.metrics = ServiceMetrics(settings.server_id)
+        self.metrics.inject_delay.set(settings.inject_delay_ms * 1e-3)
         self.pipeline = pipeline
         self.started_time_ns = time.time_ns()
         self._state: ServerState = "starting"
@@ -128,11 +130,15 @@ class PolicyServer:
         counters = self.metrics.counters()
         counters["sessions"] = len(self.registry) if self.registry is not None else 0
         spec = self.pipeline.spec.server_info_fields() if self.pipeline is not None else {}
+        prefix = getattr(self.pipeline, "prefix", None)
+        prefix_mode = "" if self.pipeline is None else "none" if prefix is None else prefix.mode
         return ServerInfo(
             server_id=self.server_id,
             state=self._state,
             counters=counters,
             started_time_ns=self.started_time_ns,
+            prefix_mode=prefix_mode,
+            inject_delay_ms=self.settings.inject_delay_ms,
             **spec,
         )
 
@@ -191,6 +197,14 @@ class PolicyServer:
             zenoh=st.zenoh_enabled,
             grpc_port=self.grpc.port if self.grpc is not None else None,
         )
+        if st.inject_delay_ms > 0:
+            log_event(
+                log,
+                "inject_delay",
+                logging.WARNING,
+                inject_delay_ms=st.inject_delay_ms,
+                detail="experiment setting: every chunk is held this long before it is sent",
+            )
 
     def _load_pipeline(self) -> Pipeline:
         from gendp_server.service.checkpoint_pipeline import CheckpointPipeline

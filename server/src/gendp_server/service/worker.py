@@ -70,6 +70,65 @@ class WorkerConfig:
     """Wait up to this long for robots about to send (0: serve at once)."""
     max_obs_age_s: float | None = None
     """A frame older than this when taken is answered ``stale`` (None: never)."""
+    inject_delay_s: float = 0.0
+    """Experiments: each chunk is sent this long after it is built, by a timer thread
+    (:class:`DelayedReplies`), while the worker serves on (0: sent at once)."""
+
+
+class DelayedReplies:
+    """Sends chunks ``delay_s`` after they are handed in, in order, from one daemon thread
+    (the injected delay of :attr:`WorkerConfig.inject_delay_s`). ``stop`` sends what is
+    still held at once, so no reply is lost when the server stops."""
+
+    def __init__(self, delay_s: float) -> None:
+        self.delay_s = delay_s
+        self._held: deque[tuple[float, ReplyTo, ActionChunk]] = deque()
+        self._cond = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="gendp-delayed", daemon=True)
+        self._thread.start()
+
+    def send(self, reply_to: ReplyTo, chunk: ActionChunk) -> None:
+        with self._cond:
+            self._held.append((time.monotonic() + self.delay_s, reply_to, chunk))
+            self._cond.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._held and not self._stop:
+                    self._cond.wait()
+                if not self._held:
+                    return
+                due, reply_to, chunk = self._held[0]
+                left = due - time.monotonic()
+                if left > 0 and not self._stop:
+                    self._cond.wait(left)
+                    continue
+                self._held.popleft()
+            try:
+                reply_to.chunk(chunk)
+            except Exception as e:  # this robot's chunk only, answered with an Error
+                log.exception("delayed_delivery_failed")
+                err = Error(
+                    code=INFERENCE_FAILED,
+                    field="deliver",
+                    message=f"deliver failed: {type(e).__name__}: {e}",
+                    robot_id=chunk.robot_id,
+                    seq=chunk.obs_seq,
+                    server_id=chunk.server_id,
+                    episode_id=chunk.episode_id,
+                )
+                try:
+                    reply_to.error(err)
+                except Exception:
+                    log.exception("error_delivery_failed")
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        self._thread.join(timeout_s)
 
 
 JobFilter = Callable[[Job, Literal["take", "chunk", "error"]], bool]
@@ -103,6 +162,7 @@ class InferenceWorker:
         self.max_obs_age_s = config.max_obs_age_s
         self.prefix: PrefixConditioning | None = getattr(pipeline, "prefix", None)
         """How the pipeline honours committed prefixes (None or ``none``: it does not)."""
+        self.delayed = DelayedReplies(config.inject_delay_s) if config.inject_delay_s > 0 else None
         self.requests: deque[Job] = deque()
         self._stale: list[tuple[Job, ProtocolError]] = []
         self._stop = False
@@ -140,6 +200,8 @@ class InferenceWorker:
             self.requests.clear()
         for job in left:
             self._fail(job, NOT_READY, "", "server is stopping")
+        if self.delayed is not None:
+            self.delayed.stop()
 
     @property
     def alive(self) -> bool:
@@ -350,12 +412,15 @@ class InferenceWorker:
                 "queue": queue_ms,
                 **timings,
                 "server_total": total_ms,
+                **({"injected_delay": self.config.inject_delay_s * 1e3} if self.delayed else {}),
             },
         )
         tp = time.perf_counter()
         if self.serves is not None and not self.serves(job, "chunk"):
             return
-        if job.reply_to is not None:
+        if job.reply_to is not None and self.delayed is not None:
+            self.delayed.send(job.reply_to, chunk)
+        elif job.reply_to is not None:
             job.reply_to.chunk(chunk)
         publish = self.publish_fields if self.config.debug_fields else None
         if publish is not None and frame.features is not None:

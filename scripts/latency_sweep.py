@@ -1,0 +1,287 @@
+"""Success under inference delay (issue 25 item 3): one robot, one server per cell.
+
+    .venv/bin/python scripts/latency_sweep.py --checkpoint reports/demo/insert_pencil/ckpt \\
+        --task insert_pencil --split seen --episodes 20 --out reports/latency-sweep/insert_pencil
+    ... --cells rtc:200 --episodes 1                    (one cell, to check the plumbing)
+
+The grid: every execution mode (``latest``, ``ensemble``, ``rtc``, ``inpaint``) at +0 and
++200 ms of server-side delay, ``latest`` and ``rtc`` also at +100 and +400 ms, and ``sync``
+(the sim waits for every chunk: the upper bound) at +0. For each cell it starts
+``gendp-server serve`` alone on a free loopback port with ``--inject-delay-ms D`` and the
+cell's ``--prefix-mode`` (``rtc`` / ``inpaint`` for those modes, ``none`` for the others,
+which send no prefix), waits for its ``ready`` log event, runs ``gendp-sim eval --mode
+async --execution MODE`` (``--mode sync`` for sync) on the same seeds, and stops the
+server; the eval itself checks that the server's info says the prefix mode it runs.
+
+Writes, under ``--out``: each cell's eval report (``CELL/success.json``, the per-episode
+lines in ``CELL/eval.log``), the server's log (``CELL/server.log``), ``sweep.json`` and
+``SWEEP.md`` (strict success and GenDP's criterion with Wilson 95% intervals, frame ->
+chunk latency p50/p90, the delay estimate, prefix steps, sustained real-time factor) and
+``success_vs_delay.png``. A cell that fails is reported as failed and the sweep goes on.
+
+It needs the server and the sim bridge, so it lives in ``scripts/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+MODES = ("latest", "ensemble", "rtc", "inpaint")
+GRID: tuple[tuple[str, float], ...] = (
+    ("sync", 0.0),
+    *((m, d) for m in MODES for d in (0.0, 200.0)),
+    *((m, d) for m in ("latest", "rtc") for d in (100.0, 400.0)),
+)
+"""(execution mode, injected delay ms) of every cell, sync first."""
+
+
+def cell_name(mode: str, delay_ms: float) -> str:
+    return f"{mode}-{delay_ms:g}ms"
+
+
+def parse_cells(spec: list[str] | None) -> list[tuple[str, float]]:
+    """``MODE:DELAY_MS`` strings (e.g. ``rtc:200``), or the whole :data:`GRID`."""
+    if not spec:
+        return list(GRID)
+    cells = []
+    for s in spec:
+        mode, _, delay = s.partition(":")
+        if mode not in ("sync", *MODES):
+            raise SystemExit(f"--cells {s!r}: mode must be sync or one of {MODES}")
+        cells.append((mode, float(delay or 0)))
+    return cells
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def server_command(args: argparse.Namespace, mode: str, delay_ms: float, port: int) -> list[str]:
+    prefix_mode = mode if mode in ("rtc", "inpaint") else "none"
+    return [
+        sys.executable, "-m", "gendp_server.cli", "serve", "--checkpoint", str(args.checkpoint),
+        "--server-id", "latency-sweep", "--listen", f"tcp/127.0.0.1:{port}",
+        "--grpc-port", "0", "--prefix-mode", prefix_mode, "--inject-delay-ms", f"{delay_ms:g}",
+        *args.server_arg,
+    ]  # fmt: skip
+
+
+def eval_command(
+    args: argparse.Namespace, mode: str, port: int, out: Path, robot_id: str
+) -> list[str]:
+    cmd = [
+        sys.executable, "-m", "gendp_sim.cli", "eval", "--task", args.task,
+        "--split", args.split, "--episodes", str(args.episodes),
+        "--seed-start", str(args.seed_start), "--connect", f"tcp/127.0.0.1:{port}",
+        "--robot-id", robot_id, "--gif-episodes", "0", "--out", str(out),
+    ]  # fmt: skip
+    if mode == "sync":
+        cmd += ["--mode", "sync", "--execution", "latest"]
+    else:
+        cmd += ["--mode", "async", "--execution", mode]
+        cmd += ["--real-time-factor", str(args.real_time_factor)]
+    if args.max_steps:
+        cmd += ["--max-steps", str(args.max_steps)]
+    return cmd
+
+
+def wait_ready(proc: subprocess.Popen, log_path: Path, timeout_s: float) -> None:
+    """Until the server's JSON log has its ``ready`` event (or it exits, or time is up)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for line in log_path.read_text(errors="replace").splitlines():
+            if line.startswith("{") and '"ready"' in line:
+                try:
+                    if json.loads(line).get("event") == "ready":
+                        return
+                except json.JSONDecodeError:
+                    pass
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}; see {log_path}")
+        time.sleep(0.2)
+    raise TimeoutError(f"server not ready after {timeout_s:.0f} s; see {log_path}")
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
+def run_cell(args: argparse.Namespace, mode: str, delay_ms: float) -> dict[str, Any]:
+    """Start the cell's server, run its eval, stop the server; the cell's row."""
+    name = cell_name(mode, delay_ms)
+    cell_dir = args.out / name
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    server_log = cell_dir / "server.log"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    row: dict[str, Any] = {"cell": name, "mode": mode, "inject_delay_ms": delay_ms}
+    t0 = time.monotonic()
+    with open(server_log, "wb") as log:
+        server = subprocess.Popen(
+            server_command(args, mode, delay_ms, port), stdout=log, stderr=subprocess.STDOUT,
+            env=env, start_new_session=True,
+        )  # fmt: skip
+    try:
+        wait_ready(server, server_log, args.ready_timeout)
+        cmd = eval_command(args, mode, port, cell_dir, f"sweep-{name}")
+        with open(cell_dir / "eval.log", "wb") as log:
+            done = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        if done.returncode != 0:
+            raise RuntimeError(f"eval exited with {done.returncode}; see {cell_dir / 'eval.log'}")
+        table = json.loads((cell_dir / "success.json").read_text())
+        row.update(cell_row(table))
+    except Exception as e:  # the sweep goes on; the table says which cell failed and why
+        row["error"] = f"{type(e).__name__}: {e}"
+    finally:
+        stop(server)
+    row["wall_s"] = round(time.monotonic() - t0, 1)
+    print(json.dumps({k: v for k, v in row.items() if k != "per_episode"}), flush=True)
+    return row
+
+
+def cell_row(table: dict[str, Any]) -> dict[str, Any]:
+    """The figures of one cell from its eval's ``success.json``."""
+    from gendp_sim.evaluate import wilson_interval
+
+    row: dict[str, Any] = {}
+    for key in ("success", "gendp_criterion"):
+        k, n = table[key]["successes"], table[key]["n"]
+        row[key] = {"successes": k, "n": n, "rate": k / n if n else 0.0}
+        row[key]["ci95"] = list(wilson_interval(k, n))
+    a = table.get("async")
+    if a:
+        for key in ("sustained_rtf_median", "latency_ms_median", "latency_ms_p90",
+                    "delay_estimate_ms_median", "prefix_steps_total", "chunks_with_prefix",
+                    "chunks", "prefixes_sent", "server_prefix_mode", "late_steps"):  # fmt: skip
+            row[key] = a.get(key)
+    return row
+
+
+def _pct(row: dict[str, Any]) -> str:
+    lo, hi = row["ci95"]
+    return (
+        f"{row['successes']}/{row['n']} ({100 * row['rate']:.0f}%, {100 * lo:.0f}-{100 * hi:.0f}%)"
+    )
+
+
+def _num(x: Any, fmt: str = ".0f") -> str:
+    if x is None or (isinstance(x, float) and x != x):
+        return "-"
+    return format(x, fmt)
+
+
+def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
+    lines = [
+        f"# Success under inference delay: {args.task} ({args.split})",
+        "",
+        f"Checkpoint `{args.checkpoint}`, {args.episodes} episodes per cell from seed "
+        f"{args.seed_start}, real-time factor {args.real_time_factor:g} (async cells), one "
+        "robot and nothing else on each cell's server. Delay = the server's "
+        "`--inject-delay-ms`, added before each chunk is sent; latency = frame capture -> "
+        "chunk in hand, measured by the bridge (includes the delay). Success: "
+        "strict end-state check; GenDP: the paper's criterion at any step; both with "
+        "Wilson 95% intervals. Prefix steps: chunk steps the server froze to the committed "
+        "prefix (rtc, inpaint).",
+        "",
+        "| mode | delay ms | strict | GenDP criterion | latency p50 / p90 ms | delay est. ms "
+        "| prefix steps (chunks) | sustained RTF |",
+        "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['mode']} | {r['inject_delay_ms']:g} | failed: {r['error']} "
+                         "| | | | | |")  # fmt: skip
+            continue
+        prefix = (
+            f"{r.get('prefix_steps_total')} ({r.get('chunks_with_prefix')})"
+            if r.get("prefixes_sent")
+            else "-"
+        )
+        lines.append(
+            f"| {r['mode']} | {r['inject_delay_ms']:g} | {_pct(r['success'])} "
+            f"| {_pct(r['gendp_criterion'])} | {_num(r.get('latency_ms_median'))} / "
+            f"{_num(r.get('latency_ms_p90'))} | {_num(r.get('delay_estimate_ms_median'))} "
+            f"| {prefix} | {_num(r.get('sustained_rtf_median'), '.2f')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
+    """Strict success (Wilson 95% bars) against injected delay, one line per mode; sync as
+    a dashed line at its rate."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    ok = [r for r in rows if "error" not in r]
+    for i, mode in enumerate(MODES):
+        pts = sorted((r["inject_delay_ms"], r["success"]) for r in ok if r["mode"] == mode)
+        if not pts:
+            continue
+        x = [d + (i - 1.5) * 4 for d, _ in pts]  # a little apart, so the bars do not overlap
+        y = [100 * s["rate"] for _, s in pts]
+        err = [[100 * (s["rate"] - s["ci95"][0]) for _, s in pts],
+               [100 * (s["ci95"][1] - s["rate"]) for _, s in pts]]  # fmt: skip
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=mode)
+    for r in ok:
+        if r["mode"] == "sync":
+            ax.axhline(100 * r["success"]["rate"], ls="--", color="grey", label="sync")
+    ax.set_xlabel("injected server delay (ms)")
+    ax.set_ylabel("strict success (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--split", default="seen")
+    ap.add_argument("--episodes", type=int, default=20, help="per cell")
+    ap.add_argument("--seed-start", type=int, default=1000)
+    ap.add_argument("--real-time-factor", type=float, default=1.0)
+    ap.add_argument("--max-steps", type=int, default=None, help="cut episodes (checks only)")
+    ap.add_argument("--cells", nargs="+", default=None, metavar="MODE:DELAY_MS",
+                    help="run only these cells (default: the whole grid)")  # fmt: skip
+    ap.add_argument("--server-arg", action="append", default=[],
+                    help="one more argument for every server (repeat), e.g. "
+                    "--server-arg=--policy-backend --server-arg=onnx")  # fmt: skip
+    ap.add_argument("--ready-timeout", type=float, default=300.0)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    args.out = args.out or Path("reports/latency-sweep") / f"{args.task}-{args.split}"
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = [run_cell(args, mode, delay) for mode, delay in parse_cells(args.cells)]
+    (args.out / "sweep.json").write_text(json.dumps({"cells": rows}, indent=2))
+    (args.out / "SWEEP.md").write_text(markdown(rows, args))
+    plot(rows, args.out / "success_vs_delay.png", f"{args.task} ({args.split})")
+    print(markdown(rows, args))
+    return 1 if any("error" in r for r in rows) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
