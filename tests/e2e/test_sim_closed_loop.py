@@ -127,10 +127,12 @@ def test_async_episode_runs_on_while_the_server_infers(
 
     out = tmp_path / "async-report"
     argv = ["eval", "--task", "insert_pencil", "--connect", f"tcp/127.0.0.1:{port}",
-            "--robot-id", "sim-async-cli", "--episodes", "1", "--max-steps", "20",
-            "--mode", "async", "--real-time-factor", "1.0", "--out", str(out)]  # fmt: skip
+            "--robot-id", "sim-async-cli", "--episodes", "1", "--max-steps", "40",
+            "--mode", "async", "--real-time-factor", "0.25", "--out", str(out)]  # fmt: skip
+    # RTF 0.25: 40 steps last 6.4 s of wall time, room for a chunk on a loaded box (at
+    # RTF 1, 20 steps (0.8 s) once ended before the first chunk with the load near 11)
     assert cli.main(argv) == 0
     table = json.loads((out / "success.json").read_text())
-    assert table["mode"] == "async" and table["async"]["real_time_factor"] == 1.0
+    assert table["mode"] == "async" and table["async"]["real_time_factor"] == 0.25
     assert table["async"]["chunks"] >= 1 and table["async"]["latency_ms_median"] > 0
-    assert "Asynchronous (latest): real-time factor 1" in (out / "success.md").read_text()
+    assert "Asynchronous (latest): real-time factor 0.25" in (out / "success.md").read_text()
