@@ -127,22 +127,6 @@ def label_picks(
     return picks
 
 
-def frames_of_episode(env, seed: int, split: str, steps: list[int]):
-    """(step, observation, label images) at each of ``steps`` of the expert's episode."""
-    env.reset(seed=seed, split=split)
-    expert = env.task.expert()
-    step = 0
-    for target in sorted(steps):
-        while step < target:
-            action = next(expert, None)
-            if action is None:
-                break
-            env.step(action)
-            step += 1
-        obs, labels = env.observe_labelled()
-        yield step, obs, labels
-
-
 def make_label_references(args, backbone, channels: dict[str, str], out: Path):
     from gendp_server.fields.reference_maker import make_references
     from gendp_sim.env import SimEnv
@@ -287,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     from gendp_server.fields.pipeline import FieldsPipeline
     from gendp_server.fields.references import ReferenceDescriptors
     from gendp_sim.env import SimEnv
+    from gendp_sim.labelled_frames import labelled_expert_frames
     from gendp_sim.labels import part_table
     from gendp_sim.tasks.base import split_name
 
@@ -322,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     per_frame, sems, labs = [], [], []
     n_unlabelled = 0
     for seed in seeds:
-        for step, obs, labels in frames_of_episode(env, seed, split, args.steps):
+        for step, obs, labels in labelled_expert_frames(env, seed, split, args.steps):
             out = pipe.compute([obs])[0]
             n = out.n_scene_points
             lab = point_labels(

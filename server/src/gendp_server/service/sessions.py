@@ -163,15 +163,7 @@ class SessionRegistry:
         ProtocolError ``resource_exhausted`` for a new robot beyond ``max_robots``."""
         if obs.history_only:
             reply_to = None
-        frame = Frame(
-            obs.seq,
-            obs.capture_time_ns,
-            received_ns,
-            obs,
-            decode_ms=decode_ms,
-            reply_to=reply_to,
-            prefix=obs.committed_prefix,
-        )
+        frame = _frame_of(obs, received_ns, decode_ms, reply_to)
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)
             self._append(session, frame)
@@ -191,15 +183,7 @@ class SessionRegistry:
     ) -> tuple[RobotSession, Frame, bool]:
         """Add the observation of an ``infer`` request to its robot's history (not pending).
         Returns (session, frame, new episode); raises like :meth:`receive`."""
-        frame = Frame(
-            obs.seq,
-            obs.capture_time_ns,
-            received_ns,
-            obs,
-            decode_ms=decode_ms,
-            reply_to=reply_to,
-            prefix=obs.committed_prefix,
-        )
+        frame = _frame_of(obs, received_ns, decode_ms, reply_to)
         with self.cond:
             session, new_episode = self._session_for(obs, received_ns)
             self._append(session, frame)
@@ -306,3 +290,18 @@ class SessionRegistry:
 
     def __len__(self) -> int:
         return len(self.sessions)
+
+
+def _frame_of(
+    obs: Observation, received_ns: int, decode_ms: float, reply_to: ReplyTo | None
+) -> Frame:
+    """The session's record of one accepted observation."""
+    return Frame(
+        obs.seq,
+        obs.capture_time_ns,
+        received_ns,
+        obs,
+        decode_ms=decode_ms,
+        reply_to=reply_to,
+        prefix=obs.committed_prefix,
+    )
