@@ -128,6 +128,9 @@ def server_infos(draw) -> ServerInfo:
         dt=draw(st.floats(1e-3, 1, **finite)),
         counters=draw(st.dictionaries(ids, st.integers(0, 2**62), max_size=4)),
         started_time_ns=draw(times),
+        policy_backend=draw(st.sampled_from(["", "torch", "onnx"])),
+        policy_backend_reason=draw(st.text(max_size=40)),
+        num_inference_steps=draw(st.integers(0, 1000)),
     )
 
 

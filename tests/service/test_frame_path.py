@@ -140,8 +140,9 @@ def _serve_and_check(server: PolicyServer, checkpoint: Path, port: int) -> None:
     check_observation(obs, spec, obs.robot_id)  # the frame passes the checks the intake makes
 
     # what the listed pipeline computes for this frame, alone (the server has not drawn
-    # any noise yet: no warm-up), with its own freshly seeded policy
-    reference = CheckpointPipeline.load(checkpoint, "cpu")
+    # any noise yet: no warm-up), with its own freshly seeded policy on the backend the
+    # server's ``policy_backend: auto`` picked (ONNX Runtime when it matched torch at load)
+    reference = CheckpointPipeline.load(checkpoint, "cpu", backend=pipe.backend.backend)
     feats = reference.compute_frames([obs])
     want = reference.predict([[feats[0]] * spec.obs_horizon])[0, spec.obs_horizon - 1 :]
 

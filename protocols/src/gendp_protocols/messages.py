@@ -324,6 +324,14 @@ class ServerInfo(WireMessage):
     inject_delay_ms: float = Field(default=0.0, ge=0, allow_inf_nan=False)
     """Experiments: the delay the server adds before sending each chunk (its
     ``--inject-delay-ms``; 0: none). Added in 1.2 as optional."""
+    policy_backend: str = ""
+    """The runtime serving the policy's encoder and denoiser: ``torch`` or ``onnx`` (empty:
+    not said). Added in 1.2 as optional."""
+    policy_backend_reason: str = ""
+    """Why that backend: e.g. the ONNX-vs-torch check of ``policy_backend: auto`` and its
+    measured difference, or why it fell back to torch. Added in 1.2 as optional."""
+    num_inference_steps: int = Field(default=0, ge=0)
+    """Denoising steps per chunk the server runs (0: not said). Added in 1.2 as optional."""
 
 
 class Error(WireMessage):

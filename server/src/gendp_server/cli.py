@@ -40,10 +40,16 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint", type=Path, help="checkpoint directory")
     _add_zenoh_flags(s)
     s.add_argument("--device", help="cuda, cuda:1, cpu or auto")
-    s.add_argument("--num-inference-steps", type=int)
     s.add_argument(
-        "--policy-backend", choices=["torch", "onnx"], help="onnx: ONNX Runtime on the CPU"
+        "--num-inference-steps",
+        type=int,
+        help="denoising steps per chunk (default: the checkpoint's)",
     )
+    s.add_argument(
+        "--policy-backend", choices=["auto", "torch", "onnx"],
+        help="auto (default): ONNX Runtime on the CPU when it matches torch at load, else torch",
+    )  # fmt: skip
+    s.add_argument("--cache-dir", type=Path, help="ONNX export cache (default ~/.cache/gendp)")
     s.add_argument(
         "--prefix-mode", choices=["none", "inpaint", "rtc"],
         help="how chunks honour an observation's committed prefix (default inpaint)",
@@ -119,6 +125,7 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "device",
             "num_inference_steps",
             "policy_backend",
+            "cache_dir",
             "inject_delay_ms",
             "max_batch",
             "torch_threads",

@@ -142,7 +142,7 @@ class Error(_message.Message):
     def __init__(self, code: _Optional[str] = ..., field: _Optional[str] = ..., message: _Optional[str] = ..., robot_id: _Optional[str] = ..., seq: _Optional[int] = ..., server_id: _Optional[str] = ..., episode_id: _Optional[str] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("protocol_version", "server_id", "state", "policy_name", "checkpoint_hash", "cameras", "image_height", "image_width", "action_space", "action_dim", "obs_horizon", "obs_interval_s", "action_horizon", "chunk_horizon", "dt", "counters", "started_time_ns", "workspace_box", "workspace_frame", "prefix_mode", "inject_delay_ms")
+    __slots__ = ("protocol_version", "server_id", "state", "policy_name", "checkpoint_hash", "cameras", "image_height", "image_width", "action_space", "action_dim", "obs_horizon", "obs_interval_s", "action_horizon", "chunk_horizon", "dt", "counters", "started_time_ns", "workspace_box", "workspace_frame", "prefix_mode", "inject_delay_ms", "policy_backend", "policy_backend_reason", "num_inference_steps")
     class CountersEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -171,6 +171,9 @@ class ServerInfo(_message.Message):
     WORKSPACE_FRAME_FIELD_NUMBER: _ClassVar[int]
     PREFIX_MODE_FIELD_NUMBER: _ClassVar[int]
     INJECT_DELAY_MS_FIELD_NUMBER: _ClassVar[int]
+    POLICY_BACKEND_FIELD_NUMBER: _ClassVar[int]
+    POLICY_BACKEND_REASON_FIELD_NUMBER: _ClassVar[int]
+    NUM_INFERENCE_STEPS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     server_id: str
     state: str
@@ -192,7 +195,10 @@ class ServerInfo(_message.Message):
     workspace_frame: str
     prefix_mode: str
     inject_delay_ms: float
-    def __init__(self, protocol_version: _Optional[str] = ..., server_id: _Optional[str] = ..., state: _Optional[str] = ..., policy_name: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., action_space: _Optional[str] = ..., action_dim: _Optional[int] = ..., obs_horizon: _Optional[int] = ..., obs_interval_s: _Optional[float] = ..., action_horizon: _Optional[int] = ..., chunk_horizon: _Optional[int] = ..., dt: _Optional[float] = ..., counters: _Optional[_Mapping[str, int]] = ..., started_time_ns: _Optional[int] = ..., workspace_box: _Optional[_Iterable[float]] = ..., workspace_frame: _Optional[str] = ..., prefix_mode: _Optional[str] = ..., inject_delay_ms: _Optional[float] = ...) -> None: ...
+    policy_backend: str
+    policy_backend_reason: str
+    num_inference_steps: int
+    def __init__(self, protocol_version: _Optional[str] = ..., server_id: _Optional[str] = ..., state: _Optional[str] = ..., policy_name: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., action_space: _Optional[str] = ..., action_dim: _Optional[int] = ..., obs_horizon: _Optional[int] = ..., obs_interval_s: _Optional[float] = ..., action_horizon: _Optional[int] = ..., chunk_horizon: _Optional[int] = ..., dt: _Optional[float] = ..., counters: _Optional[_Mapping[str, int]] = ..., started_time_ns: _Optional[int] = ..., workspace_box: _Optional[_Iterable[float]] = ..., workspace_frame: _Optional[str] = ..., prefix_mode: _Optional[str] = ..., inject_delay_ms: _Optional[float] = ..., policy_backend: _Optional[str] = ..., policy_backend_reason: _Optional[str] = ..., num_inference_steps: _Optional[int] = ...) -> None: ...
 
 class GetInfoRequest(_message.Message):
     __slots__ = ()

@@ -68,6 +68,65 @@ class PrefixGuide:
     beta: float = 5.0
 
 
+@dataclass(frozen=True)
+class DdimPlan:
+    """A DDIM (eta 0) sampling schedule read off the scheduler once, before the loop.
+
+    ``timesteps (S,)`` on the sampling device; per step ``alpha_bar`` and the square roots
+    diffusers' `DDIMScheduler.step` uses, as Python floats computed in float32 the way it
+    computes them (so chunks are bit for bit the same). The loop then does no host work
+    between denoiser calls: no scheduler call, no ``.item()``, no host-device copy."""
+
+    timesteps: torch.Tensor
+    alpha_bar: tuple[float, ...]
+    sqrt_a: tuple[float, ...]
+    sqrt_1ma: tuple[float, ...]
+    sqrt_a_prev: tuple[float, ...]
+    sqrt_1ma_prev: tuple[float, ...]
+    prediction_type: str
+    clip_range: float | None
+
+    @classmethod
+    def of(cls, sched: DDIMScheduler, n: int, device: torch.device) -> DdimPlan:
+        sched.set_timesteps(n, device="cpu")
+        ts = sched.timesteps.to(torch.int64)
+        ac = sched.alphas_cumprod.to(torch.float32)
+        final = torch.as_tensor(sched.final_alpha_cumprod, dtype=torch.float32)
+        prev = ts - sched.config.num_train_timesteps // n
+        a = ac[ts]
+        a_prev = torch.where(prev >= 0, ac[prev.clamp_min(0)], final)
+
+        def floats(v: torch.Tensor) -> tuple[float, ...]:
+            return tuple(float(f) for f in v.to(torch.float32))
+
+        return cls(
+            timesteps=ts.to(device),
+            alpha_bar=floats(a),
+            sqrt_a=floats(a**0.5),
+            sqrt_1ma=floats((1 - a) ** 0.5),
+            sqrt_a_prev=floats(a_prev**0.5),
+            sqrt_1ma_prev=floats((1 - a_prev) ** 0.5),
+            prediction_type=sched.config.prediction_type,
+            clip_range=float(sched.config.clip_sample_range) if sched.config.clip_sample else None,
+        )
+
+    def step(self, i: int, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``x_t -> x_{t-1}`` at step ``i`` from the denoiser's output ``out``."""
+        if self.prediction_type == "epsilon":
+            x0 = (x - self.sqrt_1ma[i] * out) / self.sqrt_a[i]
+            eps = out
+        else:
+            x0 = out
+            eps = (x - self.sqrt_a[i] * x0) / self.sqrt_1ma[i]
+        if self.clip_range is not None:
+            x0 = x0.clamp(-self.clip_range, self.clip_range)
+        return self.sqrt_a_prev[i] * x0 + self.sqrt_1ma_prev[i] * eps
+
+    def add_noise(self, i: int, y: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """``y`` noised to step ``i`` (`DDIMScheduler.add_noise`)."""
+        return self.sqrt_a[i] * y + self.sqrt_1ma[i] * noise
+
+
 class DiffusionPolicy(nn.Module):
     """Denoises a normalized action chunk conditioned on ``obs_horizon`` point clouds.
 
@@ -95,6 +154,7 @@ class DiffusionPolicy(nn.Module):
         self.train_scheduler = make_train_scheduler(config)
         self.inference_scheduler = make_inference_scheduler(config)
         self.num_inference_steps = config.noise.num_inference_steps
+        self._plans: dict[tuple[int, str], DdimPlan] = {}
 
     def set_num_inference_steps(self, n: int) -> None:
         if n <= 0 or n > self.config.noise.num_train_timesteps:
@@ -164,6 +224,72 @@ class DiffusionPolicy(nn.Module):
             device=cond.device,
             dtype=cond.dtype,
         )
+        plan = self.ddim_plan(cond.device)
+        if plan is None:  # DDPM: diffusers' stochastic step (syncs on CUDA every step)
+            return self._sample_ddpm(x, cond, generator, prefix)
+        steps = list(enumerate(plan.timesteps))
+        if prefix is None or prefix.mode == "none":
+            for i, t in steps:
+                x = plan.step(i, self.denoiser(x, t, cond), x)
+            return x
+        y = self.normalizer.normalize(prefix.target.to(x))
+        if prefix.mode == "inpaint":
+            m = prefix.frozen.to(x)[..., None]
+            for i, t in steps:
+                noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+                x = m * plan.add_noise(i, y, noise) + (1 - m) * x
+                x = plan.step(i, self.denoiser(x, t, cond), x)
+            return m * y + (1 - m) * x
+        if prefix.mode != "rtc":
+            raise ValueError(f"prefix mode {prefix.mode!r} is not none, inpaint or rtc")
+        w = prefix.weights.to(x)[..., None]
+        exact = isinstance(self.denoiser, ConditionalUnet1D)
+        for i, t in steps:
+            a = plan.alpha_bar[i]
+            out, x0, vjp = self._guided_x0(x, t, cond, y, w, a, exact)
+            out = self._rtc_output(out, x0, vjp, y, w, a, prefix.beta)
+            x = plan.step(i, out, x)
+        return x
+
+    def ddim_plan(self, device: torch.device) -> DdimPlan | None:
+        """The schedule of `sample` for ``num_inference_steps`` on ``device`` (cached);
+        None for the DDPM scheduler."""
+        sched = self.inference_scheduler
+        if not isinstance(sched, DDIMScheduler) or sched.config.thresholding:
+            return None
+        key = (self.num_inference_steps, str(device))
+        if key not in self._plans:
+            self._plans[key] = DdimPlan.of(sched, self.num_inference_steps, device)
+        return self._plans[key]
+
+    def _rtc_output(
+        self,
+        out: torch.Tensor,
+        x0: torch.Tensor,
+        vjp: torch.Tensor,
+        y: torch.Tensor,
+        w: torch.Tensor,
+        a: float,
+        beta: float,
+    ) -> torch.Tensor:
+        """The model output moved by RTC's clipped guidance ``vjp`` (ε or sample)."""
+        delta = rtc_guidance_scale(a, beta) * vjp
+        # never step past the target: a barely trained denoiser's Jacobian is about
+        # I / sqrt(a) at high noise, which with the clip would overshoot many times
+        err = (w * (y - x0)).flatten(1).norm(dim=1)
+        norm = delta.flatten(1).norm(dim=1)
+        delta = delta * (err / norm.clamp_min(1e-12)).clamp(max=1.0)[:, None, None]
+        if self.config.noise.prediction_type == "epsilon":
+            return out - (a**0.5 / max(1.0 - a, 1e-12) ** 0.5) * delta
+        return out + delta
+
+    def _sample_ddpm(
+        self,
+        x: torch.Tensor,
+        cond: torch.Tensor,
+        generator: torch.Generator | None,
+        prefix: PrefixGuide | None,
+    ) -> torch.Tensor:
         sched = self.inference_scheduler
         sched.set_timesteps(self.num_inference_steps, device=cond.device)
         if prefix is None or prefix.mode == "none":
@@ -187,16 +313,7 @@ class DiffusionPolicy(nn.Module):
         for t in sched.timesteps:
             a = float(sched.alphas_cumprod[int(t)])
             out, x0, vjp = self._guided_x0(x, t, cond, y, w, a, exact)
-            delta = rtc_guidance_scale(a, prefix.beta) * vjp
-            # never step past the target: a barely trained denoiser's Jacobian is about
-            # I / sqrt(a) at high noise, which with the clip would overshoot many times
-            err = (w * (y - x0)).flatten(1).norm(dim=1)
-            norm = delta.flatten(1).norm(dim=1)
-            delta = delta * (err / norm.clamp_min(1e-12)).clamp(max=1.0)[:, None, None]
-            if c.noise.prediction_type == "epsilon":
-                out = out - (a**0.5 / max(1.0 - a, 1e-12) ** 0.5) * delta
-            else:
-                out = out + delta
+            out = self._rtc_output(out, x0, vjp, y, w, a, prefix.beta)
             x = sched.step(out, t, x, generator=generator).prev_sample
         return x
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -12,6 +11,7 @@ import torch
 from gendp_server.fields.config import FieldsConfig
 from gendp_server.fields.references import FORMAT_VERSION as REFERENCES_FORMAT_VERSION
 from gendp_server.fields.references import ReferenceDescriptors
+from gendp_server.policy.backend import BackendChoice, PolicyBackend, choose_backend
 from gendp_server.policy.checkpoint import (
     CONFIG_FILE,
     FORMAT,
@@ -25,7 +25,6 @@ from gendp_server.policy.checkpoint import (
 from gendp_server.policy.config import ActionSpace, PolicyConfig
 from gendp_server.policy.diffusion import DiffusionPolicy, PrefixGuide
 from gendp_server.policy.normalizer import LinearNormalizer
-from gendp_server.policy.onnx_runtime import attach_onnx
 from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget
 
 
@@ -48,8 +47,11 @@ class LoadedPolicy:
         path: Path,
         seed: int = 0,
         prefix: PrefixConditioning | None = None,
+        backend: BackendChoice | None = None,
     ) -> None:
         self.config = config
+        self.backend = backend or BackendChoice("torch", "torch", "requested", "torch requested")
+        """The runtime of the encoder and denoiser and why (`gendp_server.policy.backend`)."""
         self.prefix = prefix or PrefixConditioning()
         """How a committed prefix is honoured (``none``, ``inpaint``, ``rtc``)."""
         self.model = model
@@ -184,20 +186,24 @@ def load_checkpoint(
     device: str | torch.device = "cpu",
     num_inference_steps: int | None = None,
     seed: int = 0,
-    backend: Literal["torch", "onnx"] = "torch",
+    backend: PolicyBackend = "torch",
     onnx_dir: str | os.PathLike[str] | None = None,
     prefix: PrefixConditioning | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
 ) -> LoadedPolicy:
     """Load a checkpoint directory for inference (EMA weights, eval mode, on ``device``).
 
     Verifies the sha256 of every weight file, the config schema and that the weights match
     the architecture key by key. ``backend="onnx"`` (CPU only) runs the denoiser (and the
-    DP3 encoder) in ONNX Runtime (`gendp_server.policy.onnx_runtime.attach_onnx`).
-    ``prefix``: how committed prefixes are honoured (default ``inpaint``; see
-    `gendp_server.policy.prefix`).
+    DP3 encoder) in ONNX Runtime; ``"auto"`` does so only when, checked now, its chunks
+    match torch's, and keeps torch otherwise (`gendp_server.policy.backend.choose_backend`;
+    ``LoadedPolicy.backend`` says which and why). The export is cached in ``cache_dir``
+    (default ``~/.cache/gendp``, else a temporary directory; never beside the checkpoint)
+    or kept in ``onnx_dir`` when given. ``prefix``: how committed prefixes are honoured
+    (default ``inpaint``; see `gendp_server.policy.prefix`).
     """
-    if backend not in ("torch", "onnx"):
-        raise ValueError(f"backend: {backend!r} is not 'torch' or 'onnx'")
+    if backend not in ("auto", "torch", "onnx"):
+        raise ValueError(f"backend: {backend!r} is not 'auto', 'torch' or 'onnx'")
     d = Path(path)
     cfg = read_checkpoint_config(d)
     state, meta = read_safetensors(d / MODEL_FILE, cfg.model_sha256)
@@ -216,13 +222,12 @@ def load_checkpoint(
         raise CheckpointError(d / CONFIG_FILE, str(e)) from e
     dev = torch.device(device)
     model.to(dev).eval()
-    if backend == "onnx":
-        if dev.type != "cpu":
-            raise ValueError(f"backend='onnx' runs on the CPU only, device={dev}")
-        attach_onnx(model, d, cfg.model_sha256, onnx_dir)
     if num_inference_steps is not None:
         try:
             model.set_num_inference_steps(num_inference_steps)
         except ValueError as e:
             raise ValueError(f"num_inference_steps: {e}") from e
-    return LoadedPolicy(cfg, model, dev, refs, d, seed=seed, prefix=prefix)
+    choice = choose_backend(
+        model, cfg.model_sha256, dev, backend, prefix, cache_dir=cache_dir, onnx_dir=onnx_dir
+    )
+    return LoadedPolicy(cfg, model, dev, refs, d, seed=seed, prefix=prefix, backend=choice)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 from gendp_protocols.messages import Observation
 from gendp_server.fields import FieldsPipeline
 from gendp_server.policy import LoadedPolicy, load_checkpoint
+from gendp_server.policy.backend import BackendChoice, PolicyBackend
 from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget
 from gendp_server.service.pipeline import FrameFeatures, PipelineSpec
 
@@ -23,6 +23,8 @@ class CheckpointPipeline:
         self.fields = fields
         self.prefix: PrefixConditioning = policy.prefix
         """How committed prefixes are honoured (the policy's setting)."""
+        self.backend: BackendChoice = policy.backend
+        """The policy's runtime (torch or onnx) and why (the info reply and metrics say)."""
         cfg = policy.config
         p = cfg.policy
         if fields.config.num_points != p.num_points:
@@ -58,11 +60,17 @@ class CheckpointPipeline:
         checkpoint: str | Path,
         device: str = "cpu",
         num_inference_steps: int | None = None,
-        backend: Literal["torch", "onnx"] = "torch",
+        backend: PolicyBackend = "torch",
         prefix: PrefixConditioning | None = None,
+        cache_dir: str | Path | None = None,
     ) -> CheckpointPipeline:
         policy = load_checkpoint(
-            checkpoint, device, num_inference_steps, backend=backend, prefix=prefix
+            checkpoint,
+            device,
+            num_inference_steps,
+            backend=backend,
+            prefix=prefix,
+            cache_dir=cache_dir,
         )
         fields_cfg = policy.fields_config()
         if fields_cfg is None:

@@ -68,11 +68,22 @@ class ServerSettings(BaseSettings):
     device: str = "auto"
     """``auto`` picks ``cuda`` when available, else ``cpu``."""
     num_inference_steps: int | None = Field(default=None, ge=1)
-    """Denoising steps; None keeps the checkpoint's."""
-    policy_backend: Literal["torch", "onnx"] = "torch"
-    """``onnx`` runs the denoiser (and a DP3 encoder) in ONNX Runtime, CPU only: the export
-    is made beside the checkpoint on first use (``bench/policy.py``: about 3x faster than
-    eager torch for the small presets on a few cores)."""
+    """DDIM (or DDPM) denoising steps per chunk (``--num-inference-steps``, env
+    ``GENDP_SERVER_NUM_INFERENCE_STEPS``); None keeps the checkpoint's
+    (``noise.num_inference_steps``). The policy's time is about proportional to it; the
+    info reply's ``num_inference_steps`` says what is served."""
+    policy_backend: Literal["auto", "torch", "onnx"] = "auto"
+    """Runtime of the denoiser (and a DP3 encoder). ``auto`` (default): ONNX Runtime on the
+    CPU when, checked at load on fixed seeded inputs, its chunks match torch's
+    (``gendp_server.policy.backend``), else torch with the reason logged
+    (``policy_backend`` event) and shown (info ``policy_backend`` /
+    ``policy_backend_reason``, gauge ``gendp_policy_backend``); torch on CUDA. ``onnx``
+    forces ONNX Runtime (CPU only, not checked); ``torch`` forces torch."""
+    cache_dir: Path | None = None
+    """Where ONNX exports are cached (``<cache_dir>/onnx/...``, keyed by the weights' sha256,
+    the policy config and the exporter/runtime versions); None: ``$XDG_CACHE_HOME/gendp`` or
+    ``~/.cache/gendp``. When it cannot be written, a per-user directory in the system's
+    temporary directory is used; nothing is ever written beside the checkpoint."""
     prefix: PrefixSettings = Field(default_factory=PrefixSettings)
     """Committed-prefix conditioning (``--prefix-mode``, ``--prefix-beta``,
     ``--prefix-decay-steps``; env ``GENDP_SERVER_PREFIX__MODE``)."""

@@ -85,6 +85,14 @@ class ServiceMetrics:
             "0 when off)",
             registry=self.registry,
         )
+        self.policy_backend = Gauge(
+            "gendp_policy_backend",
+            "1 for the runtime serving the policy (backend torch|onnx), the backend asked for "
+            "(requested auto|torch|onnx) and why (reason: requested, matched, device, "
+            "no_onnxruntime, export_failed, onnx_failed, mismatch)",
+            ["backend", "requested", "reason"],
+            registry=self.registry,
+        )
         self.events = Counter(
             "gendp_events", "Other service events, by name", ["event"], registry=self.registry
         )
@@ -115,6 +123,10 @@ class ServiceMetrics:
                 if values:
                     out["_".join([base, *values])] += int(sample.value)
         return dict(out)
+
+    def set_policy_backend(self, backend: str, requested: str, reason: str) -> None:
+        self.policy_backend.clear()
+        self.policy_backend.labels(backend, requested, reason).set(1)
 
     def set_ready(self, ready: bool) -> None:
         self.ready.labels(**self._labels).set(1 if ready else 0)

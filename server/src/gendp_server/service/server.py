@@ -132,7 +132,13 @@ class PolicyServer:
         spec = self.pipeline.spec.server_info_fields() if self.pipeline is not None else {}
         prefix = getattr(self.pipeline, "prefix", None)
         prefix_mode = "" if self.pipeline is None else "none" if prefix is None else prefix.mode
+        choice = getattr(self.pipeline, "backend", None)
+        policy = getattr(self.pipeline, "policy", None)
+        steps = getattr(policy, "num_inference_steps", None)
         return ServerInfo(
+            policy_backend=choice.backend if choice is not None else "",
+            policy_backend_reason=choice.reason if choice is not None else "",
+            num_inference_steps=steps if isinstance(steps, int) else 0,
             server_id=self.server_id,
             state=self._state,
             counters=counters,
@@ -163,6 +169,7 @@ class PolicyServer:
             torch.set_num_threads(st.torch_threads)
         if self.pipeline is None:
             self.pipeline = self._load_pipeline()
+        self._report_backend()
         self._set_state("warming")
         self._warm_up()
         self._build_core(self.pipeline.spec)
@@ -219,16 +226,34 @@ class PolicyServer:
             st.num_inference_steps,
             st.policy_backend,
             prefix=PrefixConditioning(**st.prefix.model_dump()),
+            cache_dir=st.cache_dir,
         )
+        choice = pipeline.backend
         log_event(
             log,
             "checkpoint_loaded",
             checkpoint=str(st.checkpoint),
-            policy_backend=st.policy_backend,
+            policy_backend=choice.backend,
+            num_inference_steps=pipeline.policy.num_inference_steps,
             seconds=round(time.perf_counter() - t, 3),
             **{k: v for k, v in vars(pipeline.spec).items() if k != "channels"},
         )
         return pipeline
+
+    def _report_backend(self) -> None:
+        """One ``policy_backend`` event (a warning when ``auto`` fell back to torch on the
+        CPU) and the ``gendp_policy_backend`` gauge, for a pipeline that says its backend."""
+        choice = getattr(self.pipeline, "backend", None)
+        if choice is None:
+            return
+        self.metrics.set_policy_backend(choice.backend, choice.requested, choice.code)
+        fell_back = choice.requested == "auto" and choice.code not in ("matched", "device")
+        log_event(
+            log,
+            "policy_backend",
+            logging.WARNING if fell_back else logging.INFO,
+            **{k: v for k, v in choice.as_dict().items() if v is not None and v != ()},
+        )
 
     def _build_core(self, spec: PipelineSpec) -> None:
         """Sessions, intake, replica ownership and the worker for the loaded pipeline."""
