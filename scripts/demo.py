@@ -119,8 +119,10 @@ def choose_backbone(requested: str, model: str) -> tuple[str, str, str]:
             ) from None
         msg = (
             f"DINOv2 weights `{model}` are not available on this machine (no download here), "
-            "so this run uses the **rgb** backbone: pixel colour as the 3-D descriptor. "
-            "That is a stated no-download stand-in, not the full GenDP method."
+            "so this run uses the **rgb** backbone: the pixel colour centred on mid-grey as "
+            "the 3-D descriptor. That is a stated no-download stand-in, not the full GenDP "
+            "method: colours are random per instance, so its semantic channels tell parts "
+            "apart little better than chance (docs/separation-report)."
         )
         log(msg.replace("**", ""))
         return "rgb", "", msg

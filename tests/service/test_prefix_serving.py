@@ -55,8 +55,11 @@ def test_client_prefix_is_honoured_over_zenoh(tmp_path: Path) -> None:
         assert chunk.prefix_steps > 0
         # every chunk step inside the committed span equals the prefix interpolated there
         times = np.array([chunk.action_time_ns(i) for i in range(len(chunk.actions))])
-        p_times = p.start_time_ns + np.arange(len(p.actions)) * p.dt * 1e9
-        inside = (times >= p_times[0]) & (times <= p_times[p.committed_steps - 1])
+        # integer nanoseconds: a float64 of a wall-clock time in ns is off by up to 128 ns,
+        # which moved a grid-aligned step across the span's edge on some clock values
+        p_times = np.array([p.action_time_ns(k) for k in range(len(p.actions))], np.int64)
+        tol = round(0.01 * p.dt * 1e9)  # the server's alignment tolerance
+        inside = (times >= p_times[0] - tol) & (times <= p_times[p.committed_steps - 1] + tol)
         assert inside.sum() == chunk.prefix_steps
         want = np.stack(
             [np.interp(times[inside], p_times, p.actions[:, j]) for j in range(p.actions.shape[1])],
@@ -65,9 +68,9 @@ def test_client_prefix_is_honoured_over_zenoh(tmp_path: Path) -> None:
         np.testing.assert_allclose(chunk.actions[inside], want, atol=1e-4)
         # the scheduler executes the committed prefix, then the new chunk
         sched.add(chunk)
-        t_mid = int(p_times[1])
-        np.testing.assert_allclose(sched.action_at(t_mid), p.actions[1], atol=1e-5)
-        after = int(p_times[p.committed_steps - 1]) + 1
+        assert p.committed_steps >= 2
+        np.testing.assert_allclose(sched.action_at(int(p_times[0])), p.actions[0], atol=1e-5)
+        after = int(p_times[p.committed_steps - 1]) + tol
         i = int(np.searchsorted(times, after))
         np.testing.assert_allclose(sched.action_at(int(times[i])), chunk.actions[i], atol=1e-5)
     finally:
