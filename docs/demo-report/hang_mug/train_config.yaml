@@ -1,7 +1,7 @@
 {
   "base": "small",
   "num_steps": 3000,
-  "references": "/tmp/demo-snap3/out/hang_mug/references",
+  "references": "references",
   "fields": {
     "backbone": {
       "kind": "rgb"
@@ -44,7 +44,7 @@
   "batch_size": 64,
   "val_every": 400,
   "checkpoint_every": 1000,
-  "mixed_precision": "bf16",
+  "mixed_precision": "auto",
   "optim": {
     "lr": 0.001,
     "warmup_steps": 200
