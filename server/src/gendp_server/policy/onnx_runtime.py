@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from gendp_server.policy.checkpoint import sha256_file
 from gendp_server.policy.config import DP3EncoderConfig
 from gendp_server.policy.diffusion import DiffusionPolicy
 
@@ -111,18 +112,10 @@ def export_onnx(
         "key": key if key is not None else export_key(model, model_sha256),
         "model_sha256": model_sha256,
         "encoder": has_encoder,
-        "files": {f: _sha256(out / f) for f in files},
+        "files": {f: sha256_file(out / f) for f in files},
     }
     (out / EXPORT_FILE).write_text(json.dumps(meta, indent=2))
     return out
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _version(module: str) -> str:
@@ -157,7 +150,7 @@ def onnx_export_matches(out_dir: Path, key: dict[str, Any]) -> bool:
         return (
             meta.get("key") == key
             and "denoiser.onnx" in files
-            and all(_sha256(out_dir / f) == h for f, h in files.items())
+            and all(sha256_file(out_dir / f) == h for f, h in files.items())
         )
     except (OSError, ValueError, KeyError, TypeError):
         return False
