@@ -193,9 +193,10 @@ def collect(
     Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
     store = EpisodeStore(cfg.out, color_codec=cfg.color_codec)  # created before the workers
     tried, kept = _already_tried(store, cfg)
-    if store.records() and not resume:
+    claimed = len(store.records())
+    if claimed and not resume:
         raise FileExistsError(
-            f"{cfg.out} already holds {len(store.records())} takes ({kept} kept for "
+            f"{cfg.out} already holds {claimed} takes ({kept} kept for "
             f"{cfg.task}); pass resume (--resume) to continue it to {episodes}, or a new --out"
         )
     max_attempts = 2 * episodes + 10 if max_attempts is None else max_attempts
