@@ -1,0 +1,127 @@
+"""``gendp-rehearsal``: ``gendp-robot``'s bring-up and commands on the simulated ALOHA.
+
+    gendp-rehearsal --workdir runs/rig checklist                 # check, grippers, record, stop
+    gendp-rehearsal --workdir runs/rig robot -- check --seconds 3
+    gendp-rehearsal --workdir runs/rig robot -- record --task insert_pencil --duration 60
+    gendp-rehearsal --workdir runs/rig robot -- run --connect tcp/127.0.0.1:7447 --duration 20
+
+``robot -- ARGS`` is ``gendp-robot --config WORKDIR/robot.yaml ARGS`` with the drivers on
+the simulated rig; ``record`` gets the scripted operator at the leaders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+
+def _world(args: argparse.Namespace):
+    from gendp_sim.cameras import default_rig
+
+    from gendp_rehearsal.world import SimWorld
+
+    return SimWorld(
+        args.task,
+        seed=args.seed,
+        split=args.split,
+        width=args.width,
+        height=args.height,
+        cameras=default_rig()[: args.cameras],
+        rtf=args.rtf,
+    )
+
+
+def checklist(rehearsal, task: str, seconds: float = 3.0) -> dict:
+    """The bring-up checklist's rehearsable steps in order; a dict of what each gave."""
+    from gendp_protocols.episodes import EpisodeStore
+    from gendp_robot.config import SLEEP_POSE_RAD, RobotConfig
+
+    out: dict = {"steps": {}}
+    t = time.monotonic()
+
+    def step(name: str, argv: list[str], **kw) -> None:
+        nonlocal t
+        rc = rehearsal.robot(argv, **kw)
+        out["steps"][name] = {"rc": rc, "seconds": round(time.monotonic() - t, 2)}
+        t = time.monotonic()
+        if rc != 0:
+            raise SystemExit(f"rehearsal: {name} failed (exit {rc})")
+
+    check_json = rehearsal.workdir / "check.json"
+    step("check", ["check", "--seconds", str(seconds), "--json", str(check_json)])
+    out["check"] = json.loads(check_json.read_text())["control_loop"]
+    step("calibrate-grippers", ["calibrate-grippers", "--sample-s", "0.5"])
+    cfg = RobotConfig.load(rehearsal.config_path)
+    out["grippers"] = {
+        a.name: {"puppet": a.puppet_gripper.model_dump(), "leader": a.leader_gripper.model_dump()}
+        for a in cfg.arms
+    }
+    n_before = len(EpisodeStore(cfg.episode_store).episodes())
+    step(
+        "record + safe stop",
+        ["record", "--task", task, "--duration", "180"],
+        before_run=lambda op: op.teleop(after="x"),
+    )
+    take = rehearsal.operator.take
+    episodes = EpisodeStore(cfg.episode_store, mode="r").episodes()[n_before:]
+    out["episodes"] = [{"length": e.length, "success": e.success} for e in episodes]
+    out["operator"] = {"success": take.success, "milestones": sorted(take.reached)}
+    import numpy as np
+
+    q = rehearsal.rig.sim_joints()[:, :6]
+    out["sleep_pose_error_rad"] = float(np.abs(q - np.asarray(SLEEP_POSE_RAD)).max())
+    step("check again", ["check", "--seconds", "1"])
+    w = rehearsal.world
+    out["sim"] = {"rtf": round(w.achieved_rtf(), 3), "slipped_s": round(w.slipped_s, 2)}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="gendp-rehearsal", description=__doc__.split("\n")[0])
+    p.add_argument("--workdir", type=Path, required=True, help="robot.yaml, calibration, episodes")
+    p.add_argument("--task", default="insert_pencil")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", default="train")
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--height", type=int, default=120)
+    p.add_argument("--cameras", type=int, default=4, help="the first N of the sim's rig")
+    p.add_argument("--fps", type=int, default=30)
+    p.add_argument("--rtf", type=float, default=1.0, help="simulated s per wall s")
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("checklist", help="the bring-up checklist's rehearsable steps")
+    r = sub.add_parser("robot", help="one gendp-robot command on the simulated rig")
+    r.add_argument("robot_args", nargs=argparse.REMAINDER)
+    args = p.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    from gendp_rehearsal.session import Rehearsal
+
+    world = _world(args)
+    world.start()
+    try:
+        rehearsal = Rehearsal(world, args.workdir, fps=args.fps)
+        if args.command == "checklist":
+            t0 = time.monotonic()
+            result = checklist(rehearsal, args.task)
+            result["total_s"] = round(time.monotonic() - t0, 1)
+            (args.workdir / "checklist.json").write_text(json.dumps(result, indent=2))
+            print(json.dumps(result, indent=2))
+            return 0
+        robot_args = [a for a in args.robot_args if a != "--"] or ["check"]
+        before = None
+        if robot_args[0] == "record":
+            before = lambda op: op.teleop(after="x")  # noqa: E731
+        return rehearsal.robot(robot_args, before_run=before)
+    finally:
+        world.stop()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

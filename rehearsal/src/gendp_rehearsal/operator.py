@@ -1,0 +1,243 @@
+"""The person at the leader arms, scripted: the task's expert mapped to leader joint angles.
+
+The operator only does what a person can: move the leader horns by hand (the fake
+servos' ``hand``, effective while torque is off), press keys (a
+:class:`gendp_robot.keys.KeyReader` queue), hold a gripper open or closed when
+``calibrate-grippers`` asks, and look at the arms (servo torque, where the arms are) and
+the scene.
+
+Teleop session (:meth:`ScriptedOperator.teleop`), ALOHA's ceremony first: wait while the
+bridge moves puppets and leaders to the start pose and lets the leaders go limp, take the
+leaders, close their grippers (the puppets start following), open them, press ``s``, then
+play the task's scripted expert: each ee-pose action (25 Hz, simulated time) is solved
+by IK into joint angles, which the hand moves each leader to (ALOHA's leaders map to the
+puppets joint for joint; gripper openings through the leader's true limits). After the
+expert the operator waits for the scene to settle, looks (the task's strict end-state
+check), presses ``s`` (success) or ``f`` (failed), then the ``after`` key (``x``: the safe
+stop; ``q``: quit).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from gendp_protocols.robot import vx300s
+from gendp_protocols.rotations import pose_from_ee_action
+from gendp_robot.arms import control_table as ct
+from gendp_robot.arms.arm import Arm
+from gendp_robot.config import RobotConfig, ServoChain
+from gendp_robot.fake.dynamixel import FakeDynamixelNetwork, SimulatedServo
+from gendp_robot.keys import KeyReader
+from gendp_sim.scene import CONTROL_DT
+
+from gendp_rehearsal.rig import SimRig
+
+GRIPPER = 6
+
+
+def chain_ticks(chain: ServoChain, k: int, rad: float) -> float:
+    """Joint ``k``'s angle (rad) -> the servo's ticks in its mounting frame."""
+    return (rad - chain.offsets_rad[k]) / chain.signs[k] / ct.RAD_PER_TICK + (
+        ct.CENTER_TICKS - chain.homing_offsets[k]
+    )
+
+
+class OperatorKeys(KeyReader):
+    """The operator's keyboard: the script's presses (and a terminal's, where there is one)."""
+
+    def start(self) -> bool:
+        super().start()
+        return True
+
+
+class _Hand:
+    """Moves one servo's horn: linear in wall time from where it was to the newest target."""
+
+    def __init__(self, servo: SimulatedServo) -> None:
+        self.servo = servo
+        self.p0 = self.p1 = float(servo.position)
+        self.t0 = self.t1 = time.monotonic()
+        servo.hand = self
+
+    def move(self, ticks: float, over_s: float) -> None:
+        now = time.monotonic()
+        self.p0, self.p1 = self(now), float(ticks)
+        self.t0, self.t1 = now, now + max(over_s, 1e-6)
+
+    def __call__(self, t: float) -> float:
+        if t >= self.t1:
+            return self.p1
+        s = max(0.0, (t - self.t0) / (self.t1 - self.t0))
+        return self.p0 + s * (self.p1 - self.p0)
+
+
+@dataclass
+class TeleopTake:
+    """What the operator did in one teleop session."""
+
+    expert_steps: int = 0
+    success: bool | None = None
+    ik_failures: int = 0
+    reached: set[str] = field(default_factory=set)  # the task's milestones seen on the way
+    log: list[str] = field(default_factory=list)
+    error: BaseException | None = None
+
+
+class ScriptedOperator:
+    """Hands on the leaders (and puppet grippers when asked) of a :class:`SimRig`."""
+
+    def __init__(self, rig: SimRig, config: RobotConfig, network: FakeDynamixelNetwork) -> None:
+        self.rig = rig
+        self.world = rig.world
+        self.config = config
+        self.network = network
+        self.keys = OperatorKeys()
+        self._hands: list[_Hand] = []
+        self.thread: threading.Thread | None = None
+        self.take = TeleopTake()
+
+    # ------------------------------------------------------------ servos
+    def _servos(self, port: str, ids) -> list[SimulatedServo]:
+        chain = self.network.chains[port]
+        return [chain.servos[i] for i in ids]
+
+    def leader_servos(self, arm: int) -> list[SimulatedServo]:
+        a = self.config.arms[arm]
+        return self._servos(a.leader.port, a.leader.ids)
+
+    def _hand(self, servo: SimulatedServo) -> _Hand:
+        if isinstance(servo.hand, _Hand):
+            return servo.hand
+        h = _Hand(servo)
+        self._hands.append(h)
+        return h
+
+    def release(self) -> None:
+        """Hands off every horn."""
+        for h in self._hands:
+            h.servo.hand = None
+        self._hands.clear()
+
+    # ------------------------------------------------------------ calibrate-grippers
+    def prompt(self, arm: Arm, state: str) -> None:
+        """``calibrate-grippers``' prompt: hold that gripper fully open / closed (its true
+        limit), return once it is there."""
+        i = [a.name for a in self.config.arms].index(arm.name)
+        a = self.config.arms[i]
+        puppet_g, leader_g = self.rig.true_grippers[a.name]
+        chain, g = (a.puppet, puppet_g) if arm.role == "puppet" else (a.leader, leader_g)
+        rad = g.open_rad if state == "open" else g.closed_rad
+        (servo,) = self._servos(chain.port, [chain.ids[GRIPPER]])
+        self._hand(servo).move(chain_ticks(chain, GRIPPER, rad), 0.3)
+        time.sleep(0.3 + 0.4 / self.world.rtf)  # the fingers get there
+
+    # ------------------------------------------------------------ teleop
+    def _wait(self, pred, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"operator: {what} did not happen within {timeout_s} s")
+            time.sleep(0.01)
+
+    def _leader_joints(self, arm: int) -> np.ndarray:
+        """(7,) the leader's joint angles (rad), gripper as a joint angle too."""
+        chain = self.config.arms[arm].leader
+        out = np.zeros(7)
+        for k, s in enumerate(self.leader_servos(arm)):
+            out[k] = chain.signs[k] * (s.position + chain.homing_offsets[k] - ct.CENTER_TICKS)
+            out[k] = out[k] * ct.RAD_PER_TICK + chain.offsets_rad[k]
+        return out
+
+    def _move_leader(self, arm: int, q: np.ndarray, opening: float, over_s: float) -> None:
+        a = self.config.arms[arm]
+        g = self.rig.true_grippers[a.name][1]
+        rad = np.append(
+            q, g.closed_rad + float(np.clip(opening, 0, 1)) * (g.open_rad - g.closed_rad)
+        )
+        for k, s in enumerate(self.leader_servos(arm)):
+            self._hand(s).move(chain_ticks(a.leader, k, float(rad[k])), over_s)
+
+    def teleop(
+        self,
+        ceremony: bool = True,
+        after: str | None = "x",
+        settle_s: float = 0.8,
+        pace: float = 1.5,
+    ) -> threading.Thread:
+        """Start the session script on a thread (see the module docstring). ``pace``: the
+        expert is played this many times slower than its 25 Hz script (a person moves the
+        leaders slower than the sim's expert, and the bridge caps each joint at
+        ``safety.max_joint_step_rad`` per tick: 2.5 rad/s)."""
+
+        def run() -> None:
+            try:
+                self._teleop(ceremony, after, settle_s, pace)
+            except BaseException as e:  # noqa: BLE001 - reported in the take
+                self.take.error = e
+                logging.getLogger(__name__).exception("scripted operator failed")
+                self.keys.put("q")
+
+        self.take = TeleopTake()
+        self.thread = threading.Thread(target=run, name="scripted-operator", daemon=True)
+        self.thread.start()
+        return self.thread
+
+    def _say(self, msg: str) -> None:
+        self.take.log.append(f"{time.strftime('%H:%M:%S')} {msg}")
+        logging.getLogger(__name__).info("operator: %s", msg)
+
+    def _teleop(self, ceremony: bool, after: str | None, settle_s: float, pace: float) -> None:
+        n = len(self.config.arms)
+        leaders = [s for i in range(n) for s in self.leader_servos(i)]
+        if ceremony:
+            self._wait(lambda: all(s.torque for s in leaders), 30.0, "leaders torque on")
+            self._say("leaders moving to the start pose")
+            self._wait(lambda: not any(s.torque for s in leaders), 60.0, "leaders going limp")
+        self._say("taking the leaders")
+        q_now = [self._leader_joints(i) for i in range(n)]
+        for i in range(n):
+            self._move_leader(i, q_now[i][:6], 0.0, 0.5)  # close: the puppets follow
+        time.sleep(1.0)
+        for i in range(n):
+            self._move_leader(i, q_now[i][:6], 1.0, 0.5)  # open, as the expert starts
+        time.sleep(0.8)
+        self.keys.put("s")
+        self._say("recording; playing the expert")
+        dt_sim = CONTROL_DT * pace
+        dt_wall = dt_sim / self.world.rtf
+        with self.world.lock:
+            for i, arm in enumerate(self.world.arms):
+                arm.target = self._leader_joints(i)[:6].copy()  # the expert plans from here
+            expert = self.world.task.expert()
+        seeds = [self._leader_joints(i)[:6] for i in range(n)]
+        t_sim = self.world.sim_time
+        while True:
+            with self.world.lock:
+                action = next(expert, None)
+                self.take.reached |= self.world.task.reached()
+            if action is None:
+                break
+            T, grip = pose_from_ee_action(np.asarray(action, np.float64))
+            for i, arm in enumerate(self.world.arms):
+                q, ok = vx300s.inverse_kinematics(arm.T_base_world @ T[i], seeds[i])
+                self.take.ik_failures += int(not ok)
+                seeds[i] = q
+                self._move_leader(i, q, float(grip[i]), dt_wall)
+            self.take.expert_steps += 1
+            t_sim += dt_sim
+            if not self.world.wait_sim_time(t_sim):
+                raise TimeoutError("operator: simulated time stopped")
+        self._say(f"expert done ({self.take.expert_steps} steps); letting the scene settle")
+        self.world.wait_sim_time(self.world.sim_time + settle_s)
+        with self.world.lock:
+            self.take.success = bool(self.world.task.success())
+        self._say(f"the task looks {'done' if self.take.success else 'failed'}")
+        self.keys.put("s" if self.take.success else "f")
+        time.sleep(0.3)
+        if after is not None:
+            self._say(f"pressing {after!r}")
+            self.keys.put(after)

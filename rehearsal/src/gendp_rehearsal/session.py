@@ -1,0 +1,80 @@
+"""Run ``gendp-robot``'s own commands on the simulated rig, in this process.
+
+:meth:`Rehearsal.robot` calls :func:`gendp_robot.cli.main` unchanged; for the length of
+the call its two hardware seams point at the rig: the hardware factory (real drivers or
+fakes: here the SAPIEN-backed ones) and the keyboard (the scripted operator's). Prompts
+(``calibrate-grippers``) go to the operator's hands.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+
+from gendp_robot.config import RobotConfig
+from gendp_robot.hardware import Hardware
+
+from gendp_rehearsal.operator import ScriptedOperator
+from gendp_rehearsal.rig import SimRig
+from gendp_rehearsal.world import SimWorld
+
+
+class Rehearsal:
+    """A :class:`SimWorld` running, its :class:`SimRig`, and the files of the rig in
+    ``workdir`` (``robot.yaml``, ``calibration.yaml``, ``episodes.zarr``)."""
+
+    def __init__(self, world: SimWorld, workdir: Path, fps: int = 30, **rig_kw) -> None:
+        self.world = world
+        self.rig = SimRig(world, **rig_kw)
+        self.workdir = Path(workdir)
+        self.config_path = self.rig.write_files(self.workdir, fps=fps)
+        self.operator: ScriptedOperator | None = None
+        self.hardware: Hardware | None = None
+
+    def config(self) -> RobotConfig:
+        return RobotConfig.load(self.config_path)
+
+    def _hardware(self, args, cfg: RobotConfig) -> Hardware:
+        hw = self.rig.hardware(cfg)
+        self.hardware = hw
+        self.operator = ScriptedOperator(self.rig, cfg, hw.fake_network)
+        return hw
+
+    @contextlib.contextmanager
+    def _seams(self) -> Iterator[None]:
+        import gendp_robot.cli as robot_cli
+        import gendp_robot.keys as robot_keys
+
+        saved_hw, saved_keys = robot_cli._hardware, robot_keys.KeyReader
+        saved_signals = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGUSR1)}
+        robot_cli._hardware = self._hardware
+        robot_keys.KeyReader = lambda: self.operator.keys  # noqa: E731 - the operator's
+        try:
+            yield
+        finally:
+            robot_cli._hardware, robot_keys.KeyReader = saved_hw, saved_keys
+            for s, h in saved_signals.items():
+                signal.signal(s, h)
+
+    def robot(self, argv: list[str], before_run=None) -> int:
+        """``gendp-robot --config robot.yaml ARGV...`` on the rig. ``before_run(operator)``
+        is called once the operator's hands exist (the command's hardware is built) —
+        pass the operator script to start there, e.g. ``lambda op: op.teleop()``."""
+        from gendp_robot import cli as robot_cli
+
+        started = []
+
+        def hw_then_script(args, cfg):
+            hw = self._hardware(args, cfg)
+            if before_run is not None and not started:
+                started.append(True)
+                before_run(self.operator)
+            return hw
+
+        with self._seams():
+            if before_run is not None:
+                robot_cli._hardware = hw_then_script
+            prompt = lambda arm, state: self.operator.prompt(arm, state)  # noqa: E731
+            return robot_cli.main(["--config", str(self.config_path), *argv], prompt=prompt)

@@ -1,0 +1,187 @@
+"""The simulated workcell behind the rehearsal's drivers, on simulated time at a fixed
+real-time factor against the wall clock.
+
+One :class:`SimWorld` owns a :class:`gendp_sim.env.SimEnv` (task, instance, seed) and a
+physics thread that steps the SAPIEN scene at ``PHYSICS_DT`` so that simulated time
+tracks ``rtf * (wall time since start)``. The drivers never touch the scene directly:
+
+- servos write joint targets (:meth:`SimWorld.set_target`), applied at the next physics
+  step with gravity compensation (the ViperX's servos hold the arm against gravity);
+- servos read the newest joint state (:meth:`SimWorld.joint_state`), a copy taken after
+  every physics step;
+- cameras render under the scene lock (:meth:`SimWorld.render`); physics waits meanwhile
+  and catches up afterwards.
+
+When the machine cannot keep up (a render or a busy CPU holds physics back by more
+than ``max_lag_s``), simulated time slips instead of racing: the lag is dropped and
+counted (:attr:`SimWorld.slipped_s`), so the achieved factor is known
+(:meth:`SimWorld.achieved_rtf`).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+from gendp_sim.cameras import OPENGL_TO_OPENCV, CameraSpec, default_rig
+from gendp_sim.env import SimEnv
+from gendp_sim.scene import PHYSICS_DT
+
+log = logging.getLogger(__name__)
+
+ARM_DIM = 7  # 6 joints + gripper opening (0 closed .. 1 open)
+
+
+class SimWorld:
+    """A task episode in SAPIEN, stepped by its own thread at ``rtf`` x real time.
+
+    ``cameras``: the workcell's camera placements (default: the sim bridge's 4-camera rig);
+    ``width`` / ``height``: their render size.
+    """
+
+    def __init__(
+        self,
+        task: str = "insert_pencil",
+        seed: int = 0,
+        split: str = "train",
+        width: int = 640,
+        height: int = 480,
+        cameras: list[CameraSpec] | None = None,
+        rtf: float = 1.0,
+        max_lag_s: float = 0.1,
+    ) -> None:
+        if rtf <= 0:
+            raise ValueError(f"rtf: must be positive, got {rtf}")
+        self.specs = list(cameras or default_rig())
+        self.env = SimEnv(task, width, height, render=True, cameras=self.specs)
+        self.env.reset(seed, split)
+        self.task = self.env.task
+        self.cell = self.env.cell
+        self.arms = self.cell.arms
+        self.rtf = float(rtf)
+        self.max_lag_s = max_lag_s
+        self.lock = threading.RLock()  # the SAPIEN scene: physics, renders, ground truth
+        self._targets = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
+        self._state = [t.copy() for t in self._targets]
+        self.sim_time = 0.0
+        self.steps = 0
+        self.slipped_s = 0.0
+        self.renders = 0
+        self.render_s = 0.0
+        self._wall0: float | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    # ------------------------------------------------------------ driver side
+    @property
+    def camera_names(self) -> list[str]:
+        return [s.name for s in self.specs]
+
+    def joint_state(self, arm: int) -> np.ndarray:
+        """(7,) newest measured state of one arm: 6 joints (rad), gripper opening 0..1."""
+        return self._state[arm]
+
+    def set_target(self, arm: int, joint: int, value: float) -> None:
+        """Drive target of one joint (rad; index 6: gripper opening 0..1)."""
+        self._targets[arm][joint] = value
+
+    def target(self, arm: int) -> np.ndarray:
+        return self._targets[arm].copy()
+
+    def render(self, camera: int) -> tuple[np.ndarray, np.ndarray]:
+        """(color (H, W, 3) uint8 RGB, depth (H, W) uint16 mm) of one camera, now."""
+        cam = self.cell.rig.cameras[camera]
+        with self.lock:
+            t = time.perf_counter()
+            self.cell.scene.update_render()
+            cam.take_picture()
+            rgba = cam.get_picture("Color")
+            pos = cam.get_picture("Position")
+            self.render_s += time.perf_counter() - t
+            self.renders += 1
+        color = np.clip(rgba[..., :3] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        depth_m = np.where(pos[..., 3] < 1.0, -pos[..., 2], 0.0)
+        depth = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        return np.ascontiguousarray(color), depth
+
+    def camera_truth(self, camera: int) -> tuple[np.ndarray, np.ndarray]:
+        """(K (3, 3), T_world_camera (4, 4) OpenCV axes): the true intrinsics and pose."""
+        cam = self.cell.rig.cameras[camera]
+        with self.lock:
+            K = cam.get_intrinsic_matrix().astype(np.float64)
+            M = cam.get_model_matrix().astype(np.float64)
+        return K, M @ OPENGL_TO_OPENCV
+
+    def arm_bases(self) -> np.ndarray:
+        """(A, 4, 4) true arm bases in the world (table) frame."""
+        return np.stack([a.T_world_base for a in self.arms])
+
+    # ------------------------------------------------------------ time
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._wall0 = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name="sim-physics", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    def __enter__(self) -> SimWorld:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def achieved_rtf(self) -> float:
+        """Simulated seconds per wall second since :meth:`start` (slips included)."""
+        if self._wall0 is None:
+            return 0.0
+        wall = time.monotonic() - self._wall0
+        return self.sim_time / wall if wall > 0 else 0.0
+
+    def wait_sim_time(self, t_s: float, timeout_s: float = 30.0) -> bool:
+        """Block until simulated time reaches ``t_s`` (False on timeout or stop)."""
+        deadline = time.monotonic() + timeout_s
+        while self.sim_time < t_s:
+            if self._stop.is_set() or time.monotonic() > deadline:
+                return False
+            time.sleep(min(0.002, max((t_s - self.sim_time) / self.rtf, 0.0005)))
+        return True
+
+    def _step(self) -> None:
+        with self.lock:
+            for arm, target in zip(self.arms, self._targets):
+                arm.apply_targets(target[:6], float(np.clip(target[6], 0.0, 1.0)))
+                arm.compensate_gravity()
+            self.cell.scene.step()
+            state = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
+        self._state = state  # one assignment: readers see a whole snapshot
+        self.steps += 1
+        self.sim_time = self.steps * PHYSICS_DT
+
+    def _run(self) -> None:
+        try:
+            offset = 0.0  # wall seconds lost to slips
+            while not self._stop.is_set():
+                due = (time.monotonic() - self._wall0 - offset) * self.rtf
+                if due - self.sim_time > self.max_lag_s:
+                    lag = due - self.sim_time - PHYSICS_DT
+                    offset += lag / self.rtf
+                    self.slipped_s += lag
+                    due = self.sim_time + PHYSICS_DT
+                if self.sim_time + PHYSICS_DT <= due:
+                    self._step()
+                    continue
+                wait = (self.sim_time + PHYSICS_DT - due) / self.rtf
+                time.sleep(max(wait, 0.0005))
+        except BaseException as e:  # noqa: BLE001 - surfaced to whoever checks
+            self.error = e
+            log.exception("sim physics thread failed")
