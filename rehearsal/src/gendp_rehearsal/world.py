@@ -119,6 +119,20 @@ class SimWorld:
         """(A, 4, 4) true arm bases in the world (table) frame."""
         return np.stack([a.T_world_base for a in self.arms])
 
+    def judge_end_state(self, settle_s: float = 0.4) -> dict[str, bool]:
+        """The task's checks on the running scene: ``settle_s`` of simulated time (the arms
+        hold their last goals), the strict end-state check, ``settle_s`` more, the check
+        again (as ``Task.judge_end_state``, on this world's own clock); GenDP's looser
+        criterion on the final state beside it."""
+        ok = True
+        for _ in range(2):
+            self.wait_sim_time(self.sim_time + settle_s)
+            with self.lock:
+                ok = bool(self.task.success()) and ok
+        with self.lock:
+            gendp = bool(self.task.gendp_criterion())
+        return {"strict": ok, "gendp_criterion": gendp}
+
     # ------------------------------------------------------------ time
     def start(self) -> None:
         if self._thread is not None:
