@@ -9,8 +9,8 @@ tracks ``rtf * (wall time since start)``. The drivers never touch the scene dire
   step with gravity compensation (the ViperX's servos hold the arm against gravity);
 - servos read the newest joint state (:meth:`SimWorld.joint_state`), a copy taken after
   every physics step;
-- cameras render under the scene lock (:meth:`SimWorld.render`); physics waits meanwhile
-  and catches up afterwards.
+- cameras render one at a time (:meth:`SimWorld.render`): the scene lock is held only to
+  copy the poses into the render scene, so physics goes on while the picture is taken.
 
 When the machine cannot keep up (a render or a busy CPU holds physics back by more
 than ``max_lag_s``), simulated time slips instead of racing: the lag is dropped and
@@ -63,6 +63,7 @@ class SimWorld:
         self.rtf = float(rtf)
         self.max_lag_s = max_lag_s
         self.lock = threading.RLock()  # the SAPIEN scene: physics, renders, ground truth
+        self._render_lock = threading.Lock()  # one picture at a time
         self._targets = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
         self._state = [t.copy() for t in self._targets]
         self.sim_time = 0.0
@@ -94,9 +95,11 @@ class SimWorld:
     def render(self, camera: int) -> tuple[np.ndarray, np.ndarray]:
         """(color (H, W, 3) uint8 RGB, depth (H, W) uint16 mm) of one camera, now."""
         cam = self.cell.rig.cameras[camera]
-        with self.lock:
+        with self._render_lock:
             t = time.perf_counter()
-            self.cell.scene.update_render()
+            with self.lock:  # the poses of this instant into the render scene
+                self.cell.scene.update_render()
+            # the picture itself is taken while physics goes on
             cam.take_picture()
             rgba = cam.get_picture("Color")
             pos = cam.get_picture("Position")
