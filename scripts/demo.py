@@ -5,7 +5,10 @@
     make demo DEMO_ARGS="--help"
 
 1. collect scripted-expert demonstrations in SAPIEN (``gendp-sim collect``),
-2. make reference descriptors from the first demo frame (``gendp-fields make-references``),
+2. train the ``learned`` descriptor backbone on the demonstrations' part labels
+   (``gendp-fields train-backbone``; skipped when DINOv2 weights are available), and make
+   reference descriptors in the first demo frame at pixels picked from the simulator's part
+   labels (``gendp-fields make-references``),
 3. train a small policy on semantic fields (``gendp-train``),
 4. start the policy server (``gendp-server serve``) on a loopback zenoh endpoint,
 5. evaluate closed loop through the sim bridge on seen and unseen instances
@@ -15,8 +18,10 @@
    curve, latency breakdown (``REPORT.md`` links them all).
 
 The backbone is DINOv2 when its weights are available (a hub id in the local cache or a
-local directory); otherwise the demo says so and runs the ``rgb`` backbone (pixel colour
-as the descriptor), which needs no download and is *not* the full method.
+local directory); otherwise the demo says so and trains the ``learned`` backbone, a small
+dense descriptor network, on the part labels of its own train-split demonstrations (it
+never sees an unseen instance). ``--backbone rgb`` (pixel colour) is the weight-free,
+training-free option; it tells parts apart little better than chance.
 """
 
 from __future__ import annotations
@@ -34,8 +39,6 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
@@ -44,11 +47,17 @@ def log(msg: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def run(cmd: list[str], step: str, timings: dict[str, float], env: dict | None = None) -> None:
+def run(
+    cmd: list[str],
+    step: str,
+    timings: dict[str, float],
+    env: dict | None = None,
+    cwd: Path = ROOT,
+) -> None:
     """Run a command with its output streaming through; fail loudly on error."""
     log(f"{step}: {' '.join(cmd)}")
     t0 = time.monotonic()
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, check=False)
+    proc = subprocess.run(cmd, cwd=cwd, env=env, check=False)
     timings[step] = time.monotonic() - t0
     if proc.returncode != 0:
         raise SystemExit(f"[demo] step '{step}' failed with exit code {proc.returncode}")
@@ -100,10 +109,20 @@ def free_port() -> int:
 
 
 # ----------------------------------------------------------------------------- backbone
+LEARNED_NOTE = (
+    "the **learned** backbone: a small dense descriptor network (`gendp-fields "
+    "train-backbone`) trained on the part labels of this run's own train-split "
+    "demonstrations, served like DINOv2 would be (its separation on unseen instances: "
+    "docs/separation-report)"
+)
+
+
 def choose_backbone(requested: str, model: str) -> tuple[str, str, str]:
     """(backbone, model id, sentence for the report)."""
     if requested == "rgb":
         return "rgb", "", "rgb backbone (pixel colour as the descriptor), as requested"
+    if requested == "learned":
+        return "learned", "", LEARNED_NOTE + ", as requested"
     try:
         from transformers import Dinov2Model
 
@@ -119,13 +138,10 @@ def choose_backbone(requested: str, model: str) -> tuple[str, str, str]:
             ) from None
         msg = (
             f"DINOv2 weights `{model}` are not available on this machine (no download here), "
-            "so this run uses the **rgb** backbone: the pixel colour centred on mid-grey as "
-            "the 3-D descriptor. That is a stated no-download stand-in, not the full GenDP "
-            "method: colours are random per instance, so its semantic channels tell parts "
-            "apart little better than chance (docs/separation-report)."
+            f"so this run uses {LEARNED_NOTE}."
         )
         log(msg.replace("**", ""))
-        return "rgb", "", msg
+        return "learned", "", msg
 
 
 def _cpu_has_bf16() -> bool:
@@ -139,55 +155,69 @@ def _cpu_has_bf16() -> bool:
 
 # ----------------------------------------------------------------------------- references
 def reference_picks(task: str, width: int, height: int, out: Path) -> dict[str, Any]:
-    """Render seed 0 of the task, save the camera images and project known object points.
+    """Render seed 0 of the task (train split), save the camera images and pick each
+    reference channel's pixel from the simulator's part labels (the pixel deepest inside
+    the part in every camera that sees it: right by construction).
 
-    Returns the picks JSON of ``gendp-fields make-references``: {name: {image: [[x, y]]}}.
+    Returns the picks JSON of ``gendp-fields make-references`` ({name: {image: [[x, y]]}},
+    image paths relative to ``out``'s parent, where the demo runs it).
     """
-    import simplejpeg  # noqa: F401  (same JPEG stack as the protocol)
+    import cv2
     from gendp_sim.env import SimEnv
-    from gendp_sim.tasks.base import entity_pose
+    from gendp_sim.labels import reference_pixels
 
     env = SimEnv(task, width, height)
-    obs = env.reset(seed=0, split="train")
-    if obs is None:
-        obs = env.observe()
-    points: dict[str, np.ndarray] = {}
-    t = env.task
-    if task == "insert_pencil":
-        points["pencil"] = entity_pose(t.pencil)[:3, 3]
-        s = t.instance.sharpener
-        mid = s.hole_half + (s.outer_half - s.hole_half) / 2
-        points["sharpener"] = (entity_pose(t.sharpener) @ np.array([mid, 0.0, s.height, 1.0]))[:3]
-    else:  # the handle's outer side and the branch's middle (what the policy must align)
-        m = t.instance.mug
-        handle = np.array([m.radius + m.handle_reach, 0.0, m.height / 2, 1.0])
-        points["mug_handle"] = (entity_pose(t.mug) @ handle)[:3]
-        a, b = t.instance.tree.branch_segment()
-        points["branch"] = (entity_pose(t.tree) @ np.append((a + b) / 2, 1.0))[:3]
-    import cv2
-
-    picks: dict[str, dict[str, list[list[float]]]] = {n: {} for n in points}
+    env.reset(seed=0, split="train")
+    obs, labels = env.observe_labelled()
+    try:
+        pixels = reference_pixels(
+            env.part_table(), labels, [c.depth for c in obs.cameras], env.task.reference_channels
+        )
+    except ValueError as e:
+        raise SystemExit(f"[demo] {e}") from None
     out.mkdir(parents=True, exist_ok=True)
-    for cam in obs.cameras:
+    picks: dict[str, dict[str, list[list[float]]]] = {}
+    for i, cam in enumerate(obs.cameras):
         img = out / f"{cam.name}.png"
         cv2.imwrite(str(img), cv2.cvtColor(cam.color, cv2.COLOR_RGB2BGR))
-        T_cw = np.linalg.inv(cam.T_world_camera)
-        depth = cam.depth_m()
-        for name, p in points.items():
-            pc = T_cw[:3, :3] @ p + T_cw[:3, 3]
-            if pc[2] <= 0:
-                continue
-            uv = cam.K @ (pc / pc[2])
-            u, v = int(round(uv[0])), int(round(uv[1]))
-            if not (0 <= u < cam.color.shape[1] and 0 <= v < cam.color.shape[0]):
-                continue
-            if abs(depth[v, u] - pc[2]) > 0.02:  # occluded in this view
-                continue
-            picks[name][str(img)] = [[float(u), float(v)]]
-    missing = [n for n, v in picks.items() if not v]
-    if missing:
-        raise SystemExit(f"[demo] reference points {missing} are visible in no camera")
+        for name, cams in pixels.items():
+            if i in cams:
+                picks.setdefault(name, {})[os.path.relpath(img, out.parent)] = [list(cams[i])]
     return picks
+
+
+def train_backbone(
+    args: argparse.Namespace, store: Path, out: Path, timings: dict[str, float], env: dict
+) -> Path:
+    """Train the learned backbone on the store's part labels (collected with ``--labels``;
+    a store collected without them gets labelled renders of the same train split), with
+    held-out metrics on unseen-split renders. Reused when it exists (``--fresh`` retrains)."""
+    from gendp_protocols.episodes import EpisodeStore
+
+    bdir = out / "backbone"
+    if not args.fresh and (bdir / "descriptor.safetensors").exists():
+        log(f"backbone: reusing {bdir} (--fresh to retrain)")
+        return bdir
+    sim = [str(BIN / "gendp-sim"), "labelled-frames", "--task", args.task,
+           "--width", str(args.width), "--height", str(args.height)]  # fmt: skip
+    unseen = out / "backbone_eval_unseen.npz"
+    run([*sim, "--split", "unseen", "--episodes", "4", "--out", str(unseen)],
+        "backbone eval frames", timings, env)  # fmt: skip
+    st = EpisodeStore(store, mode="r")
+    source = ["--episodes", str(store)]
+    if not any(st.has_labels(i.index) for i in st.episodes()):
+        frames = out / "backbone_train.npz"
+        log("backbone: the store has no part labels (collected before --labels); "
+            "training on labelled renders of the same train split instead")  # fmt: skip
+        run([*sim, "--split", "train", "--episodes", "12", "--steps", "0", "40", "80", "120",
+             "--out", str(frames)], "backbone train frames", timings, env)  # fmt: skip
+        source = ["--frames", str(frames)]
+    run(
+        [str(BIN / "gendp-fields"), "train-backbone", *source, "--eval-frames", str(unseen),
+         "--out", str(bdir), "--steps", str(args.backbone_steps)],
+        "train backbone", timings, env,
+    )  # fmt: skip
+    return bdir
 
 
 # ----------------------------------------------------------------------------- server
@@ -292,7 +322,10 @@ def main() -> int:
     )
     ap.add_argument("--record-every", type=int, default=2, help="keep every k-th sim step")
     ap.add_argument("--pixel-stride", type=int, default=2, help="back-project every k-th pixel")
-    ap.add_argument("--backbone", default="auto", choices=["auto", "dinov2", "rgb"])
+    ap.add_argument("--backbone", default="auto", choices=["auto", "dinov2", "learned", "rgb"])
+    ap.add_argument(
+        "--backbone-steps", type=int, default=1500, help="learned backbone training steps"
+    )
     ap.add_argument("--backbone-id", default="facebook/dinov2-small")
     ap.add_argument("--num-points", type=int, default=512)
     ap.add_argument(
@@ -335,20 +368,22 @@ def main() -> int:
         [str(BIN / "gendp-sim"), "collect", "--task", args.task, "--episodes", str(args.episodes),
          "--out", str(store), "--workers", str(args.workers), "--split", "train",
          "--width", str(args.width), "--height", str(args.height),
-         "--record-every", str(args.record_every), "--resume"],
+         "--record-every", str(args.record_every), "--resume", "--labels"],
         "collect", timings, env,
     )  # fmt: skip
 
-    # 2. reference descriptors
+    # 2. the learned backbone and the reference descriptors
+    if backbone == "learned":
+        model = str(train_backbone(args, store, out, timings, env))
     refs = out / "references"
     picks = reference_picks(args.task, args.width, args.height, out / "reference_images")
     (out / "reference_picks.json").write_text(json.dumps(picks, indent=2))
     cmd = [str(BIN / "gendp-fields"), "make-references", "--backbone", backbone,
            "--images", *sorted({i for p in picks.values() for i in p}),
-           "--points", str(out / "reference_picks.json"), "--out", str(refs)]  # fmt: skip
+           "--points", "reference_picks.json", "--out", "references"]  # fmt: skip
     if model:
         cmd += ["--model", model]
-    run(cmd, "references", timings, env)
+    run(cmd, "references", timings, env, cwd=out)
 
     # 3. training
     train_dir = out / "train"
@@ -507,7 +542,7 @@ def write_report(
     for split, t in tables.items():
         lines.append(f"| {split} | strict " + format_rate(t["success"]))
         lines.append(f"| {split} | gendp_criterion " + format_rate(t["gendp_criterion"]))
-    lines += ["", f"Targets (issue 15, rgb stand-in on these CPUs): {TARGETS[args.task]}.", ""]
+    lines += ["", f"Targets (issues 15 and 24): {TARGETS[args.task]}.", ""]
     for split, t in tables.items():
         st = t["steps_to_success"]
         if st["n"]:

@@ -42,12 +42,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DEFAULT_CHANNELS: dict[str, dict[str, str]] = {
-    "insert_pencil": {"pencil": "pencil", "sharpener": "sharpener"},
-    "hang_mug": {"mug_handle": "mug_handle", "branch": "tree_branch"},
-}
-"""The demo's reference channels per task and the part (or object) each one should find."""
-
 
 def demo_fields_config():
     """The demo preset's fields settings (scripts/demo.py): K = 512, every 2nd pixel, the
@@ -105,38 +99,23 @@ def point_labels(
     return out
 
 
-def label_picks(
-    frames: list, labels: list[np.ndarray], table, channels: dict[str, str], image_paths: list[str]
-) -> dict[str, dict[int, list[tuple[float, float]]]]:
-    """Per channel and camera the pixel deepest inside the part's mask (cameras that see
-    fewer than 4 of its pixels are skipped)."""
-    import cv2
-
-    picks: dict[str, dict[int, list[tuple[float, float]]]] = {}
-    for name, part in channels.items():
-        ids = list(table.ids_of(part))
-        for i, lab in enumerate(labels):
-            mask = np.isin(lab, ids) & (frames[i].depth > 0)
-            if mask.sum() < 4:
-                continue
-            inner = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
-            v, u = np.unravel_index(int(np.argmax(inner)), inner.shape)
-            picks.setdefault(name, {})[i] = [(float(u), float(v))]
-        if name not in picks:
-            raise SystemExit(f"separation: the reference part {part!r} is seen in no camera")
-    return picks
-
-
 def make_label_references(args, backbone, channels: dict[str, str], out: Path):
     from gendp_server.fields.reference_maker import make_references
     from gendp_sim.env import SimEnv
+    from gendp_sim.labels import reference_pixels
 
     env = SimEnv(args.task, args.width, args.height)
     env.reset(seed=0, split="train")
     obs, labels = env.observe_labelled()
     images = [c.color for c in obs.cameras]
     names = [f"train-seed0/{c.name}" for c in obs.cameras]
-    picks = label_picks(obs.cameras, labels, env.part_table(), channels, names)
+    try:
+        pixels = reference_pixels(
+            env.part_table(), labels, [c.depth for c in obs.cameras], channels
+        )
+    except ValueError as e:
+        raise SystemExit(f"separation: {e}") from None
+    picks = {n: {i: [uv] for i, uv in cams.items()} for n, cams in pixels.items()}
     refs = make_references(
         backbone,
         images,
@@ -239,7 +218,7 @@ def git_commit() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--task", default="insert_pencil", choices=sorted(DEFAULT_CHANNELS))
+    ap.add_argument("--task", default="insert_pencil", choices=["hang_mug", "insert_pencil"])
     ap.add_argument("--split", default="unseen")
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--first-seed", type=int, default=0)
@@ -283,7 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     args.fields_config = cfg
     backbone = load_backbone(bb)
     table = part_table(args.task)
-    channels = dict(DEFAULT_CHANNELS[args.task])
+    from gendp_sim.tasks import TASKS
+
+    channels = dict(TASKS[args.task].reference_channels)
     if args.channel:
         channels = dict(c.split("=", 1) for c in args.channel)
     for part in channels.values():

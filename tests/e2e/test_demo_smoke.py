@@ -23,7 +23,7 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         "--episodes", "2", "--eval-episodes", "1", "--train-steps", "6",
         "--train-minutes", "2", "--width", "160", "--height", "120",
         "--num-points", "128", "--gripper-points", "16", "--workers", "1",
-        "--async-episodes", "1", "--out", str(out),
+        "--async-episodes", "1", "--backbone-steps", "30", "--out", str(out),
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1700)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -40,8 +40,19 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     assert summary["async"]["async"]["chunks"] >= 1
     report = (out / "REPORT.md").read_text()
     backbone = next(line for line in report.splitlines() if line.startswith("- backbone:"))
-    if "**rgb** backbone" in backbone:  # no weights here: said plainly, never the full method
-        assert "not available" in backbone and "not the full GenDP method" in backbone
+    ckpt = out / "train" / "checkpoint"
+    if "**learned** backbone" in backbone:  # no DINOv2 weights here: said plainly
+        assert "not available" in backbone, backbone
+        # trained on the run's own labelled demonstrations, carried inside the checkpoint
+        training = json.loads((out / "backbone" / "training.json").read_text())
+        assert training["meta"]["training"]["split"] == "train"
+        assert "eval_metrics" in training and training["eval_metrics"]["split"] == "test"
+        fields = json.loads((ckpt / "config.json").read_text())["fields"]
+        assert fields["backbone"] == {**fields["backbone"], "kind": "learned", "model": "backbone"}
+        assert (ckpt / "backbone" / "descriptor.safetensors").is_file()
+        picks = json.loads((out / "reference_picks.json").read_text())
+        assert set(picks) == {"pencil", "sharpener"}
+        assert all(not Path(img).is_absolute() for p in picks.values() for img in p)
     else:
         assert backbone.startswith("- backbone: DINOv2 weights `"), backbone
     for needle in ("## Success", "| seen | strict | 1 |", "| unseen | gendp_criterion | 1 |",
@@ -52,4 +63,4 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         assert needle in report, needle
     assert (out / "eval-seen" / "rollouts.gif").stat().st_size > 0
     assert list((out / "fields").glob("*.png"))
-    assert (out / "train" / "checkpoint" / "model.safetensors").exists()
+    assert (ckpt / "model.safetensors").exists()

@@ -123,12 +123,25 @@ def test_served_by_the_policy_service(net_dir: Path, small_obs, tmp_path: Path) 
         fields=fields,
         references=refs,
     )
-    pipe = CheckpointPipeline.load(ckpt, device="cpu")
+    # the checkpoint carries its backbone, named relative to itself: one movable directory
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["fields"]["backbone"]["model"] == "backbone"
+    assert (ckpt / "backbone" / "descriptor.safetensors").read_bytes() == (
+        net_dir / "descriptor.safetensors"
+    ).read_bytes()
+    moved = tmp_path / "elsewhere" / "ckpt"
+    moved.parent.mkdir()
+    ckpt.rename(moved)
+    pipe = CheckpointPipeline.load(moved, device="cpu")
     assert pipe.fields.backbone.descriptor_space == bb.descriptor_space
     frames = pipe.compute_frames([small_obs, small_obs])
     assert frames[0].policy_input.shape == (128, 3 + 2)
     actions = pipe.predict([frames])
     assert np.isfinite(actions).all()
+    # a checkpoint whose bundled backbone is gone says which file is missing
+    (moved / "backbone" / "descriptor.safetensors").unlink()
+    with pytest.raises(BackboneUnavailable, match="backbone/descriptor.safetensors"):
+        CheckpointPipeline.load(moved, device="cpu")
 
 
 def test_distillation_from_a_random_dinov2(tiny_dinov2_dir: Path, scene, tmp_path: Path) -> None:

@@ -123,3 +123,30 @@ def test_labels_sit_on_the_right_object(labelled) -> None:
         pole = part("tree_pole", task.tree)
         assert np.percentile(np.linalg.norm(pole[:, :2], axis=1), q) < tree.pole_radius + 2 * MM
         assert np.percentile(part("tree_base", task.tree)[:, 2], q) < 0.012 + 2 * MM
+
+
+def test_reference_pixels_lie_deep_inside_their_part(labelled) -> None:
+    """The demo's reference picks: in every camera that sees a channel's part, a pixel on
+    that part with depth, away from its border (right by construction)."""
+    from gendp_sim.labels import reference_pixels
+
+    env, obs, labels = labelled
+    table = env.part_table()
+    channels = env.task.reference_channels
+    assert channels and all(table.ids_of(p) for p in channels.values())
+    picks = reference_pixels(table, labels, [c.depth for c in obs.cameras], channels)
+    assert set(picks) == set(channels)
+    for name, cams in picks.items():
+        ids = table.ids_of(channels[name])
+        for i, (u, v) in cams.items():
+            lab, depth = labels[i], obs.cameras[i].depth
+            assert lab[int(v), int(u)] in ids and depth[int(v), int(u)] > 0
+        # in the camera that sees the part best, away from its border (a thin handle can
+        # be 2 px wide in another view)
+        best = max(cams, key=lambda i: np.isin(labels[i], ids).sum())
+        u, v = (int(x) for x in cams[best])
+        patch = labels[best][max(0, v - 1) : v + 2, max(0, u - 1) : u + 2]
+        assert np.isin(patch, ids).all(), (name, best, patch)
+    with pytest.raises(ValueError, match="seen in no camera"):
+        blank = [np.zeros_like(lab) for lab in labels]
+        reference_pixels(table, blank, [c.depth for c in obs.cameras], channels)

@@ -56,3 +56,35 @@ def test_trained_briefly_it_separates_unseen_parts(tmp_path: Path) -> None:
     # better than chance on every channel (the pencil's varies most between instances:
     # 0.68 pooled over 2 episodes when this was written, the sharpener's 0.99)
     assert all(a > 0.55 for a in aucs.values()) and np.mean(list(aucs.values())) > 0.7, aucs
+
+
+def test_trains_on_a_store_collected_with_labels(tmp_path: Path) -> None:
+    """`gendp-sim collect --labels` then `train-backbone --episodes STORE`: the demo's path."""
+    from gendp_protocols.episodes import EpisodeStore
+    from gendp_server.fields.cli import main as fields_main
+    from gendp_server.training.descriptors import LabelledFrames
+    from gendp_sim.cli import main as sim_main
+
+    store = tmp_path / "demos.zarr"
+    assert sim_main(["collect", "--task", "insert_pencil", "--width", W, "--height", H,
+                     "--episodes", "1", "--record-every", "8", "--labels",
+                     "--out", str(store)]) == 0  # fmt: skip
+    st = EpisodeStore(store, mode="r")
+    (info,) = st.episodes()
+    assert st.has_labels(info.index)
+    frames = LabelledFrames.from_store(store, every=5, max_images=16)
+    assert len(frames.color) <= 16 and frames.labels.shape == frames.color.shape[:3]
+    assert frames.part_names == info.meta["part_labels"] and frames.split == "train"
+    assert frames.labels.max() < len(frames.part_names)
+    # the same frames give the same hash; other frames another
+    assert LabelledFrames.from_store(store, every=5, max_images=16).sha256 == frames.sha256
+    assert LabelledFrames.from_store(store, every=3, max_images=16).sha256 != frames.sha256
+    student = tmp_path / "student"
+    assert fields_main(["train-backbone", "--episodes", str(store), "--frame-every", "5",
+                        "--out", str(student), "--steps", "20", "--threads", "1"]) == 0  # fmt: skip
+    meta = json.loads((student / "descriptor.json").read_text())
+    used = LabelledFrames.from_store(store, every=5)  # the CLI's default --max-images
+    assert meta["training_data_sha256"] == used.sha256
+    assert meta["training"]["n_images"] == len(used.color)
+    with pytest.raises(SystemExit, match="one of --frames"):
+        fields_main(["train-backbone", "--out", str(tmp_path / "x")])

@@ -72,6 +72,35 @@ def part_table(task: str | type) -> PartTable:
     return PartTable(task.name, COMMON_PARTS + parts, dict(task.parts))
 
 
+def reference_pixels(
+    table: PartTable,
+    labels: list[np.ndarray],
+    depths: list[np.ndarray],
+    channels: dict[str, str],
+    min_pixels: int = 4,
+) -> dict[str, dict[int, tuple[float, float]]]:
+    """Where to pick each channel's reference descriptor, right by construction: per
+    channel (name -> part or object of ``table``) and camera index, the pixel deepest
+    inside the part's mask (largest distance to its border) among pixels with depth.
+    Cameras that see fewer than ``min_pixels`` of the part are skipped; a channel no
+    camera sees raises ``ValueError``."""
+    import cv2
+
+    picks: dict[str, dict[int, tuple[float, float]]] = {}
+    for name, part in channels.items():
+        ids = list(table.ids_of(part))
+        for i, (lab, depth) in enumerate(zip(labels, depths)):
+            mask = np.isin(lab, ids) & (np.asarray(depth) > 0)
+            if mask.sum() < min_pixels:
+                continue
+            inner = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+            v, u = np.unravel_index(int(np.argmax(inner)), inner.shape)
+            picks.setdefault(name, {})[i] = (float(u), float(v))
+        if name not in picks:
+            raise ValueError(f"{table.task}: the reference part {part!r} is seen in no camera")
+    return picks
+
+
 Refine = Callable[[np.ndarray, np.ndarray, np.ndarray], None]
 """``refine(labels (H, W) uint8, entity_ids (H, W) uint32, world (H, W, 3))``, in place."""
 

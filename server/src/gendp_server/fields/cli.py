@@ -9,6 +9,7 @@
     gendp-fields pictures --synthetic --out pics/
     gendp-fields export-onnx --model facebook/dinov2-small --out dinov2s.onnx
     gendp-fields train-backbone --frames train.npz --eval-frames unseen.npz --out student/
+    gendp-fields train-backbone --episodes demos.zarr --eval-frames unseen.npz --out student/
     gendp-fields train-backbone ... --teacher dinov2 --model facebook/dinov2-small
     gendp-fields make-references --backbone learned --model student/ ...
 
@@ -209,8 +210,22 @@ def _observation(args: argparse.Namespace):
     )
 
 
+@torch.inference_mode()
+def channel_maps(pipe, images: np.ndarray) -> np.ndarray:
+    """(V, H, W, M) per-pixel semantic channels of (V, H, W, 3) uint8 images: the
+    backbone's features upsampled to the image, cosine to each reference, clamped."""
+    from gendp_server.fields.semantic import semantic_fields
+
+    V, H, W = images.shape[:3]
+    feats = pipe.backbone.extract(torch.from_numpy(images)).float().cpu()
+    feats = torch.nn.functional.interpolate(feats, size=(H, W), mode="bilinear")
+    flat = feats.permute(0, 2, 3, 1).reshape(V, H * W, -1)
+    refs = torch.from_numpy(pipe.references.descriptors.copy())
+    return semantic_fields(flat, refs).reshape(V, H, W, -1).numpy()
+
+
 def cmd_pictures(args: argparse.Namespace) -> int:
-    from gendp_server.fields.pictures import export_ply, render_png
+    from gendp_server.fields.pictures import export_ply, render_overlay, render_png
     from gendp_server.fields.pipeline import FieldsPipeline
 
     cfg = load_config(args.config)
@@ -236,6 +251,17 @@ def cmd_pictures(args: argparse.Namespace) -> int:
     png = render_png(out, out_dir / f"{stem}_fields.png", title=f"{stem}  K={len(out.points)}")
     plys = export_ply(out, out_dir, stem)
     print(f"wrote {png}")
+    if refs is not None:
+        images = np.stack([c.color for c in obs.cameras])
+        overlay = render_overlay(
+            images,
+            channel_maps(pipe, images),
+            list(refs.names),
+            out_dir / f"{stem}_overlay.png",
+            [c.name for c in obs.cameras],
+            f"{stem}: each channel per pixel ({cfg.backbone.kind} backbone)",
+        )
+        print(f"wrote {overlay}")
     for p in plys:
         print(f"wrote {p}")
     print("timings ms: " + ", ".join(f"{k}={v:.1f}" for k, v in out.timings.items()))
@@ -285,7 +311,13 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    frames = LabelledFrames.load(args.frames)
+    if bool(args.frames) == bool(args.episodes):
+        raise SystemExit("train-backbone: give one of --frames (npz) or --episodes (store)")
+    if args.frames:
+        frames = LabelledFrames.load(args.frames)
+    else:
+        frames = LabelledFrames.from_store(args.episodes, args.frame_every, args.max_images)
+        print(f"train-backbone: {len(frames.color)} labelled images from {args.episodes}")
     eval_frames = LabelledFrames.load(args.eval_frames) if args.eval_frames else None
     teacher = None
     if args.teacher == "dinov2":
@@ -304,6 +336,7 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
         lr=args.lr,
         objective=args.objective,
         descriptor_dim=args.dim,
+        **{k: v for k in ("margin", "temperature") if (v := getattr(args, k)) is not None},
         widths=tuple(args.widths),
         seed=args.seed,
     )
@@ -368,7 +401,10 @@ def build_parser() -> argparse.ArgumentParser:
     ex.set_defaults(func=cmd_export_onnx)
 
     tb = sub.add_parser("train-backbone", help="train the learned dense descriptor backbone")
-    tb.add_argument("--frames", required=True, help="npz of gendp-sim labelled-frames (train)")
+    tb.add_argument("--frames", help="npz of gendp-sim labelled-frames (train)")
+    tb.add_argument("--episodes", help="episode store recorded with `gendp-sim collect --labels`")
+    tb.add_argument("--frame-every", type=int, default=10, help="--episodes: every k-th frame")
+    tb.add_argument("--max-images", type=int, default=480, help="--episodes: at most this many")
     tb.add_argument("--eval-frames", help="npz of held-out (unseen-split) labelled frames")
     tb.add_argument("--out", required=True, help="output directory (the backbone)")
     tb.add_argument("--steps", type=int, default=1500)
@@ -377,6 +413,11 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--lr", type=float, default=3e-3)
     tb.add_argument("--objective", default="both", choices=["prototype", "contrastive", "both"])
     tb.add_argument("--dim", type=int, default=16, help="descriptor dimension D")
+    tb.add_argument("--margin", type=float, default=None,
+                    help="contrastive non-match margin, a unit-descriptor distance "
+                    "(default: TrainSettings')")  # fmt: skip
+    tb.add_argument("--temperature", type=float, default=None,
+                    help="prototype head temperature (default: TrainSettings')")  # fmt: skip
     tb.add_argument("--widths", type=int, nargs=4, default=(8, 16, 32, 32))
     tb.add_argument("--teacher", choices=["dinov2"], help="distil this teacher's features")
     tb.add_argument("--model", help="the teacher's hub id or local directory")

@@ -201,6 +201,33 @@ def _publish(tmp: Path, path: Path) -> None:
     os.replace(tmp, path)
 
 
+LEARNED_BACKBONE_DIR = "backbone"
+"""Where a checkpoint keeps the ``learned`` backbone it was trained with (its fields
+config names it relative to the checkpoint, so the checkpoint is one movable directory)."""
+
+
+def _bundle_learned_backbone(fields: dict[str, Any] | None, out: Path) -> dict[str, Any] | None:
+    """Copy a ``learned`` backbone's two files into ``out/backbone`` and name it there."""
+    backbone = (fields or {}).get("backbone") or {}
+    if backbone.get("kind") != "learned" or not backbone.get("model"):
+        return fields
+    from gendp_server.fields.backbones import learned_weights_dir
+    from gendp_server.fields.descriptor_net import META_FILE, WEIGHTS_FILE
+
+    src = learned_weights_dir(backbone["model"])
+    if not src.is_absolute() or src.resolve() == (out / LEARNED_BACKBONE_DIR).resolve():
+        return fields  # already relative to a checkpoint (re-saving one)
+    dst = out / LEARNED_BACKBONE_DIR
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in (WEIGHTS_FILE, META_FILE):
+        if not (src / name).is_file():
+            raise FileNotFoundError(f"fields.backbone.model: {src / name} does not exist")
+        tmp = dst / (name + ".tmp")
+        tmp.write_bytes((src / name).read_bytes())
+        _publish(tmp, dst / name)
+    return {**fields, "backbone": {**backbone, "model": LEARNED_BACKBONE_DIR}}
+
+
 def save_checkpoint(
     out_dir: str | os.PathLike[str],
     model: DiffusionPolicy,
@@ -242,7 +269,7 @@ def save_checkpoint(
         )
     elif (out / REFERENCES_FILE).exists():
         (out / REFERENCES_FILE).unlink()
-    fields_dict = fields_as_dict(fields)
+    fields_dict = _bundle_learned_backbone(fields_as_dict(fields), out)
     validate_fields_config(fields_dict)
     cfg = CheckpointConfig(
         policy=model.config,

@@ -93,8 +93,15 @@ class LoadedPolicy:
         return ReferenceDescriptors.from_metadata(meta, self.references)
 
     def fields_config(self) -> FieldsConfig | None:
-        """The fields settings the training inputs were made with (None when not stored)."""
-        return validate_fields_config(self.config.fields)
+        """The fields settings the training inputs were made with (None when not stored);
+        a ``learned`` backbone named by a relative path is found in the checkpoint."""
+        cfg = validate_fields_config(self.config.fields)
+        if cfg is not None and cfg.backbone.kind == "learned" and cfg.backbone.model:
+            model = Path(cfg.backbone.model)
+            if not model.is_absolute():
+                backbone = cfg.backbone.model_copy(update={"model": str(Path(self.path) / model)})
+                cfg = cfg.model_copy(update={"backbone": backbone})
+        return cfg
 
     def predict(
         self,

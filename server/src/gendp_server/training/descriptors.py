@@ -3,6 +3,7 @@
     gendp-sim labelled-frames --task insert_pencil --split train --episodes 8 --out train.npz
     gendp-sim labelled-frames --task insert_pencil --split unseen --episodes 4 --out unseen.npz
     gendp-fields train-backbone --frames train.npz --eval-frames unseen.npz --out DIR
+    gendp-fields train-backbone --episodes demos.zarr --eval-frames unseen.npz --out DIR
     gendp-fields train-backbone ... --teacher dinov2 --model facebook/dinov2-small
 
 The student (:class:`~gendp_server.fields.descriptor_net.DenseDescriptorNet`) is trained
@@ -80,6 +81,48 @@ class LabelledFrames:
                 task=str(d["task"]) if "task" in d.files else "",
                 split=str(d["split"]) if "split" in d.files else "",
             )
+
+    @classmethod
+    def from_store(cls, path: str | Path, every: int = 10, max_images: int = 480) -> LabelledFrames:
+        """Colour and part labels of a store recorded with labels (``gendp-sim collect
+        --labels``): every ``every``-th frame of every camera of every finished episode,
+        thinned evenly to at most ``max_images`` images. The hash names the store's
+        episode ids and the frames taken."""
+        from gendp_protocols.episodes import EpisodeStore
+
+        store = EpisodeStore(path, mode="r")
+        infos = [i for i in store.episodes() if store.has_labels(i.index)]
+        if not infos:
+            raise ValueError(
+                f"{path}: no episode has part labels (collect with `gendp-sim collect --labels`)"
+            )
+        names = [str(n) for n in infos[0].meta.get("part_labels", [])]
+        picks = [(i, t) for i in infos for t in range(0, i.length, max(1, every))]
+        n_cams = len(infos[0].cameras)
+        if len(picks) * n_cams > max_images:
+            keep = np.linspace(0, len(picks) - 1, max(1, max_images // n_cams)).round()
+            picks = [picks[int(k)] for k in np.unique(keep)]
+        color, labels = [], []
+        digest = hashlib.sha256()
+        by_episode: dict[int, list[int]] = {}
+        for info, t in picks:
+            by_episode.setdefault(info.index, []).append(t)
+        for info in infos:
+            ts = by_episode.get(info.index, [])
+            digest.update(f"{info.episode_id}:{ts};".encode())
+            if not ts:
+                continue
+            for cam in info.cameras:  # one read per camera and episode, then the frames
+                color.extend(store.read_camera(info.index, cam)["color"][ts])
+                labels.extend(store.read_labels(info.index, cam)[ts])
+        return cls(
+            color=np.ascontiguousarray(np.stack(color), dtype=np.uint8),
+            labels=np.ascontiguousarray(np.stack(labels), dtype=np.uint8),
+            part_names=names,
+            sha256=digest.hexdigest(),
+            task=str(infos[0].meta.get("task", "")),
+            split=str(infos[0].meta.get("split", "")),
+        )
 
 
 @dataclass

@@ -73,6 +73,10 @@ class Task(ABC):
     """The task's objects and their semantic parts, in label-id order after the common
     ``background``, ``table``, ``robot`` (:func:`gendp_sim.labels.part_table`); each part
     name is the name of the objects' visual shapes that show it."""
+    reference_channels: ClassVar[dict[str, str]] = {}
+    """The semantic channels a policy for the task uses and the part (or object) of
+    :attr:`parts` each one should find: the demo picks its references there
+    (:func:`gendp_sim.labels.reference_pixels`), the separation measurement scores it."""
 
     def __init__(self) -> None:
         self.cell: Workcell | None = None

@@ -40,6 +40,7 @@ class HangMug(Task):
         "mug": ("mug_body", "mug_handle"),
         "mug_tree": ("tree_pole", "tree_base", "tree_branch"),
     }
+    reference_channels = {"mug_handle": "mug_handle", "branch": "tree_branch"}
 
     def make_instance(self, instance_seed: int) -> MugInstance:
         rng = np.random.default_rng([instance_seed, 11])

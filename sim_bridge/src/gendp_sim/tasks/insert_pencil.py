@@ -49,6 +49,7 @@ class InsertPencil(Task):
         "pencil": ("pencil_body", "pencil_tip", "pencil_eraser"),
         "sharpener": ("sharpener_body", "sharpener_hole"),
     }
+    reference_channels = {"pencil": "pencil", "sharpener": "sharpener"}
     place_offset: tuple[float, float] = (0.0, 0.0)
     """xy error (m) the expert adds where it lowers the tip (to test how forgiving it is)."""
 
