@@ -135,7 +135,10 @@ class TrainSettings:
     lr: float = 3e-3
     objective: Literal["prototype", "contrastive", "both"] = "both"
     temperature: float = 0.1
-    margin: float = 0.5
+    margin: float = 1.2
+    """Non-match margin on unit descriptors: distance 1.2 is cosine 0.28. Measured on
+    insert_pencil (320x240, 1500 steps): 0.5 gave unseen AUC 0.996 / 0.998 but a channel
+    still 0.70 off its part; 1.2 gave 0.999 / 0.997 with 0.31 off it."""
     descriptor_dim: int = 16
     widths: tuple[int, int, int, int] = (8, 16, 32, 32)
     teacher_weight: float = 1.0
