@@ -1,21 +1,65 @@
-"""Bus faults on the simulated rig: a burst of dropped status packets, then a lost bus.
+"""Stops and bus faults on the simulated rig, with the bridge's 50 Hz executor (no
+chunks: it holds) reading the simulated puppet over the fake chain's packet path.
 
-The 50 Hz executor (no chunks: it holds) reads the simulated puppet over the fake
-chain's real packet path. A short burst of dropped replies is retried and counted, the
-arm holds, nothing stops; ``max_consecutive_bus_errors`` misses in a row request the
-safe stop, which keeps torque on while the bus is gone and finishes in the sleep pose
-once readings return.
+- The hard stop (a second stop while the safe stop runs): torque off at once, wherever
+  the arm is.
+- A short burst of dropped replies is retried and counted, the arm holds, nothing stops;
+  ``max_consecutive_bus_errors`` misses in a row request the safe stop, which keeps
+  torque on while the bus is gone and finishes in the sleep pose once readings return.
 """
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
 import numpy as np
 import pytest
+from gendp_rehearsal.session import Rehearsal
 from gendp_robot.config import SLEEP_POSE_RAD
 from gendp_robot.estop import EStop
 from gendp_robot.runner import build_executor, wait_for
 
+from .conftest import FPS, make_world
+
 pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(scope="module")
+def rehearsal(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rehearsal]:
+    world = make_world(seed=2)
+    world.start()
+    try:
+        yield Rehearsal(world, Path(tmp_path_factory.mktemp("rig")), fps=FPS)
+    finally:
+        world.stop()
+    assert world.error is None, world.error
+
+
+def test_hard_stop_turns_torque_off_at_once(rehearsal) -> None:
+    cfg = rehearsal.config()
+    hw = rehearsal.rig.hardware(cfg)
+    rig = hw.arms()
+    rig.connect(leaders=False)
+    estop = EStop(hold_s=0.5)
+    ex = build_executor(cfg, rig, hw.T_world_base(), estop)
+    ex.start()
+    try:
+        assert wait_for(lambda: ex.loop.ticks > 10, 30.0)
+        estop.trigger("key 'x'")  # the safe stop: holding for hold_s first
+        time.sleep(0.1)
+        estop.trigger("key 'x'")  # pressed again: hard stop
+        assert estop.hard
+        assert wait_for(lambda: not ex.running, 10.0)
+        assert ex.torque_disabled
+        servos = rehearsal.rig.puppet_servos(hw)["left"]
+        assert not any(s.torque for s in servos)
+        q = rehearsal.rig.sim_joints()[0, :6]
+        assert np.abs(q - np.asarray(SLEEP_POSE_RAD)).max() > 0.3  # limp where it was
+    finally:
+        ex.stop()
+        rig.close()
 
 
 def test_dropped_status_packets_then_lost_bus_safe_stop(rehearsal) -> None:
