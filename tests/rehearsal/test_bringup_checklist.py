@@ -97,6 +97,8 @@ def test_bringup_checklist_on_the_simulated_rig(rehearsal, tmp_path, capsys) -> 
     q = rig.sim_joints()[0, :6]
     assert np.abs(q - np.asarray(SLEEP_POSE_RAD)).max() < 0.06, q
     assert not any(s.torque for s in rig.puppet_servos()["left"])
+    # squeezing the pencil in current-based position mode latched no overload
+    assert not any(s.hardware_error for s in rig.puppet_servos()["left"])
     assert np.abs(q_after_check - np.asarray(SLEEP_POSE_RAD)).max() > 0.3  # it did move
 
     # 9. `check` again and go: the rig comes back from sleep with the servos set up

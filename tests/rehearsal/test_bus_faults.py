@@ -3,6 +3,7 @@ chunks: it holds) reading the simulated puppet over the fake chain's packet path
 
 - The hard stop (a second stop while the safe stop runs): torque off at once, wherever
   the arm is.
+- An arm pushing a fixed object: an overload latched, the run stopped naming the servo.
 - A short burst of dropped replies is retried and counted, the arm holds, nothing stops;
   ``max_consecutive_bus_errors`` misses in a row request the safe stop, which keeps
   torque on while the bus is gone and finishes in the sleep pose once readings return.
@@ -10,12 +11,15 @@ chunks: it holds) reading the simulated puppet over the fake chain's packet path
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from gendp_protocols.messages import ActionChunk
+from gendp_protocols.robot import vx300s
 from gendp_rehearsal.session import Rehearsal
 from gendp_robot.config import SLEEP_POSE_RAD
 from gendp_robot.estop import EStop
@@ -96,6 +100,61 @@ def test_dropped_status_packets_then_lost_bus_safe_stop(rehearsal) -> None:
         snap = ex.refusals.snapshot()
         assert snap["bus_error"] >= 10 and chain.dropped >= 63
         print(f"rehearsal bus faults: refusals {snap}, control loop {ex.loop.timing().line()}")
+    finally:
+        ex.stop()
+        rig.close()
+
+
+def test_arm_pushing_a_fixed_object_overloads_and_stops_naming_the_servo(rehearsal) -> None:
+    """A fixed box beside the gripper; a chunk swings the waist into it. The simulated arm
+    stops at the box, a servo strains against its goal and latches an overload after
+    1 s, the executor's poll names the motor and the safe stop begins; it keeps torque on,
+    since the limp servo cannot bring the arm to rest in the sleep pose."""
+    cfg = rehearsal.config()
+    hw = rehearsal.rig.hardware(cfg)
+    rig = hw.arms()
+    rig.connect(leaders=False)
+    estop = EStop()
+    ex = build_executor(cfg, rig, hw.T_world_base(), estop)
+    ex.start()
+    try:
+        assert wait_for(lambda: ex.present_state() is not None, 10.0)
+        q0 = ex.present_state()
+        ee = rehearsal.world.arm_bases()[0] @ vx300s.forward_kinematics(q0[:6])
+        # the waist turns the gripper toward +y: a box 8 cm beside it stops it
+        centre = ee[:3, 3] + np.array([0.0, 0.11, 0.0])
+        rehearsal.world.add_static_box(tuple(centre), (0.04, 0.03, 0.06))
+        # 0.6 rad (well into the box) within the chunk's expiry; then it holds that goal
+        steps = 8
+        actions = np.tile(q0, (steps, 1))
+        actions[:, 0] += np.linspace(0.075, 0.6, steps)
+        now = time.time_ns()
+        chunk = ActionChunk(
+            robot_id=cfg.robot_id,
+            obs_seq=1,
+            obs_capture_time_ns=now,
+            start_time_ns=now + 50_000_000,
+            dt=0.1,
+            actions=actions.astype(np.float32),
+            action_space="joint_pos",
+        )
+        assert ex.admit_now(chunk)
+        assert wait_for(lambda: ex.hardware_fault is not None, 20.0), rehearsal.rig.sim_joints()
+        # which servo gives first is the simulation's business (the box also twists the
+        # forearm); the message names it
+        m = re.search(r"left puppet id (\d) \((\w+)\): overload", ex.hardware_fault)
+        assert m, ex.hardware_fault
+        assert estop.triggered and "servo hardware error" in estop.reason
+        (servo,) = [s for s in rehearsal.rig.puppet_servos(hw)["left"] if s.id == int(m[1])]
+        assert servo.hardware_error & 0x20 and not servo.torque
+        q = rehearsal.rig.sim_joints()[0]
+        # held back or twisted by the box: somewhere far from the commanded joints
+        assert np.abs(q[:6] - actions[-1, :6]).max() > 0.2, q
+        time.sleep(1.0)
+        assert ex.running and not ex.torque_disabled  # not resting: torque stays on
+        print(f"rehearsal overload: {m[0]} (the waist pushed into a fixed box)")
+        estop.trigger_hard("test over")
+        assert wait_for(lambda: not ex.running, 10.0)
     finally:
         ex.stop()
         rig.close()

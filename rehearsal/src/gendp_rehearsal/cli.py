@@ -118,7 +118,10 @@ def main(argv: list[str] | None = None) -> int:
         before = None
         if robot_args[0] == "record":
             before = lambda op: op.teleop(after="x")  # noqa: E731
-        return rehearsal.robot(robot_args, before_run=before)
+        rc = rehearsal.robot(robot_args, before_run=before)
+        if robot_args[0] == "run":  # the task's own verdict on the scene the policy left
+            print(f"end state ({args.task}, seed {args.seed}): {world.judge_end_state()}")
+        return rc
     finally:
         world.stop()
 

@@ -122,6 +122,19 @@ class SimWorld:
         """(A, 4, 4) true arm bases in the world (table) frame."""
         return np.stack([a.T_world_base for a in self.arms])
 
+    def add_static_box(
+        self, center: tuple[float, float, float], half_size: tuple[float, float, float]
+    ) -> None:
+        """Something fixed in the workcell (world frame, metres): the arm cannot push it."""
+        import sapien
+
+        with self.lock:
+            b = self.cell.scene.create_actor_builder()
+            b.add_box_collision(half_size=list(half_size))
+            b.add_box_visual(half_size=list(half_size))
+            actor = b.build_static(name="fixed_box")
+            actor.set_pose(sapien.Pose(list(center)))
+
     def judge_end_state(self, settle_s: float = 0.4) -> dict[str, bool]:
         """The task's checks on the running scene: ``settle_s`` of simulated time (the arms
         hold their last goals), the strict end-state check, ``settle_s`` more, the check
