@@ -220,6 +220,23 @@ def train_backbone(
     return bdir
 
 
+def checkpoint_matches(ckpt: Path, refs: Path) -> bool:
+    """Whether a checkpoint from an earlier run can be reused: it exists and its
+    references are in the descriptor space of this run's (same backbone weights)."""
+    if not (ckpt / "model.safetensors").exists():
+        return False
+    from gendp_server.fields.references import ReferenceDescriptors
+
+    have = (json.loads((ckpt / "config.json").read_text()).get("references") or {}).get(
+        "descriptor_space"
+    )
+    want = ReferenceDescriptors.load(refs).descriptor_space
+    if have != want:
+        log(f"train: {ckpt} was trained in descriptor space {have}, this run's is {want}: "
+            "retraining")  # fmt: skip
+    return have == want
+
+
 # ----------------------------------------------------------------------------- server
 def wait_ready(proc: subprocess.Popen, log_path: Path, timeout_s: float) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
@@ -418,7 +435,7 @@ def main() -> int:
         [str(BIN / "gendp-train"), "--help"], capture_output=True, text=True, check=False
     ).stdout
     budget = ["--max-minutes", str(args.train_minutes)] if "--max-minutes" in help_text else []
-    if args.fresh or not (train_dir / "checkpoint" / "model.safetensors").exists():
+    if args.fresh or not checkpoint_matches(train_dir / "checkpoint", refs):
         run(
             [str(BIN / "gendp-train"), "--dataset", str(store), "--config",
              str(out / "train_config.yaml"), "--out", str(train_dir), *budget],

@@ -53,8 +53,8 @@ def test_trained_briefly_it_separates_unseen_parts(tmp_path: Path) -> None:
     assert result["descriptor_space"] == res["descriptor_space"]
     aucs = {k: r["auc"] for k, r in result["channels"].items()}
     print("unseen AUC", aucs, "eval", {k: ev[k] for k in ("miou", "mean_part_accuracy")})
-    # better than chance on every channel (the pencil's varies most between instances:
-    # 0.68 pooled over 2 episodes when this was written, the sharpener's 0.99)
+    # better than chance on every channel (pooled over 2 episodes at 80x60 after 250
+    # steps: 0.82 pencil / 0.88 sharpener with margin 1.2, 0.68 / 0.99 with 0.5)
     assert all(a > 0.55 for a in aucs.values()) and np.mean(list(aucs.values())) > 0.7, aucs
 
 
