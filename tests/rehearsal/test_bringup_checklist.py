@@ -105,6 +105,17 @@ def test_bringup_checklist_on_the_simulated_rig(rehearsal, tmp_path, capsys) -> 
     assert rehearsal.robot(["check", "--seconds", "0.5"]) == 0
     assert "check: ok" in capsys.readouterr().out
     steps["check again"] = time.monotonic() - t0 - sum(steps.values())
+
+    # more takes: the table reset to another episode, one record session each (`q` to end)
+    (row,) = rehearsal.record_episodes("insert_pencil", [1])
+    steps["record seed 1"] = time.monotonic() - t0 - sum(steps.values())
+    assert row["rc"] == 0 and row["operator_error"] is None, row
+    assert row["seed"] == 1 and row["instance_index"] == 1 and row["length"] > 100
+    episodes = EpisodeStore(cfg.episode_store, mode="r").episodes()
+    assert [e.meta["episode_id"] for e in episodes][1] == row["episode_id"]
+    assert episodes[1].success is row["success"]
+    sidecar = (rehearsal.workdir / "sim_episodes.jsonl").read_text().splitlines()
+    assert json.loads(sidecar[-1])["instance"]["seed"] == row["instance"]["seed"]
     world = rehearsal.world
     print(
         f"rehearsal checklist: {time.monotonic() - t0:.1f} s, episode {ep.length} steps "

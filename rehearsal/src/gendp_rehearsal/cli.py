@@ -1,6 +1,7 @@
 """``gendp-rehearsal``: ``gendp-robot``'s bring-up and commands on the simulated ALOHA.
 
     gendp-rehearsal --workdir runs/rig checklist                 # check, grippers, record, stop
+    gendp-rehearsal --workdir runs/rig record-episodes --episodes 20   # seeds 0..19, teleop
     gendp-rehearsal --workdir runs/rig robot -- check --seconds 3
     gendp-rehearsal --workdir runs/rig robot -- record --task insert_pencil --duration 60
     gendp-rehearsal --workdir runs/rig robot -- run --connect tcp/127.0.0.1:7447 --duration 20
@@ -94,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("checklist", help="the bring-up checklist's rehearsable steps")
+    e = sub.add_parser("record-episodes", help="N teleop episodes (one record session each)")
+    e.add_argument("--episodes", type=int, default=1)
+    e.add_argument("--first-seed", type=int, help="default: --seed")
     r = sub.add_parser("robot", help="one gendp-robot command on the simulated rig")
     r.add_argument("robot_args", nargs=argparse.REMAINDER)
     args = p.parse_args(argv)
@@ -114,6 +118,23 @@ def main(argv: list[str] | None = None) -> int:
             (args.workdir / "checklist.json").write_text(json.dumps(result, indent=2))
             print(json.dumps(result, indent=2))
             return 0
+        if args.command == "record-episodes":
+            first = args.seed if args.first_seed is None else args.first_seed
+            seeds = list(range(first, first + args.episodes))
+            t0 = time.monotonic()
+            rows = rehearsal.record_episodes(args.task, seeds, args.split)
+            ok = sum(bool(r["success"]) for r in rows)
+            for r in rows:
+                print(
+                    f"seed {r['seed']}: {r['length']} steps, success {r['success']}, "
+                    f"milestones {r['milestones']}"
+                )
+            print(
+                f"{len(rows)} episodes in {time.monotonic() - t0:.0f} s, {ok} judged successful "
+                f"by the operator (strict end state); sim episodes in "
+                f"{args.workdir / 'sim_episodes.jsonl'}"
+            )
+            return 0 if all(r["rc"] == 0 for r in rows) else 1
         robot_args = [a for a in args.robot_args if a != "--"] or ["check"]
         before = None
         if robot_args[0] == "record":

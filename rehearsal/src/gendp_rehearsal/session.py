@@ -9,6 +9,7 @@ fakes: here the SAPIEN-backed ones) and the keyboard (the scripted operator's). 
 from __future__ import annotations
 
 import contextlib
+import json
 import signal
 from collections.abc import Iterator
 from pathlib import Path
@@ -78,3 +79,39 @@ class Rehearsal:
                 robot_cli._hardware = hw_then_script
             prompt = lambda arm, state: self.operator.prompt(arm, state)  # noqa: E731
             return robot_cli.main(["--config", str(self.config_path), *argv], prompt=prompt)
+
+    def record_episodes(
+        self, task: str, seeds: list[int], split: str | None = None, duration_s: float = 120.0
+    ) -> list[dict]:
+        """One ``gendp-robot record`` session per seed: the world reset to that episode, the
+        operator's ceremony, the expert recorded, ``s`` / ``f`` by the end state, ``q``.
+
+        The episodes go to the config's episode store (``source: teleop``); which sim
+        episode each one was is appended to ``sim_episodes.jsonl`` beside robot.yaml
+        (episode id, seed, split, instance, the operator's verdict, milestones).
+        """
+        from gendp_protocols.episodes import EpisodeStore
+
+        store_path = self.config().episode_store
+        out = []
+        for seed in seeds:
+            self.world.reset(seed, split)
+            before = {e.meta.get("episode_id") for e in EpisodeStore(store_path).episodes()}
+            argv = ["record", "--task", task, "--duration", str(duration_s)]
+            rc = self.robot(argv, before_run=lambda op: op.teleop(after="q"))
+            take = self.operator.take
+            new = [e for e in EpisodeStore(store_path, mode="r").episodes()]
+            new = [e for e in new if e.meta.get("episode_id") not in before]
+            row = {
+                "rc": rc,
+                "episode_id": new[0].meta["episode_id"] if new else None,
+                "length": new[0].length if new else 0,
+                "success": take.success,
+                "milestones": sorted(take.reached),
+                "operator_error": None if take.error is None else repr(take.error),
+                **self.world.meta(),
+            }
+            with open(self.workdir / "sim_episodes.jsonl", "a") as f:
+                f.write(json.dumps(row, default=str) + "\n")
+            out.append(row)
+        return out

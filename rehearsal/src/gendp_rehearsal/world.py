@@ -149,10 +149,31 @@ class SimWorld:
             gendp = bool(self.task.gendp_criterion())
         return {"strict": ok, "gendp_criterion": gendp}
 
+    def reset(self, seed: int, split: str | None = None) -> None:
+        """A new episode of the task (instance and initial poses from ``seed``), as a person
+        resets the table between takes: the arms are put back at the task's home pose.
+        Physics pauses meanwhile and simulated time starts again from 0. Call it between
+        ``gendp-robot`` sessions (drivers built afterwards read the new state)."""
+        running = self._thread is not None
+        self.stop()
+        with self.lock:
+            self.env.reset(seed, split or self.env.split)
+            self.task, self.cell, self.arms = self.env.task, self.env.cell, self.env.cell.arms
+            self._targets = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
+            self._state = [t.copy() for t in self._targets]
+            self.steps, self.sim_time, self.slipped_s = 0, 0.0, 0.0
+        if running:
+            self.start()
+
+    def meta(self) -> dict:
+        """The episode's sim description (task, instance, split, seed), JSON-able."""
+        return self.env.meta()
+
     # ------------------------------------------------------------ time
     def start(self) -> None:
         if self._thread is not None:
             return
+        self._stop.clear()
         self._wall0 = time.monotonic()
         self._thread = threading.Thread(target=self._run, name="sim-physics", daemon=True)
         self._thread.start()
