@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -65,6 +66,14 @@ class Rehearsal:
         pass the operator script to start there, e.g. ``lambda op: op.teleop()``."""
         from gendp_robot import cli as robot_cli
 
+        if argv and argv[0] == "calibrate":
+            # it would overwrite the workcell's true calibration.yaml with a failed one
+            print(
+                "gendp-rehearsal: `calibrate` is not rehearsed yet (no ChArUco board in the "
+                "SAPIEN scene); calibration.yaml holds the workcell's true camera poses",
+                file=sys.stderr,
+            )
+            return 2
         started = []
 
         def hw_then_script(args, cfg):
