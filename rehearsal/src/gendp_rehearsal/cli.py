@@ -1,6 +1,6 @@
 """``gendp-rehearsal``: ``gendp-robot``'s bring-up and commands on the simulated ALOHA.
 
-    gendp-rehearsal --workdir runs/rig checklist                 # check, grippers, record, stop
+    gendp-rehearsal --workdir runs/rig checklist                 # check, grippers, board, record, stop
     gendp-rehearsal --workdir runs/rig record-episodes --episodes 20   # seeds 0..19, teleop
     gendp-rehearsal --workdir runs/rig robot -- check --seconds 3
     gendp-rehearsal --workdir runs/rig robot -- record --task insert_pencil --duration 60
@@ -56,6 +56,12 @@ def checklist(rehearsal, task: str, seconds: float = 3.0) -> dict:
     step("check", ["check", "--seconds", str(seconds), "--json", str(check_json)])
     out["check"] = json.loads(check_json.read_text())["control_loop"]
     step("calibrate-grippers", ["calibrate-grippers", "--sample-s", "0.5"])
+    if rehearsal.world.env.width >= 320:
+        out["board_calibration"] = rehearsal.calibrate_cameras()
+        out["steps"]["calibrate (board)"] = {"seconds": round(time.monotonic() - t, 2)}
+        t = time.monotonic()
+    else:
+        out["board_calibration"] = "skipped: renders under 320 px wide are too small for it"
     cfg = RobotConfig.load(rehearsal.config_path)
     out["grippers"] = {
         a.name: {"puppet": a.puppet_gripper.model_dump(), "leader": a.leader_gripper.model_dump()}

@@ -66,11 +66,12 @@ class Rehearsal:
         pass the operator script to start there, e.g. ``lambda op: op.teleop()``."""
         from gendp_robot import cli as robot_cli
 
-        if argv and argv[0] == "calibrate":
-            # it would overwrite the workcell's true calibration.yaml with a failed one
+        if argv and argv[0] == "calibrate" and (self.world.board is None or "--out" not in argv):
+            # it would overwrite the workcell's true calibration.yaml (arm bases in the
+            # table frame) with board-frame cameras, or with nothing
             print(
-                "gendp-rehearsal: `calibrate` is not rehearsed yet (no ChArUco board in the "
-                "SAPIEN scene); calibration.yaml holds the workcell's true camera poses",
+                "gendp-rehearsal: `calibrate` needs a board in the scene and --out "
+                "(Rehearsal.calibrate_cameras does both); touch points are not rehearsed",
                 file=sys.stderr,
             )
             return 2
@@ -124,3 +125,46 @@ class Rehearsal:
                 f.write(json.dumps(row, default=str) + "\n")
             out.append(row)
         return out
+
+    def calibrate_cameras(self, corner_xy: tuple[float, float] = (-0.26, 0.15)) -> dict:
+        """``gendp-robot calibrate`` with a ChArUco board laid on the table (first corner at
+        ``corner_xy``), into ``calibration_board.yaml``; each camera's estimated pose
+        against the true one, in the board frame: position error (mm), rotation error
+        (degrees), reprojection RMS (px), corners. The board is taken away afterwards."""
+        import numpy as np
+        from gendp_robot.calibration import Calibration
+
+        from gendp_rehearsal.board import T_world_board_on_table, rehearsal_board
+
+        cfg_board = rehearsal_board()
+        board_json = self.workdir / "board.json"
+        board_json.write_text(cfg_board.model_dump_json())
+        T_world_board = T_world_board_on_table(corner_xy)
+        out = self.workdir / "calibration_board.yaml"
+        self.world.add_board(cfg_board, T_world_board)
+        try:
+            rc = self.robot(["calibrate", "--board", str(board_json), "--out", str(out)])
+        finally:
+            self.world.remove_board()
+        result: dict = {"rc": rc, "file": str(out), "cameras": {}}
+        if not out.exists():
+            return result
+        cal = Calibration.load(out)
+        for i, name in enumerate(self.world.camera_names):
+            if name not in cal.cameras:
+                result["cameras"][name] = None  # board not found
+                continue
+            est = np.asarray(cal.cameras[name].T_world_camera)  # world = board frame
+            _, T_world_camera = self.world.camera_truth(i)
+            true = np.linalg.inv(T_world_board) @ T_world_camera
+            R = est[:3, :3].T @ true[:3, :3]
+            angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+            result["cameras"][name] = {
+                "position_error_mm": float(np.linalg.norm(est[:3, 3] - true[:3, 3]) * 1e3),
+                "rotation_error_deg": angle,
+                "reprojection_rms_px": cal.cameras[name].reprojection_rms_px,
+                "corners": cal.cameras[name].corners,
+            }
+        with open(self.workdir / "calibration_board_errors.json", "w") as f:
+            json.dump(result, f, indent=2)
+        return result

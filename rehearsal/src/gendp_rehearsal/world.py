@@ -71,6 +71,7 @@ class SimWorld:
         self.slipped_s = 0.0
         self.renders = 0
         self.render_s = 0.0
+        self.board: tuple | None = None  # (BoardConfig, T_world_board, actor) while laid out
         self._wall0: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -135,6 +136,21 @@ class SimWorld:
             actor = b.build_static(name="fixed_box")
             actor.set_pose(sapien.Pose(list(center)))
 
+    def add_board(self, cfg, T_world_board: np.ndarray) -> None:
+        """Lay a ChArUco board (:mod:`gendp_rehearsal.board`) on the table at ``T_world_board``."""
+        from gendp_rehearsal.board import build_board
+
+        self.remove_board()
+        with self.lock:
+            actor = build_board(self.cell.scene, cfg, T_world_board)
+        self.board = (cfg, np.asarray(T_world_board, dtype=np.float64), actor)
+
+    def remove_board(self) -> None:
+        if self.board is not None:
+            with self.lock:
+                self.cell.scene.remove_entity(self.board[2])
+            self.board = None
+
     def judge_end_state(self, settle_s: float = 0.4) -> dict[str, bool]:
         """The task's checks on the running scene: ``settle_s`` of simulated time (the arms
         hold their last goals), the strict end-state check, ``settle_s`` more, the check
@@ -156,6 +172,7 @@ class SimWorld:
         ``gendp-robot`` sessions (drivers built afterwards read the new state)."""
         running = self._thread is not None
         self.stop()
+        self.board = None  # a new scene
         with self.lock:
             self.env.reset(seed, split or self.env.split)
             self.task, self.cell, self.arms = self.env.task, self.env.cell, self.env.cell.arms
