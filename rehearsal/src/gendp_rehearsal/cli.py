@@ -57,7 +57,7 @@ def checklist(rehearsal, task: str, seconds: float = 3.0) -> dict:
     out["check"] = json.loads(check_json.read_text())["control_loop"]
     step("calibrate-grippers", ["calibrate-grippers", "--sample-s", "0.5"])
     if rehearsal.world.env.width >= 320:
-        out["board_calibration"] = rehearsal.calibrate_cameras()
+        out["board_calibration"] = rehearsal.calibrate_cameras(touch_points=4)
         out["steps"]["calibrate (board)"] = {"seconds": round(time.monotonic() - t, 2)}
         t = time.monotonic()
     else:

@@ -15,6 +15,9 @@ puppets joint for joint; gripper openings through the leader's true limits). Aft
 expert the operator waits for the scene to settle, looks (the task's strict end-state
 check), presses ``s`` (success) or ``f`` (failed), then the ``after`` key (``x``: the safe
 stop; ``q``: quit).
+
+Touch points (:meth:`ScriptedOperator.touch`): the puppet's tip onto each board corner
+through the leader, lifting between corners as a person does.
 """
 
 from __future__ import annotations
@@ -134,6 +137,54 @@ class ScriptedOperator:
         (servo,) = self._servos(chain.port, [chain.ids[GRIPPER]])
         self._hand(servo).move(chain_ticks(chain, GRIPPER, rad), 0.3)
         time.sleep(0.3 + 0.4 / self.world.rtf)  # the fingers get there
+
+    # ------------------------------------------------------------ touch points
+    TOUCH_HOVER_M = 0.002  # the tip stops this far above the board (a light touch)
+
+    def touch(self, arm_name: str, k: int, point: np.ndarray, tip_offset_m: float) -> None:
+        """``calibrate --touch-points``' prompt: with the leader, put the puppet's tip on board
+        point ``point`` (the bridge's world = the board frame), gripper pointing down; return
+        once the mirrored puppet is there. The operator sees where the board lies."""
+        i = [a.name for a in self.config.arms].index(arm_name)
+        if self.world.board is None:
+            raise RuntimeError("operator: no board on the table to touch")
+        T_table_board = self.world.board[1]
+        p = T_table_board[:3, :3] @ np.asarray(point, float) + T_table_board[:3, 3]
+        arm = self.world.arms[i]
+        g = self.config.arms[i].leader_gripper
+        opening = float((self._leader_joints(i)[6] - g.closed_rad) / (g.open_rad - g.closed_rad))
+
+        def pose_at(xyz: np.ndarray) -> np.ndarray:
+            radial = xyz[:2] - arm.T_world_base[:2, 3]
+            h = np.append(radial / np.linalg.norm(radial), 0.0)
+            x_g = np.array([0.0, 0.0, -1.0])  # pointing down
+            T = np.eye(4)
+            T[:3, :3] = np.stack([x_g, np.cross(h, x_g), h], axis=1)
+            T[:3, 3] = xyz + np.array([0.0, 0.0, tip_offset_m + self.TOUCH_HOVER_M])
+            return T
+
+        # like a person: lift off the table, over the corner, down onto it
+        q_now = self._leader_joints(i)[:6]
+        here = (arm.T_world_base @ vx300s.forward_kinematics(q_now))[:3, 3]
+        here[2] = max(here[2], 0.0) - tip_offset_m
+        lift = np.array([0.0, 0.0, 0.08])
+        ok = True
+        seed = q_now
+        for target in (here + lift, p + lift, p):
+            T = pose_at(target)
+            q, good = vx300s.inverse_kinematics(arm.T_base_world @ T, seed)
+            ok = ok and good
+            seed = q
+            self._move_leader(i, q, opening, 1.0)
+            time.sleep(1.0 + 0.3 / self.world.rtf)
+        self.take.ik_failures += int(not ok)
+        time.sleep(0.8 / self.world.rtf)  # the puppet follows and settles
+        q_sim = self.world.joint_state(i)[:6]
+        tip = (arm.T_world_base @ vx300s.forward_kinematics(q_sim))[:3, 3]
+        self._say(
+            f"touch {k}: target {np.round(T[:3, 3], 3).tolist()} (ik {'ok' if ok else 'FAILED'}), "
+            f"puppet ee {np.round(tip, 3).tolist()}"
+        )
 
     # ------------------------------------------------------------ teleop
     def _wait(self, pred, timeout_s: float, what: str) -> None:

@@ -22,6 +22,9 @@ from gendp_rehearsal.operator import ScriptedOperator
 from gendp_rehearsal.rig import SimRig
 from gendp_rehearsal.world import SimWorld
 
+TOUCH_TIP_OFFSET_M = 0.0325
+"""The touching tip: the finger pads' ends, half a pad length (65 mm) beyond their middle."""
+
 
 class Rehearsal:
     """A :class:`SimWorld` running, its :class:`SimRig`, and the files of the rig in
@@ -71,7 +74,7 @@ class Rehearsal:
             # table frame) with board-frame cameras, or with nothing
             print(
                 "gendp-rehearsal: `calibrate` needs a board in the scene and --out "
-                "(Rehearsal.calibrate_cameras does both); touch points are not rehearsed",
+                "(Rehearsal.calibrate_cameras does both)",
                 file=sys.stderr,
             )
             return 2
@@ -87,7 +90,13 @@ class Rehearsal:
         with self._seams():
             if before_run is not None:
                 robot_cli._hardware = hw_then_script
-            prompt = lambda arm, state: self.operator.prompt(arm, state)  # noqa: E731
+            tip = float(argv[argv.index("--tip-offset-m") + 1]) if "--tip-offset-m" in argv else 0.0
+
+            def prompt(*a):  # calibrate-grippers: (arm, state); touch points: (name, k, point)
+                if len(a) == 2:
+                    return self.operator.prompt(*a)
+                return self.operator.touch(*a, tip_offset_m=tip)
+
             return robot_cli.main(["--config", str(self.config_path), *argv], prompt=prompt)
 
     def record_episodes(
@@ -126,11 +135,18 @@ class Rehearsal:
             out.append(row)
         return out
 
-    def calibrate_cameras(self, corner_xy: tuple[float, float] = (-0.26, 0.15)) -> dict:
+    def calibrate_cameras(
+        self,
+        corner_xy: tuple[float, float] = (-0.26, 0.15),
+        touch_points: int = 0,
+        tip_offset_m: float = TOUCH_TIP_OFFSET_M,
+    ) -> dict:
         """``gendp-robot calibrate`` with a ChArUco board laid on the table (first corner at
         ``corner_xy``), into ``calibration_board.yaml``; each camera's estimated pose
         against the true one, in the board frame: position error (mm), rotation error
-        (degrees), reprojection RMS (px), corners. The board is taken away afterwards."""
+        (degrees), reprojection RMS (px), corners. ``touch_points``: also each arm's base
+        from that many touched corners (``--touch-points``, the operator at the leaders),
+        against the true base. The board is taken away afterwards."""
         import numpy as np
         from gendp_robot.calibration import Calibration
 
@@ -143,7 +159,10 @@ class Rehearsal:
         out = self.workdir / "calibration_board.yaml"
         self.world.add_board(cfg_board, T_world_board)
         try:
-            rc = self.robot(["calibrate", "--board", str(board_json), "--out", str(out)])
+            argv = ["calibrate", "--board", str(board_json), "--out", str(out)]
+            if touch_points:
+                argv += ["--touch-points", str(touch_points), "--tip-offset-m", str(tip_offset_m)]
+            rc = self.robot(argv)
         finally:
             self.world.remove_board()
         result: dict = {"rc": rc, "file": str(out), "cameras": {}}
@@ -165,6 +184,18 @@ class Rehearsal:
                 "reprojection_rms_px": cal.cameras[name].reprojection_rms_px,
                 "corners": cal.cameras[name].corners,
             }
+        if touch_points:
+            result["arm_bases"] = {}
+            bases = self.world.arm_bases()
+            for i, name in enumerate(self.rig.arm_names):
+                est = np.asarray(cal.arm_bases[name])
+                true = np.linalg.inv(T_world_board) @ bases[i]
+                R = est[:3, :3].T @ true[:3, :3]
+                angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+                result["arm_bases"][name] = {
+                    "position_error_mm": float(np.linalg.norm(est[:3, 3] - true[:3, 3]) * 1e3),
+                    "rotation_error_deg": angle,
+                }
         with open(self.workdir / "calibration_board_errors.json", "w") as f:
             json.dump(result, f, indent=2)
         return result
