@@ -9,6 +9,7 @@ leaders. What the checklist cannot rehearse here is listed in rehearsal/README.m
 from __future__ import annotations
 
 import json
+import logging
 import re
 import time
 
@@ -21,8 +22,9 @@ from gendp_robot.config import SLEEP_POSE_RAD, RobotConfig
 pytestmark = pytest.mark.timeout(300)
 
 
-def test_bringup_checklist_on_the_simulated_rig(rehearsal, tmp_path, capsys) -> None:
+def test_bringup_checklist_on_the_simulated_rig(rehearsal, tmp_path, capsys, caplog) -> None:
     rig = rehearsal.rig
+    caplog.set_level(logging.INFO, logger="gendp_robot.teleop")
     t0 = time.monotonic()
 
     # 2-3. latency timer and servo set-up, read back from the servos
@@ -65,6 +67,11 @@ def test_bringup_checklist_on_the_simulated_rig(rehearsal, tmp_path, capsys) -> 
     take = rehearsal.operator.take
     assert take.error is None, take
     assert take.expert_steps > 100 and take.ik_failures == 0, take
+    # ALOHA's start: both to the start pose, leaders limp, following once the grippers close
+    said = [r.getMessage() for r in caplog.records if r.name == "gendp_robot.teleop"]
+    order = ["to the start pose", "close the leader grippers", "the puppets follow", "recording"]
+    at = [next(i for i, m in enumerate(said) if key in m) for key in order]
+    assert at == sorted(at), said
     out = capsys.readouterr().out
     assert re.search(r"finished \[\('aloha-sim-[\w-]+', (True|False)\)\], discarded 0", out), out
 

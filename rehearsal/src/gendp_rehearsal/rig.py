@@ -83,7 +83,15 @@ class SimRig:
             robot_id=robot_id,
             preset=self.preset,
             cameras=[
-                CameraConfig(name=n, serial=sim_serial(i), width=w, height=h, fps=fps)
+                CameraConfig(
+                    name=n,
+                    serial=sim_serial(i),
+                    width=w,
+                    height=h,
+                    fps=fps,
+                    # a frame period and a half of slack at a low rehearsal frame rate
+                    max_frame_age_s=max(0.25, 2.5 / fps),
+                )
                 for i, n in enumerate(self.world.camera_names)
             ],
             arms=[
