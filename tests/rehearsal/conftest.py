@@ -18,7 +18,9 @@ IMAGE = (48, 64)  # (height, width)
 FPS = 15
 
 
-def make_world(seed: int = 0) -> SimWorld:
+def make_world(seed: int = 0, render_process: bool = True) -> SimWorld:
+    """``render_process=False`` renders in this process (quicker to build; SAPIEN then holds
+    the GIL during each picture): for tests whose cameras do not run beside the loops."""
     return SimWorld(
         "insert_pencil",
         seed=seed,
@@ -26,6 +28,7 @@ def make_world(seed: int = 0) -> SimWorld:
         width=IMAGE[1],
         height=IMAGE[0],
         cameras=default_rig()[:2],
+        render_process=render_process,
     )
 
 

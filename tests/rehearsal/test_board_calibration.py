@@ -22,7 +22,15 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def test_calibrate_against_a_board_in_the_scene(tmp_path) -> None:
-    world = SimWorld("insert_pencil", seed=0, width=640, height=480, cameras=default_rig()[:2])
+    # rendered in this process: the cameras stop before the touch points' mirror loop runs
+    world = SimWorld(
+        "insert_pencil",
+        seed=0,
+        width=640,
+        height=480,
+        cameras=default_rig()[:2],
+        render_process=False,
+    )
     world.start()
     try:
         rehearsal = Rehearsal(world, tmp_path / "rig", fps=3)

@@ -32,7 +32,7 @@ pytestmark = pytest.mark.timeout(300)
 
 @pytest.fixture(scope="module")
 def rehearsal(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rehearsal]:
-    world = make_world(seed=2)
+    world = make_world(seed=2, render_process=False)  # no cameras here
     world.start()
     try:
         yield Rehearsal(world, Path(tmp_path_factory.mktemp("rig")), fps=FPS)

@@ -9,8 +9,10 @@ tracks ``rtf * (wall time since start)``. The drivers never touch the scene dire
   step with gravity compensation (the ViperX's servos hold the arm against gravity);
 - servos read the newest joint state (:meth:`SimWorld.joint_state`), a copy taken after
   every physics step;
-- cameras render one at a time (:meth:`SimWorld.render`): the scene lock is held only to
-  copy the poses into the render scene, so physics goes on while the picture is taken.
+- cameras render one at a time (:meth:`SimWorld.render`), by default in a child process
+  holding a copy of the scene (:mod:`gendp_rehearsal.render_process`): SAPIEN keeps the
+  GIL while it renders, which would stall the bridge's 50 Hz loop in this process. The
+  scene lock is held only to read the state the picture shows.
 
 When the machine cannot keep up (a render or a busy CPU holds physics back by more
 than ``max_lag_s``), simulated time slips instead of racing: the lag is dropped and
@@ -51,10 +53,16 @@ class SimWorld:
         cameras: list[CameraSpec] | None = None,
         rtf: float = 1.0,
         max_lag_s: float = 0.1,
+        render_process: bool = True,
     ) -> None:
         if rtf <= 0:
             raise ValueError(f"rtf: must be positive, got {rtf}")
         self.specs = list(cameras or default_rig())
+        self._renderer = None
+        if render_process:  # started first: it builds its copy of the scene meanwhile
+            from gendp_rehearsal.render_process import RenderProcess
+
+            self._renderer = RenderProcess(task, split, seed, width, height, self.specs)
         self.env = SimEnv(task, width, height, render=True, cameras=self.specs)
         self.env.reset(seed, split)
         self.task = self.env.task
@@ -95,12 +103,23 @@ class SimWorld:
 
     def render(self, camera: int) -> tuple[np.ndarray, np.ndarray]:
         """(color (H, W, 3) uint8 RGB, depth (H, W) uint16 mm) of one camera, now."""
+        if self._renderer is not None:
+            from gendp_rehearsal.render_process import scene_state
+
+            with self._render_lock:
+                t = time.perf_counter()
+                with self.lock:
+                    state = scene_state(self.env)
+                color, depth = self._renderer.render(camera, state)
+                self.render_s += time.perf_counter() - t
+                self.renders += 1
+            return color, depth
         cam = self.cell.rig.cameras[camera]
         with self._render_lock:
             t = time.perf_counter()
             with self.lock:  # the poses of this instant into the render scene
                 self.cell.scene.update_render()
-            # the picture itself is taken while physics goes on
+            # the picture itself is taken while physics goes on (SAPIEN keeps the GIL)
             cam.take_picture()
             rgba = cam.get_picture("Color")
             pos = cam.get_picture("Position")
@@ -127,14 +146,12 @@ class SimWorld:
         self, center: tuple[float, float, float], half_size: tuple[float, float, float]
     ) -> None:
         """Something fixed in the workcell (world frame, metres): the arm cannot push it."""
-        import sapien
+        from gendp_rehearsal.render_process import build_static_box
 
         with self.lock:
-            b = self.cell.scene.create_actor_builder()
-            b.add_box_collision(half_size=list(half_size))
-            b.add_box_visual(half_size=list(half_size))
-            actor = b.build_static(name="fixed_box")
-            actor.set_pose(sapien.Pose(list(center)))
+            build_static_box(self.cell.scene, center, half_size)
+        if self._renderer is not None:
+            self._renderer.add(f"box{time.monotonic_ns()}", "box", (center, half_size))
 
     def add_board(self, cfg, T_world_board: np.ndarray) -> None:
         """Lay a ChArUco board (:mod:`gendp_rehearsal.board`) on the table at ``T_world_board``."""
@@ -143,12 +160,16 @@ class SimWorld:
         self.remove_board()
         with self.lock:
             actor = build_board(self.cell.scene, cfg, T_world_board)
+        if self._renderer is not None:
+            self._renderer.add("board", "board", (cfg, np.asarray(T_world_board)))
         self.board = (cfg, np.asarray(T_world_board, dtype=np.float64), actor)
 
     def remove_board(self) -> None:
         if self.board is not None:
             with self.lock:
                 self.cell.scene.remove_entity(self.board[2])
+            if self._renderer is not None:
+                self._renderer.remove("board")
             self.board = None
 
     def judge_end_state(self, settle_s: float = 0.4) -> dict[str, bool]:
@@ -171,8 +192,10 @@ class SimWorld:
         Physics pauses meanwhile and simulated time starts again from 0. Call it between
         ``gendp-robot`` sessions (drivers built afterwards read the new state)."""
         running = self._thread is not None
-        self.stop()
+        self._stop_physics()
         self.board = None  # a new scene
+        if self._renderer is not None:
+            self._renderer.reset(seed, split or self.env.split)
         with self.lock:
             self.env.reset(seed, split or self.env.split)
             self.task, self.cell, self.arms = self.env.task, self.env.cell, self.env.cell.arms
@@ -190,16 +213,24 @@ class SimWorld:
     def start(self) -> None:
         if self._thread is not None:
             return
+        if self._renderer is not None:
+            self._renderer.wait_ready()
         self._stop.clear()
         self._wall0 = time.monotonic()
         self._thread = threading.Thread(target=self._run, name="sim-physics", daemon=True)
         self._thread.start()
 
-    def stop(self) -> None:
+    def _stop_physics(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+
+    def stop(self) -> None:
+        """Stop physics and the render process (the world is done)."""
+        self._stop_physics()
+        if self._renderer is not None:
+            self._renderer.close()
 
     def __enter__(self) -> SimWorld:
         self.start()
