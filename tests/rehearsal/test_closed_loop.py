@@ -144,7 +144,12 @@ def test_faults_in_the_loop_camera_unplugged_server_killed_then_safe_stop(
         # restarts the device once it is back, observations go on
         device = hw.fake_cameras.opened[cfg.cameras[1].serial]
         device.unplugged = True
+        # (the other camera may be late now and then on a loaded machine: wait until this
+        # one's newest frame is surely too old before counting)
+        too_old = cfg.cameras[1].max_frame_age_s + 0.2
+        assert wait_for(lambda: cams.captures[1].frame_age_s() > too_old, 20.0)
         assert wait_for(lambda: runner.executor.paused == "camera_stale", 20.0)
+        time.sleep(0.3)  # an observation assembled just before is published by now
         sent = runner.observations
         assert wait_for(
             lambda: runner.executor.refusals.snapshot().get("hold_camera_stale", 0) > 10, 20.0

@@ -4,8 +4,9 @@ The fake driver of :mod:`gendp_robot.fake.realsense` is reused: serials, device 
 sensor options read back, an own hardware clock per device (boot offset, drift), frames
 at the configured rate with exposure jitter and USB latency, a frame queue of one (a
 consumer that falls behind gets the newest frame), unplug by ``device.unplugged``. What
-changes: each frame is a SAPIEN render of the simulated scene at the moment it is taken,
-and the intrinsics are the simulated camera's.
+changes: each frame is a SAPIEN render of the simulated scene as it was at the frame's
+exposure instant (the world keeps the last second of states; the render process poses
+its copy from the one of that instant), and the intrinsics are the simulated camera's.
 """
 
 from __future__ import annotations
@@ -19,20 +20,26 @@ from gendp_rehearsal.world import SimWorld
 
 
 class SimCameraScene:
-    """The scene of one fake device: ``render(t_s)`` renders the world's camera now."""
+    """The scene of one fake device: ``render(t_s)`` renders the world's camera as the scene
+    was at that exposure instant (``t_s`` after the device started streaming)."""
 
     def __init__(self, world: SimWorld, camera: int) -> None:
         self.world, self.camera = world, camera
+        self.device: FakeRealSenseDevice | None = None
 
     def render(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        return self.world.render(self.camera)
+        t0 = None if self.device is None else self.device._t0_ns
+        at = None if t0 is None else t0 + round(t_s * 1e9)
+        return self.world.render(self.camera, at_ns=at)
 
 
 class SimRealSenseDevice(FakeRealSenseDevice):
     """A fake device whose frames and intrinsics are the simulated camera's."""
 
     def __init__(self, config: CameraConfig, world: SimWorld, camera: int, seed: int, **kw):
-        super().__init__(config, SimCameraScene(world, camera), seed, **kw)
+        scene = SimCameraScene(world, camera)
+        super().__init__(config, scene, seed, **kw)
+        scene.device = self
         self.world, self.camera = world, camera
 
     def intrinsics(self) -> Intrinsics:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 
 import numpy as np
 from gendp_sim.cameras import OPENGL_TO_OPENCV, CameraSpec, default_rig
@@ -80,6 +81,8 @@ class SimWorld:
         self.renders = 0
         self.render_s = 0.0
         self.board: tuple | None = None  # (BoardConfig, T_world_board, actor) while laid out
+        # (time.time_ns(), scene state) after each physics step, for pictures of an instant
+        self._history: deque[tuple[int, dict]] = deque(maxlen=round(1.0 / PHYSICS_DT))
         self._wall0: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -101,15 +104,21 @@ class SimWorld:
     def target(self, arm: int) -> np.ndarray:
         return self._targets[arm].copy()
 
-    def render(self, camera: int) -> tuple[np.ndarray, np.ndarray]:
-        """(color (H, W, 3) uint8 RGB, depth (H, W) uint16 mm) of one camera, now."""
+    def render(self, camera: int, at_ns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(color (H, W, 3) uint8 RGB, depth (H, W) uint16 mm) of one camera.
+
+        ``at_ns`` (``time.time_ns()`` clock): show the scene as it was then (the exposure
+        instant), from the states kept after each physics step for the last second; with
+        the render process only (in-process pictures show the scene now)."""
         if self._renderer is not None:
             from gendp_rehearsal.render_process import scene_state
 
             with self._render_lock:
                 t = time.perf_counter()
-                with self.lock:
-                    state = scene_state(self.env)
+                state = self._state_at(at_ns) if at_ns is not None else None
+                if state is None:
+                    with self.lock:
+                        state = scene_state(self.env)
                 color, depth = self._renderer.render(camera, state)
                 self.render_s += time.perf_counter() - t
                 self.renders += 1
@@ -196,6 +205,7 @@ class SimWorld:
         self.board = None  # a new scene
         if self._renderer is not None:
             self._renderer.reset(seed, split or self.env.split)
+        self._history.clear()
         with self.lock:
             self.env.reset(seed, split or self.env.split)
             self.task, self.cell, self.arms = self.env.task, self.env.cell, self.env.cell.arms
@@ -255,6 +265,19 @@ class SimWorld:
             time.sleep(min(0.002, max((t_s - self.sim_time) / self.rtf, 0.0005)))
         return True
 
+    def _state_at(self, t_ns: int) -> dict | None:
+        """The kept scene state of the last physics step at or before ``t_ns`` (None if
+        none is kept that old or none yet)."""
+        history = list(self._history)
+        if not history or t_ns < history[0][0]:
+            return None
+        best = history[0][1]
+        for when, state in history:
+            if when > t_ns:
+                break
+            best = state
+        return best
+
     def _step(self) -> None:
         with self.lock:
             for arm, target in zip(self.arms, self._targets):
@@ -262,6 +285,10 @@ class SimWorld:
                 arm.compensate_gravity()
             self.cell.scene.step()
             state = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
+            if self._renderer is not None:
+                from gendp_rehearsal.render_process import scene_state
+
+                self._history.append((time.time_ns(), scene_state(self.env)))
         self._state = state  # one assignment: readers see a whole snapshot
         self.steps += 1
         self.sim_time = self.steps * PHYSICS_DT
