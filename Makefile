@@ -7,8 +7,6 @@ export PYTHONUNBUFFERED := 1
 
 setup:
 	bash scripts/setup.sh
-	@# the rehearsal package (above both bridges, whose set-up installed its dependencies)
-	@$(PY) -c "import gendp_rehearsal" 2>/dev/null || $(PY) -m pip install -q --no-deps -e rehearsal
 
 lint: setup
 	$(PY) -m ruff check .

@@ -191,7 +191,10 @@ def train_backbone(
 ) -> Path:
     """Train the learned backbone on the store's part labels (collected with ``--labels``;
     a store collected without them gets labelled renders of the same train split), with
-    held-out metrics on unseen-split renders. Reused when it exists (``--fresh`` retrains)."""
+    held-out metrics on unseen-split renders. Reused when it exists (``--fresh`` retrains).
+    One torch thread: on a busy box two threads spin against the other work (measured
+    here: 7 steps/s with one thread beside another training, 0.7 steps/s with two
+    threads beside one test process)."""
     from gendp_protocols.episodes import EpisodeStore
 
     bdir = out / "backbone"
@@ -214,7 +217,7 @@ def train_backbone(
         source = ["--frames", str(frames)]
     run(
         [str(BIN / "gendp-fields"), "train-backbone", *source, "--eval-frames", str(unseen),
-         "--out", str(bdir), "--steps", str(args.backbone_steps)],
+         "--out", str(bdir), "--steps", str(args.backbone_steps), "--threads", "1"],
         "train backbone", timings, env,
     )  # fmt: skip
     return bdir
@@ -368,7 +371,11 @@ def main() -> int:
     out: Path = (args.out or ROOT / "reports" / "demo" / args.task).resolve()
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
+    # torch's OpenMP threads spin-wait by default; with anything else on the cores that
+    # costs more than it saves (measured here, a conv net's training step with one other
+    # busy process: 290 ms spinning, 159 ms passive, 165 ms on one thread)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     backbone, model, backbone_note = choose_backbone(args.backbone, args.backbone_id)
 

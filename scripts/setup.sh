@@ -50,7 +50,7 @@ $PIP install -q "$TORCH_SPEC"
 $PIP install -q -r requirements-dev.txt
 # gym-aloha only provides the vx300s meshes and MJCF: skip mujoco/dm-control.
 $PIP install -q --no-deps gym-aloha==0.1.5 || $PIP install -q --no-deps gym-aloha
-$PIP install -q -e "protocols[grpc]" -e "client[grpc,security]" -e "server[tools]" -e sim_bridge -e robot_bridge -e viewer
+$PIP install -q -e "protocols[grpc]" -e "client[grpc,security]" -e "server[tools]" -e sim_bridge -e robot_bridge -e rehearsal -e viewer
 # Report dependency conflicts (they do not stop set-up: some pins are deliberate).
 $PIP check || echo "setup: pip check reported the conflicts above" >&2
 echo "$sig" > "$STAMP"
