@@ -1,10 +1,11 @@
 {
   "base": "small",
   "num_steps": 3000,
-  "references": "/tmp/demo-snap2/out/insert_pencil/references",
+  "references": "references",
   "fields": {
     "backbone": {
-      "kind": "rgb"
+      "kind": "learned",
+      "model": "backbone"
     },
     "num_points": 512,
     "pixel_stride": 2,
@@ -44,7 +45,7 @@
   "batch_size": 64,
   "val_every": 400,
   "checkpoint_every": 1000,
-  "mixed_precision": "bf16",
+  "mixed_precision": "auto",
   "optim": {
     "lr": 0.001,
     "warmup_steps": 200
