@@ -54,7 +54,7 @@ def test_trained_briefly_it_separates_unseen_parts(tmp_path: Path) -> None:
     aucs = {k: r["auc"] for k, r in result["channels"].items()}
     print("unseen AUC", aucs, "eval", {k: ev[k] for k in ("miou", "mean_part_accuracy")})
     # better than chance on every channel (pooled over 2 episodes at 80x60 after 250
-    # steps: 0.82 pencil / 0.88 sharpener with margin 1.2, 0.68 / 0.99 with 0.5)
+    # steps: 0.70 pencil / 0.97 sharpener with margin 0.8, 0.82 / 0.88 with 1.2)
     assert all(a > 0.55 for a in aucs.values()) and np.mean(list(aucs.values())) > 0.7, aucs
 
 

@@ -135,10 +135,12 @@ class TrainSettings:
     lr: float = 3e-3
     objective: Literal["prototype", "contrastive", "both"] = "both"
     temperature: float = 0.1
-    margin: float = 1.2
-    """Non-match margin on unit descriptors: distance 1.2 is cosine 0.28. Measured on
-    insert_pencil (320x240, 1500 steps): 0.5 gave unseen AUC 0.996 / 0.998 but a channel
-    still 0.70 off its part; 1.2 gave 0.999 / 0.997 with 0.31 off it."""
+    margin: float = 0.8
+    """Non-match margin on unit descriptors (0.8 is cosine 0.68). Measured at 320x240, 1500
+    steps, unseen separation AUC pencil / sharpener / mug_handle / branch: margin 0.5 (Dense
+    Object Nets') 0.996 / 0.998 / 0.973 / 0.993; 0.8: 0.997 / 0.999 / 0.967 / 0.991; 1.2:
+    0.999 / 0.997 / 0.913 / 0.987 (more contrast, but the thin mug handle merges into the
+    body). docs/separation-report."""
     descriptor_dim: int = 16
     widths: tuple[int, int, int, int] = (8, 16, 32, 32)
     teacher_weight: float = 1.0
