@@ -182,8 +182,12 @@ class FakeServer:
             self.session.put(self.keys.errors(robot), encode(err))
         elif msg.episode_id == EPISODE_SEND_GARBAGE:
             self.session.put(self.keys.actions(robot), b"\x93not a chunk")
-        else:
-            self.session.put(self.keys.actions(robot), encode(self.chunk_for(msg)))
+        else:  # BLOCK like the real server's chunk publisher: DROP loses them under load
+            self.session.put(
+                self.keys.actions(robot),
+                encode(self.chunk_for(msg)),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
 
     def _on_infer(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""

@@ -327,7 +327,7 @@ def test_publish_from_many_threads(
         for t in threads:
             t.join()
         got = set()
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30  # generous: a loaded box delays, it must not lose
         while len(got) < 40 and time.monotonic() < deadline:
             try:
                 got.add(inbox.chunks.get(timeout=0.5).obs_seq)
