@@ -328,11 +328,13 @@ def test_publish_from_many_threads(
             t.join()
         got = set()
         deadline = time.monotonic() + 30  # generous: a loaded box delays, it must not lose
-        while len(got) < 40 and time.monotonic() < deadline:
+        # (a late chunk of the warm-up above can still arrive: it is not one of the 40)
+        while not got >= set(range(40)) and time.monotonic() < deadline:
             try:
                 got.add(inbox.chunks.get(timeout=0.5).obs_seq)
             except queue.Empty:
                 pass
-        assert got == set(range(40))
+        assert got - set(range(40)) <= set(range(10_000, 20_000)), got
+        assert got >= set(range(40)), sorted(set(range(40)) - got)
         assert c.latest_chunk().obs_seq in got
     server.close()

@@ -81,10 +81,12 @@ def test_health_follows_state_killed_server_leaves_restart_comes_back(
     assert wait_for(lambda: events[-1] == ("phoenix", False), 10), events
     assert not client.server_alive
 
-    # the restart warms up (2 iterations): the probe must say NOT_SERVING until ready
+    # the restart warms up: the probe must say NOT_SERVING until ready. 40 warm-up
+    # iterations, so the warming phase outlasts a few of the watcher's polls however
+    # loaded the box (with the default 2 it was missed once with both cores busy)
     watcher = HealthWatcher(target)
     second = server_factory(grpc_checkpoint, port, server_id="phoenix", extra_args=args,
-                            wait=False)  # fmt: skip
+                            wait=False, env={"GENDP_SERVER_WARMUP_ITERATIONS": "40"})  # fmt: skip
     second.wait_ready()
     assert wait_for(lambda: events[-1] == ("phoenix", True), 10), events
     assert wait_for(lambda: watcher.seen and watcher.seen[-1] == ("SERVING", "ready"), 5)
