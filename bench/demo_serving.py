@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
-from serve import free_port  # noqa: E402
+from serve import free_port, stats  # noqa: E402
 
 TARGET_MS = {"p50": 60.0, "p90": 80.0}
 
@@ -88,13 +88,10 @@ def restamp(obs, robot_id: str, seq: int):
 
 
 def summary(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values)
-    return {
-        "n": int(a.size),
-        "median_ms": float(np.median(a)),
-        "p90_ms": float(np.percentile(a, 90)),
-        "p99_ms": float(np.percentile(a, 99)),
-    }
+    """n, median, p90, p99 (ms) of one configuration's latencies (serve.py's stats)."""
+    row = stats(values, 1.0, 0)
+    row.pop("chunks_per_s")
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:

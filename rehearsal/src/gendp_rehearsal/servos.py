@@ -30,8 +30,8 @@ from gendp_robot.fake.dynamixel import (
     _POSITION_MODES,
     FakeDynamixelNetwork,
     SimulatedServo,
-    vx300s_chain,
 )
+from gendp_robot.hardware import fake_chain_servos
 
 from gendp_rehearsal.world import SimWorld
 
@@ -184,16 +184,7 @@ def leader_chain(chain: ServoChain, q: np.ndarray, true_gripper: GripperMapping)
     """A leader's fake servos (no simulated arm) resting at joints ``q`` (6,) with the
     gripper half open (its true limits)."""
     rad = np.append(np.asarray(q, float), 0.5 * (true_gripper.open_rad + true_gripper.closed_rad))
-    servo_rad = (rad - np.asarray(chain.offsets_rad)) / np.asarray(chain.signs)
-    ticks = (ct.rad_to_ticks(servo_rad) - np.asarray(chain.homing_offsets)).astype(float)
-    return vx300s_chain(
-        chain.ids,
-        ticks.tolist(),
-        leader=True,
-        shadows=chain.shadows,
-        drive_modes=chain.drive_modes,
-        shadow_drive_modes=chain.shadow_drive_modes,
-    )
+    return fake_chain_servos(chain, rad, leader=True)
 
 
 def sim_network_for(

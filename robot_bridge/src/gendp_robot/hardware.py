@@ -97,18 +97,24 @@ def fake_network_for(config: RobotConfig, **chain_kw: float) -> FakeDynamixelNet
             rad = np.append(
                 FAKE_START_RAD, gripper.closed_rad + 0.5 * (gripper.open_rad - gripper.closed_rad)
             )
-            servo_rad = (rad - np.asarray(chain.offsets_rad)) / np.asarray(chain.signs)
-            ticks = (ct.rad_to_ticks(servo_rad) - np.asarray(chain.homing_offsets)).astype(float)
-            servos = vx300s_chain(
-                chain.ids,
-                ticks.tolist(),
-                leader=leader,
-                shadows=chain.shadows,
-                drive_modes=chain.drive_modes,
-                shadow_drive_modes=chain.shadow_drive_modes,
-            )
-            net.add_chain(chain.port, servos, **chain_kw)
+            net.add_chain(chain.port, fake_chain_servos(chain, rad, leader), **chain_kw)
     return net
+
+
+def fake_chain_servos(chain, rad: np.ndarray, leader: bool) -> list:
+    """The fake servos of one configured chain resting at joint angles ``rad`` (6 joints +
+    gripper, the chain's own convention: offsets, signs and homing offsets undone), its
+    shadows mounted for the configured drive modes."""
+    servo_rad = (np.asarray(rad, float) - np.asarray(chain.offsets_rad)) / np.asarray(chain.signs)
+    ticks = (ct.rad_to_ticks(servo_rad) - np.asarray(chain.homing_offsets)).astype(float)
+    return vx300s_chain(
+        chain.ids,
+        ticks.tolist(),
+        leader=leader,
+        shadows=chain.shadows,
+        drive_modes=chain.drive_modes,
+        shadow_drive_modes=chain.shadow_drive_modes,
+    )
 
 
 def fake_hardware(
