@@ -138,6 +138,27 @@ def test_served_by_the_policy_service(net_dir: Path, small_obs, tmp_path: Path) 
     assert frames[0].policy_input.shape == (128, 3 + 2)
     actions = pipe.predict([frames])
     assert np.isfinite(actions).all()
+    # a backbone named relative to the working directory is bundled too
+    import os
+
+    cwd = os.getcwd()
+    os.chdir(net_dir.parent)
+    try:
+        rel = FieldsConfig(
+            num_points=128, backbone=BackboneConfig(kind="learned", model=net_dir.name)
+        )
+        ckpt2 = create_random_checkpoint(
+            tmp_path / "ckpt2", cameras=[c.name for c in small_obs.cameras],
+            image_size=(120, 160), num_points=128, fields=rel, references=refs,
+        )  # fmt: skip
+    finally:
+        os.chdir(cwd)
+    assert json.loads((ckpt2 / "config.json").read_text())["fields"]["backbone"]["model"] == (
+        "backbone"
+    )
+    assert CheckpointPipeline.load(ckpt2, device="cpu").fields.backbone.descriptor_space == (
+        bb.descriptor_space
+    )
     # a checkpoint whose bundled backbone is gone says which file is missing
     (moved / "backbone" / "descriptor.safetensors").unlink()
     with pytest.raises(BackboneUnavailable, match="backbone/descriptor.safetensors"):

@@ -215,9 +215,13 @@ def _bundle_learned_backbone(fields: dict[str, Any] | None, out: Path) -> dict[s
     from gendp_server.fields.descriptor_net import META_FILE, WEIGHTS_FILE
 
     src = learned_weights_dir(backbone["model"])
-    if not src.is_absolute() or src.resolve() == (out / LEARNED_BACKBONE_DIR).resolve():
-        return fields  # already relative to a checkpoint (re-saving one)
     dst = out / LEARNED_BACKBONE_DIR
+    if not src.is_absolute():
+        if (out / src / WEIGHTS_FILE).is_file():
+            return fields  # already relative to this checkpoint (re-saving one)
+        src = src.resolve()  # relative to the working directory, as the config was written
+    if src == dst.resolve():
+        return {**fields, "backbone": {**backbone, "model": LEARNED_BACKBONE_DIR}}
     dst.mkdir(parents=True, exist_ok=True)
     for name in (WEIGHTS_FILE, META_FILE):
         if not (src / name).is_file():
