@@ -112,9 +112,10 @@ class LabelledFrames:
             digest.update(f"{info.episode_id}:{ts};".encode())
             if not ts:
                 continue
-            for cam in info.cameras:  # one read per camera and episode, then the frames
-                color.extend(store.read_camera(info.index, cam)["color"][ts])
-                labels.extend(store.read_labels(info.index, cam)[ts])
+            for cam in info.cameras:  # images are stored one frame per chunk: read only these
+                for t in ts:
+                    color.append(store.read_camera(info.index, cam, t, t + 1)["color"][0])
+                    labels.append(store.read_labels(info.index, cam, t, t + 1)[0])
         return cls(
             color=np.ascontiguousarray(np.stack(color), dtype=np.uint8),
             labels=np.ascontiguousarray(np.stack(labels), dtype=np.uint8),
