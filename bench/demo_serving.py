@@ -7,7 +7,8 @@ The frames are what the demo's robot sends: an expert episode of the task's trai
 rendered in SAPIEN at the checkpoint's image size (4 cameras), every 2nd control step.
 For each configuration ``BACKEND-THREADS`` (``--policy-backend`` of ``gendp-server serve``:
 ``auto``, the shipped default, which serves the policy in ONNX Runtime where the export
-matches torch, or ``torch``, the previous default; ``--torch-threads``) one server runs
+matches torch, or ``torch``, the previous default; ``--torch-threads``, or ``default`` for
+torch's own count) one server runs
 on its own loopback port with the checkpoint (its own backbone: the learned one of the
 demo). Every round sends the next frame to every server in turn (the order rotating each
 round, so a busy machine slows every row alike) through ``PolicyClient.infer`` (the
@@ -67,8 +68,8 @@ def start(ckpt: Path, port: int, backend: str, threads: int, log: Path) -> subpr
         sys.executable, "-m", "gendp_server.cli", "serve", "--checkpoint", str(ckpt),
         "--server-id", f"bench-{backend}-{threads}", "--listen", f"tcp/127.0.0.1:{port}",
         "--no-metrics", "--no-grpc", "--log-level", "WARNING", "--policy-backend", backend,
-        "--torch-threads", str(threads), "--max-obs-age-s", "30",
-    ]  # fmt: skip
+        "--max-obs-age-s", "30",
+    ] + (["--torch-threads", str(threads)] if threads else [])  # fmt: skip
     return subprocess.Popen(
         args, stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True
     )
@@ -101,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=40, help="distinct rendered frames")
     p.add_argument("--rounds", type=int, default=40, help="measured rounds (>= 30)")
     p.add_argument("--warmup", type=int, default=4)
-    p.add_argument("--configs", nargs="+", default=["auto-1", "torch-1", "auto-2", "torch-2"])
+    p.add_argument(
+        "--configs", nargs="+", default=["auto-default", "torch-default", "auto-1", "torch-1"]
+    )
     p.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "demo_serving.json")
     args = p.parse_args(argv)
 
@@ -114,12 +117,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"rendering {args.frames} frames of {args.task} at {hw[1]}x{hw[0]} ...", flush=True)
     frames = render_frames(args.task, hw, args.frames)
     tmp = Path(tempfile.mkdtemp(prefix="bench_demo_serving_"))
-    configs = [(c.split("-")[0], int(c.split("-")[1])) for c in args.configs]
+    configs = [
+        (b, 0 if t == "default" else int(t)) for b, t in (c.split("-") for c in args.configs)
+    ]
     servers, clients, rows = {}, {}, {}
     load_before = os.getloadavg()
     try:
         for backend, threads in configs:
-            name = f"{backend}-{threads}"
+            name = f"{backend}-{threads or 'default'}"
             port = free_port()
             servers[name] = (
                 start(args.checkpoint, port, backend, threads, tmp / f"{name}.log"),

@@ -129,7 +129,7 @@ def test_fpsample_path_on_clouds_smaller_than_its_buckets() -> None:
 
 @pytest.mark.parametrize("seed", range(4))
 def test_robot_mask_equals_brute_force(seed: int) -> None:
-    """The per-cell grouping is exact: same mask as comparing every pair of points."""
+    """The k-d tree query is exact: same mask as comparing every pair of points (float64)."""
     rng = np.random.default_rng(seed)
     q = np.concatenate([rng.uniform(-0.8, 0.8, 6), [rng.uniform(0, 1)]])
     proprio = Proprio(joint_pos=q, T_world_base=np.eye(4)[None])
@@ -140,7 +140,12 @@ def test_robot_mask_equals_brute_force(seed: int) -> None:
             robot + rng.normal(0, 0.015, robot.shape),  # many points right at the threshold
         ]
     ).astype(np.float32)
-    brute = torch.cdist(torch.from_numpy(cloud), torch.from_numpy(robot)).min(1).values <= 0.02
-    for cell in (0.03, 0.12, 10.0):
-        got = robot_points.robot_points_mask(cloud, robot, 0.02, cell_m=cell)
-        assert np.array_equal(got, brute.numpy()), cell
+    c64, r64 = cloud.astype(np.float64), robot.astype(np.float64)
+    d2 = (c64**2).sum(1)[:, None] - 2 * c64 @ r64.T + (r64**2).sum(1)[None]
+    brute = np.sqrt(np.maximum(d2, 0)).min(1) <= 0.02
+    # the exact nearest distance where the expansion above is too close to call
+    close = np.flatnonzero(np.abs(np.sqrt(np.maximum(d2, 0)).min(1) - 0.02) < 1e-6)
+    for i in close:
+        brute[i] = np.linalg.norm(r64 - c64[i], axis=1).min() <= 0.02
+    got = robot_points.robot_points_mask(cloud, robot, 0.02)
+    assert np.array_equal(got, brute)

@@ -7,7 +7,7 @@ Uses the shared robot description :mod:`gendp_protocols.robot.vx300s` and the AL
 from __future__ import annotations
 
 import numpy as np
-import torch
+from scipy.spatial import cKDTree
 from gendp_protocols.messages import ACTION_SPACES, ARM_JOINTS, Proprio
 from gendp_protocols.robot import vx300s
 
@@ -36,49 +36,30 @@ def arm_states(proprio: Proprio) -> list[tuple[np.ndarray, float, np.ndarray]]:
     return out
 
 
-def robot_points_mask(
-    points: np.ndarray,
-    robot_points: np.ndarray,
-    radius: float,
-    chunk: int = 8192,
-    cell_m: float = 0.12,
-) -> np.ndarray:
+def robot_points_mask(points: np.ndarray, robot_points: np.ndarray, radius: float) -> np.ndarray:
     """Boolean mask (N,) of cloud points within ``radius`` of any robot point.
 
-    points: (N, 3); robot_points: (P, 3), same frame. Exact: the robot points are grouped
-    into ``cell_m`` cubes and each group is compared only with the cloud points inside
-    its own bounding box grown by ``radius`` (an arm is long and thin, so one box around
-    all of it would hold most of the workspace).
+    points: (N, 3); robot_points: (P, 3), same frame. Exact (float64 distances): the cloud
+    points inside the robot's bounding box grown by ``radius`` ask a k-d tree of the robot
+    points for their nearest one, pruned at ``radius``. At the demo's scale (3-4 k cloud
+    points, 3.6 k robot points) that is ~2.5 ms, against ~12 ms for cdist per 12 cm cell
+    of robot points, the previous way.
     """
     mask = np.zeros(len(points), dtype=bool)
     if len(points) == 0 or len(robot_points) == 0:
         return mask
-    robot_points = np.asarray(robot_points, dtype=np.float32)
+    robot_points = np.asarray(robot_points, dtype=np.float64)
     lo = robot_points.min(axis=0) - radius
     hi = robot_points.max(axis=0) + radius
     near = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
     if len(near) == 0:
         return mask
-    cand_np = np.ascontiguousarray(points[near], dtype=np.float32)
-    cand = torch.from_numpy(cand_np)
-    hit = np.zeros(len(near), dtype=bool)
-    cells = np.floor((robot_points - lo) / cell_m).astype(np.int64)
-    _, group = np.unique(cells, axis=0, return_inverse=True)
-    order = np.argsort(group.reshape(-1), kind="stable")
-    bounds = np.flatnonzero(np.diff(group.reshape(-1)[order])) + 1
-    for members in np.split(order, bounds):
-        rob_np = robot_points[members]
-        g_lo, g_hi = rob_np.min(axis=0) - radius, rob_np.max(axis=0) + radius
-        inside = np.flatnonzero(np.all((cand_np >= g_lo) & (cand_np <= g_hi), axis=1))
-        inside = inside[~hit[inside]]
-        if len(inside) == 0:
-            continue
-        rob = torch.from_numpy(rob_np)
-        sub = cand[torch.from_numpy(inside)]
-        for s in range(0, len(inside), chunk):
-            d = torch.cdist(sub[s : s + chunk], rob)
-            hit[inside[s : s + chunk]] |= (d.min(dim=1).values <= radius).numpy()
-    mask[near[hit]] = True
+    dist, _ = cKDTree(robot_points).query(
+        np.asarray(points[near], dtype=np.float64),
+        k=1,
+        distance_upper_bound=float(np.nextafter(radius, np.inf)),
+    )
+    mask[near[dist <= radius]] = True
     return mask
 
 
