@@ -199,7 +199,10 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
         "chunk in hand, measured by the bridge (includes the delay). Success: "
         "strict end-state check; GenDP: the paper's criterion at any step; both with "
         "Wilson 95% intervals. Prefix steps: chunk steps the server froze to the committed "
-        "prefix (rtc, inpaint).",
+        "prefix (rtc, inpaint). Async cells ask for chunks on the request cadence "
+        "(`gendp_client.ChunkRequests`: a request when the plan in hand is half used or "
+        "would run out within the delay estimate, one in flight, the history frame before "
+        "it; other frames are not rendered).",
         "",
         "| mode | delay ms | strict | GenDP criterion | latency p50 / p90 ms | delay est. ms "
         "| prefix steps (chunks) | sustained RTF |",

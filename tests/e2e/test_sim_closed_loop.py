@@ -95,7 +95,8 @@ def test_async_episode_runs_on_while_the_server_infers(
 ) -> None:
     """Asynchronous eval against a real server: the sim does not wait (its first steps
     hold, no chunk yet), frames are rendered only when due, chunks go through the
-    ActionScheduler on the simulated clock and steer the arm into the policy's box."""
+    ActionScheduler on the simulated clock and steer the arm into the policy's box; the request
+    cadence (ChunkRequests) renders and sends only the frames it needs."""
     from gendp_sim.rollout import run_async_policy_rollout
     from gendp_sim.scene import CONTROL_DT
 
@@ -117,7 +118,10 @@ def test_async_episode_runs_on_while_the_server_infers(
             client.close()
     obs_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
     assert result.steps == 60 and not result.ended_early
-    assert stats.observations == -(-60 // obs_steps)  # one frame per obs interval, no more
+    uses = stats.frame_uses  # the request cadence decided on each due frame, one per interval
+    assert sum(uses.values()) == -(-60 // obs_steps)
+    assert stats.observations == uses.get("request", 0) + uses.get("history", 0)
+    assert uses.get("skip", 0) > 0  # a chunk plans ahead: not every frame is rendered or asked
     assert result.holds >= 1  # step 0 ran before any chunk could arrive
     assert result.chunks >= 2 and result.holds < result.steps
     assert len(stats.latency_ms) == result.chunks and min(stats.latency_ms) > 0

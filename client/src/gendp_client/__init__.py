@@ -8,7 +8,7 @@ from gendp_client.policy_client import (
     ServerError,
     check_compatible,
 )
-from gendp_client.scheduling import ActionScheduler, IncompatibleChunk
+from gendp_client.scheduling import ActionScheduler, ChunkRequests, IncompatibleChunk
 from gendp_client.session import (
     DEFAULT_PORT,
     SessionConfig,
@@ -21,6 +21,7 @@ __all__ = [
     "DEFAULT_PORT",
     "INCOMPATIBLE_SERVER",
     "ActionScheduler",
+    "ChunkRequests",
     "IncompatibleChunk",
     "IncompatibleServer",
     "NoServer",

@@ -324,6 +324,15 @@ class ActionScheduler:
                 delay_ms=delay_s * 1e3,
             )
 
+    def planned_until_ns(self) -> int | None:
+        """Time of the last action any scheduled chunk (or the committed prefix) gives, the
+        end of what :meth:`action_at` can execute without a new chunk (None: nothing)."""
+        with self._lock:
+            ends = [s.end_ns for s in self._chunks]
+            if self._committed is not None:
+                ends.append(self._committed.end_ns)
+            return max(ends) if ends else None
+
     @property
     def committed_until_ns(self) -> int | None:
         """Time of the last committed prefix action still to execute (None: none)."""
@@ -360,6 +369,100 @@ class ActionScheduler:
                 for k, v in self.counters.items()
                 if k.startswith("held_")
             }
+
+
+FrameUse = Literal["request", "history", "skip"]
+
+
+class ChunkRequests:
+    """When a streaming bridge asks for its next chunk, and which frames it sends only as
+    history: the request cadence of asynchronous execution.
+
+    A bridge that asks with every frame makes the server run a forward per frame (12.5 a
+    second at ``obs_interval_s`` = 0.08) while each chunk plans ``action_horizon`` steps
+    ahead, and a bridge that renders its cameras (the simulator) renders every frame. Like
+    LeRobot's async inference (a new chunk when the action queue falls below a fraction of
+    the chunk), a frame at time ``t`` is a **request** when no request is in flight and the
+    plan left after ``t`` (:meth:`ActionScheduler.planned_until_ns`) is at most
+    ``lead_s = max(threshold * chunk_span_s, delay_s + obs_interval_s)``: the chunk in hand
+    is ``threshold`` used up, or a new one would arrive too late otherwise. The
+    ``obs_horizon - 1`` frames before a request are **history** (sent ``history_only``: the
+    server keeps them for the observation horizon and runs no forward); every other frame is
+    **skip** (neither captured for the server nor sent). A request is in flight from when
+    it is sent until a chunk answering it (or a later frame) arrives, or ``timeout_s``
+    passes (a lost frame or chunk must not stop the requests).
+
+    All times on the scheduler's clock (a simulation passes its simulated time).
+    """
+
+    def __init__(
+        self,
+        obs_interval_s: float,
+        obs_horizon: int,
+        chunk_span_s: float,
+        threshold: float = 0.5,
+        timeout_s: float = 1.0,
+    ) -> None:
+        if obs_interval_s <= 0 or obs_horizon < 1 or chunk_span_s < 0:
+            raise ValueError(
+                "ChunkRequests: obs_interval_s > 0, obs_horizon >= 1, chunk_span_s >= 0"
+            )
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"ChunkRequests: threshold {threshold} must be in [0, 1]")
+        if timeout_s <= 0:
+            raise ValueError(f"ChunkRequests: timeout_s {timeout_s} must be positive")
+        self.interval_ns = round(obs_interval_s * 1e9)
+        self.obs_horizon = obs_horizon
+        self.chunk_span_s = chunk_span_s
+        self.threshold = threshold
+        self.timeout_ns = round(timeout_s * 1e9)
+        self._lock = threading.Lock()
+        self._in_flight_ns: int | None = None
+        self.counts: Counter[str] = Counter()
+
+    @classmethod
+    def for_server(cls, info: ServerInfo, **kwargs: float) -> ChunkRequests:
+        """The cadence for a server's observation horizon, interval and executed span."""
+        span = max(0, info.action_horizon - 1) * info.dt
+        return cls(info.obs_interval_s, info.obs_horizon, span, **kwargs)  # type: ignore[arg-type]
+
+    def lead_s(self, delay_s: float) -> float:
+        return max(self.threshold * self.chunk_span_s, delay_s + self.interval_ns * 1e-9)
+
+    def _due(self, t_ns: int, planned_until: int | None, delay_s: float) -> bool:
+        if self._in_flight_ns is not None and t_ns - self._in_flight_ns < self.timeout_ns:
+            return False
+        left_s = 0.0 if planned_until is None else max(0, planned_until - t_ns) * 1e-9
+        return left_s <= self.lead_s(delay_s) + 1e-9
+
+    def use(self, t_ns: int, scheduler: ActionScheduler, delay_s: float) -> FrameUse:
+        """What the frame at ``t_ns`` is for: ``request``, ``history`` or ``skip``. A
+        ``request`` counts as sent (in flight) from ``t_ns``."""
+        planned = scheduler.planned_until_ns()
+        with self._lock:
+            if self._due(t_ns, planned, delay_s):
+                self._in_flight_ns = t_ns
+                use: FrameUse = "request"
+            elif any(
+                self._due(t_ns + k * self.interval_ns, planned, delay_s)
+                for k in range(1, self.obs_horizon)
+            ):
+                use = "history"
+            else:
+                use = "skip"
+            self.counts[use] += 1
+            return use
+
+    def answered(self, obs_capture_time_ns: int) -> None:
+        """A chunk answering the frame captured at ``obs_capture_time_ns`` arrived (same
+        clock as :meth:`use`'s ``t_ns``): the request in flight, if that old, is done."""
+        with self._lock:
+            if self._in_flight_ns is not None and obs_capture_time_ns >= self._in_flight_ns:
+                self._in_flight_ns = None
+
+    def reset(self) -> None:
+        with self._lock:
+            self._in_flight_ns = None
 
 
 def prefixed_observation(

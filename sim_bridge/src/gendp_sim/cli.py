@@ -53,6 +53,14 @@ def _server_args(p: argparse.ArgumentParser) -> None:
         help="sync: control steps (40 ms) between requests (default: the chunk's span; "
         "fewer overlap the chunks, which ensemble then averages)",
     )
+    p.add_argument(
+        "--requests",
+        default="cadence",
+        choices=["cadence", "every"],
+        help="async: ask for a chunk when the plan in hand runs low and none is in flight, "
+        "rendering only those frames and the history frames before them (cadence, "
+        "gendp_client.ChunkRequests), or with every frame (every: a forward per frame)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes (default: task's)")
     p.add_argument(
         "--mode",
@@ -217,7 +225,7 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                 if args.mode == "async":
                     r, stats = run_async_policy_rollout(
                         env, client, s, args.split, args.real_time_factor, args.execution,
-                        args.expiry, every, args.max_steps,
+                        args.expiry, every, args.max_steps, args.requests,
                     )  # fmt: skip
                     args.async_stats.append(stats)
                     line = {**_episode_line(r), "mode": "async", **stats.summary()}

@@ -292,6 +292,10 @@ PREFIX_MODES = ("rtc", "inpaint")
 """The execution modes that send the committed prefix."""
 
 
+REQUEST_MODES = ("cadence", "every")
+"""How an asynchronous rollout asks for chunks (see :func:`run_async_policy_rollout`)."""
+
+
 def scheduler_mode_of(execution: str) -> str:
     """The :class:`ActionScheduler` mode of an execution mode (:data:`EXECUTION_MODES`)."""
     if execution not in EXECUTION_MODES:
@@ -340,6 +344,10 @@ class AsyncStats:
     """The server's ``prefix_mode`` (its info) during the episode."""
     inject_delay_ms: float = 0.0
     """The server's injected delay (its info; experiments)."""
+    requests: str = "cadence"
+    """``cadence`` (:class:`~gendp_client.scheduling.ChunkRequests`) or ``every`` frame."""
+    frame_uses: dict[str, int] = field(default_factory=dict)
+    """How many due frames were requests, history frames, and skipped (not rendered)."""
 
     def summary(self) -> dict:
         """This episode's figures for its log line: mode, latency p50/p90, delay estimate,
@@ -357,6 +365,8 @@ class AsyncStats:
             "server_prefix_mode": self.server_prefix_mode,
             "inject_delay_ms": self.inject_delay_ms,
             "late_steps": self.late_steps,
+            "requests": self.requests,
+            "frame_uses": dict(self.frame_uses),
         }
 
 
@@ -370,12 +380,17 @@ def run_async_policy_rollout(
     expiry_s: float | None = 1.0,
     record_every: int = 0,
     max_steps: int | None = None,
+    requests: str = "cadence",
 ) -> tuple[RolloutResult, AsyncStats]:
     """One episode where the world does not wait for the server.
 
     Control step k is simulated when wall time reaches ``t0 + k * CONTROL_DT /
-    real_time_factor``; an observation is rendered and published only when one is due
-    (every ``info.obs_interval_s`` of simulated time) and the bridge goes on at once.
+    real_time_factor``. Every ``info.obs_interval_s`` of simulated time a frame is due;
+    with ``requests="cadence"`` (:class:`~gendp_client.scheduling.ChunkRequests`) it is
+    rendered and published as a request only when the plan in hand runs low and no
+    request is in flight, as ``history_only`` when the observation horizon needs it before
+    a request, and not rendered otherwise; ``"every"`` renders and requests with every due
+    frame (a forward per frame). Either way the bridge goes on at once.
     Chunks arrive on zenoh's thread (``client.on_chunk``) and go into an
     :class:`ActionScheduler` exactly as on the ALOHA bridge (mode, ``expiry_s``,
     holds). The scheduler runs on the simulated clock: a chunk answering the frame
@@ -389,19 +404,22 @@ def run_async_policy_rollout(
     wall-clock delay scaled by ``real_time_factor``) and need a server whose info says
     that ``prefix_mode`` (ValueError otherwise, before the episode starts).
     """
-    from gendp_client.scheduling import ActionScheduler, IncompatibleChunk
+    from gendp_client.scheduling import ActionScheduler, ChunkRequests, IncompatibleChunk
 
     info = client.info
     if info is None:
         raise RuntimeError("run_async_policy_rollout: connect the PolicyClient first")
     if real_time_factor <= 0:
         raise ValueError(f"real_time_factor: {real_time_factor} must be positive")
+    if requests not in REQUEST_MODES:
+        raise ValueError(f"requests: {requests!r} is not one of {', '.join(REQUEST_MODES)}")
     check_prefix_mode(info, execution)
     with_prefix = execution in PREFIX_MODES
     env.reset(seed, split)
     scheduler = ActionScheduler.for_server(
         info, mode=scheduler_mode_of(execution), expiry_s=expiry_s
     )
+    cadence = ChunkRequests.for_server(info) if requests == "cadence" else None
     obs_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
     limit = max_steps or env.task.max_steps
     stats = AsyncStats(
@@ -410,6 +428,7 @@ def run_async_policy_rollout(
         execution=execution,
         server_prefix_mode=getattr(info, "prefix_mode", ""),
         inject_delay_ms=getattr(info, "inject_delay_ms", 0.0),
+        requests=requests,
     )
     sent: dict[int, tuple[int, int]] = {}  # obs seq -> (wall capture ns, sim ns)
     lock = threading.Lock()
@@ -429,6 +448,8 @@ def run_async_policy_rollout(
             return
         stats.latency_ms.append((arrived - wall_ns) / 1e6)
         stats.prefix_steps.append(int(chunk.prefix_steps or 0))
+        if cadence is not None:
+            cadence.answered(s_ns)
         try:
             scheduler.add(_on_sim_clock(chunk, s_ns))
             chunks[0] += 1
@@ -450,7 +471,14 @@ def run_async_policy_rollout(
                 time.sleep(lag)
             elif lag < -CONTROL_DT / real_time_factor:
                 stats.late_steps += 1
-            if steps % obs_steps == 0:
+            use = "request"
+            if steps % obs_steps == 0 and cadence is not None:
+                delay_sim_s = client.delay.estimate_s() * real_time_factor
+                use = cadence.use(sim_ns(steps), scheduler, delay_sim_s)
+            if steps % obs_steps == 0 and use == "history":
+                client.publish(observe_now(env), history_only=True)
+                stats.observations += 1
+            elif steps % obs_steps == 0 and use == "request":
                 obs = observe_now(env)
                 wall = obs.capture_time_ns
                 if with_prefix:
@@ -472,6 +500,8 @@ def run_async_policy_rollout(
     finally:
         client.on_chunk = previous
     stats.sustained_rtf = steps * CONTROL_DT / max(time.monotonic() - t0, 1e-9)
+    if cadence is not None:
+        stats.frame_uses = dict(cadence.counts)
     result = RolloutResult(
         seed, env.split, env.instance_index, False, steps, frames, holds, chunks[0],
         ended_early=ended_early,
