@@ -187,6 +187,11 @@ def test_run_against_server_then_server_lost_holds(server: ServerProcess) -> Non
             == s.chunks_received
         )
         assert s.server.action_space == "joint_pos" and s.server.action_dim == 14
+        # the request cadence: some frames ask, the one before each goes as history, frames
+        # while a request is in flight or the plan is long enough are not sent
+        uses = s.frame_uses or {}
+        assert uses.get("request", 0) >= 3 and uses.get("skip", 0) > 0, uses
+        assert s.observations == uses.get("request", 0) + uses.get("history", 0)
         print(
             f"e2e: {s.observations} observations, {s.chunks_received} chunks, control loop {s.timing.line()}"
         )

@@ -220,6 +220,13 @@ class ControlConfig(_Strict):
     record_every: int = Field(5, ge=1, description="store one observation every N control steps")
     obs_interval_s: float = Field(0.1, gt=0)
     scheduler_mode: Literal["ensemble", "latest"] = "latest"
+    requests: Literal["cadence", "every"] = Field(
+        "cadence",
+        description="when an observation asks for a chunk: cadence (gendp_client.ChunkRequests: "
+        "the plan in hand half used or running out within the delay, one request in flight, "
+        "the observation horizon's frames before it sent history_only, the rest not sent) or "
+        "every observation (a server forward per frame)",
+    )
     bus_read_retries: int = Field(1, ge=0, description="immediate retries of a failed read")
     max_consecutive_bus_errors: int = Field(
         10, ge=1, description="ticks in a row without a reading before the safe stop"

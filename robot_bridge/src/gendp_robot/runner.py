@@ -2,7 +2,8 @@
 
 Threads: capture (one per camera), control (50 Hz, :class:`SafeExecutor`), admission,
 and the observation publisher here (every ``obs_interval_s``, newest frames + the arm
-state nearest their capture time).
+state nearest their capture time; sent as a request, as history or not at all as the
+request cadence, ``control.requests``, says).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from gendp_client.policy_client import PolicyClient
-from gendp_client.scheduling import ActionScheduler
+from gendp_client.scheduling import ActionScheduler, ChunkRequests
 from gendp_protocols.messages import ACTION_SPACES, ServerInfo
 
 from gendp_robot.arms.rig import ArmRig
@@ -80,6 +81,9 @@ class RunSummary:
     torque_disabled: bool
     hardware_fault: str | None = None
     stale_camera_skips: int = 0
+    frame_uses: dict[str, int] | None = None
+    """Request cadence (``control.requests = cadence``): frames sent as requests, as
+    history, and not sent."""
 
 
 class PolicyRunner:
@@ -102,11 +106,14 @@ class PolicyRunner:
         self.executor: SafeExecutor | None = None
         self.observations = 0
         self.chunks_received = 0
+        self.requests: ChunkRequests | None = None
         self.server_errors = 0
         self.stale_camera_skips = 0
 
     def _on_chunk(self, chunk) -> None:
         self.chunks_received += 1
+        if self.requests is not None:
+            self.requests.answered(chunk.obs_capture_time_ns)
         self.executor.submit(chunk)
 
     def _on_error(self, err) -> None:
@@ -148,6 +155,9 @@ class PolicyRunner:
             server_alive=lambda: self.client.server_alive,
             horizon=info.action_horizon,
         )
+        self.requests = (
+            ChunkRequests.for_server(info) if self.config.control.requests == "cadence" else None
+        )
         self.client.on_chunk = self._on_chunk
         self.client.on_error = self._on_error
         self.executor.start()
@@ -183,8 +193,13 @@ class PolicyRunner:
                     self.T_world_base,
                 )
                 if self.client.server_alive:
-                    self.client.publish(obs)
-                    self.observations += 1
+                    use = "request"
+                    if self.requests is not None:
+                        delay_s = self.client.delay.estimate_s()
+                        use = self.requests.use(t_cap, self.executor.scheduler, delay_s)
+                    if use != "skip":
+                        self.client.publish(obs, history_only=use == "history")
+                        self.observations += 1
                 next_t += interval
                 time.sleep(max(next_t - time.monotonic(), 0.0))
             while self.estop.triggered and self.executor.running:
@@ -205,6 +220,7 @@ class PolicyRunner:
             torque_disabled=self.executor.torque_disabled,
             hardware_fault=self.executor.hardware_fault,
             stale_camera_skips=self.stale_camera_skips,
+            frame_uses=None if self.requests is None else dict(self.requests.counts),
         )
 
 
