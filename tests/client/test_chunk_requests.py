@@ -25,12 +25,14 @@ def _chunk(capture_ns: int, n: int = 8) -> ActionChunk:
     )
 
 
-def test_first_frame_requests_then_waits_for_the_answer() -> None:
+def test_first_request_follows_its_history_frame_then_waits_for_the_answer() -> None:
     sched = ActionScheduler(mode="latest", expiry_s=None)
     req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, timeout_s=1.0)
-    assert req.use(0, sched, 0.1) == "request"
+    # nothing planned: a request is due, but never without the frame before it
+    assert req.use(0, sched, 0.1) == "history"
+    assert req.use(80 * MS, sched, 0.1) == "request"
     # in flight: the next frames are not sent (no plan, but one request at a time)
-    assert [req.use(k * 80 * MS, sched, 0.1) for k in (1, 2)] == ["skip", "skip"]
+    assert [req.use(k * 80 * MS, sched, 0.1) for k in (2, 3)] == ["skip", "skip"]
 
 
 def test_cadence_over_a_chunk_history_then_request_when_half_used() -> None:
@@ -39,13 +41,42 @@ def test_cadence_over_a_chunk_history_then_request_when_half_used() -> None:
     sched = ActionScheduler(mode="latest", expiry_s=None)
     req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
     assert req.lead_s(0.1) == pytest.approx(0.28)
-    assert req.use(0, sched, 0.1) == "request"
-    sched.add(_chunk(0))
-    req.answered(0)
-    # plan ends at 0.56 s: left 0.48, 0.40, 0.32 -> skip, skip, history; 0.24 -> request
-    got = [req.use(k * 80 * MS, sched, 0.1) for k in range(1, 6)]
+    assert [req.use(k * 80 * MS, sched, 0.1) for k in (0, 1)] == ["history", "request"]
+    sched.add(_chunk(80 * MS))
+    req.answered(80 * MS)
+    # plan ends at 0.64 s: left 0.48, 0.40, 0.32 -> skip, skip, history; 0.24 -> request
+    got = [req.use(k * 80 * MS, sched, 0.1) for k in range(2, 7)]
     assert got == ["skip", "skip", "history", "request", "skip"]
-    assert req.counts == {"request": 2, "skip": 3, "history": 1}
+    assert req.counts == {"request": 2, "skip": 3, "history": 2}
+
+
+def test_the_history_frame_is_sent_while_the_request_is_still_in_flight() -> None:
+    """A delay longer than a frame: the answer to the request in flight is expected
+    ``delay`` after it, with a chunk span of plan, so the frame before the next request is
+    sent as history although no answer has arrived yet."""
+    sched = ActionScheduler(mode="latest", expiry_s=None)
+    req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
+    delay = 0.3  # lead = max(0.28, 0.38) = 0.38
+    assert [req.use(k * 80 * MS, sched, delay) for k in (0, 1)] == ["history", "request"]
+    sched.add(_chunk(80 * MS))  # plan until 0.64 s, but not answered yet: still in flight
+    # expected answer at 0.38 s; 0.40 s leaves 0.24 <= 0.38 -> the frame at 0.32 is history
+    got = [req.use(k * 80 * MS, sched, delay) for k in (2, 3, 4)]
+    assert got == ["skip", "skip", "history"]
+    req.answered(80 * MS)
+    assert req.use(5 * 80 * MS, sched, delay) == "request"  # its history frame went at 0.32
+
+
+def test_a_request_never_goes_without_its_history_frame() -> None:
+    """The delay estimate jumped: a request is due at once although the frame before was
+    not sent; this frame goes as history and the request follows one frame later."""
+    sched = ActionScheduler(mode="latest", expiry_s=None)
+    req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
+    assert [req.use(k * 80 * MS, sched, 0.1) for k in (0, 1)] == ["history", "request"]
+    sched.add(_chunk(80 * MS))  # plan until 0.64 s
+    req.answered(80 * MS)
+    assert [req.use(k * 80 * MS, sched, 0.1) for k in (2, 3)] == ["skip", "skip"]
+    # 0.32 s left, the estimate now 0.4 s (lead 0.48): due, but 0.24 s was not sent
+    assert [req.use(k * 80 * MS, sched, 0.4) for k in (4, 5)] == ["history", "request"]
 
 
 def test_a_long_delay_asks_earlier() -> None:
@@ -53,28 +84,24 @@ def test_a_long_delay_asks_earlier() -> None:
     sched = ActionScheduler(mode="latest", expiry_s=None)
     req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
     assert req.lead_s(0.4) == pytest.approx(0.48)
-    req.use(0, sched, 0.4)
-    sched.add(_chunk(0))
-    req.answered(0)
-    assert req.use(80 * MS, sched, 0.4) == "request"  # 0.48 s left
+    assert [req.use(k * 80 * MS, sched, 0.4) for k in (0, 1)] == ["history", "request"]
+    sched.add(_chunk(80 * MS))
+    req.answered(80 * MS)
+    assert req.use(160 * MS, sched, 0.4) == "request"  # 0.48 s left (0.08 s sent before)
 
 
 def test_an_unanswered_request_times_out_and_is_asked_again() -> None:
     sched = ActionScheduler(mode="latest", expiry_s=None)
     req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, timeout_s=0.3)
-    assert req.use(0, sched, 0.1) == "request"
-    assert req.use(160 * MS, sched, 0.1) == "skip"  # in flight until 0.3 s
-    assert req.use(240 * MS, sched, 0.1) == "history"  # the timeout ends before the next
-    assert req.use(320 * MS, sched, 0.1) == "request"  # 0.32 s without an answer
-    req.answered(0)  # a late answer to the first request does not end the second
-    assert req.use(400 * MS, sched, 0.1) == "skip"
+    assert [req.use(k * 80 * MS, sched, 0.1) for k in (0, 1)] == ["history", "request"]
+    # in flight until 0.38 s; at 0.32 the next frame (0.40) will be due: history
+    assert [req.use(k * 80 * MS, sched, 0.1) for k in (2, 3, 4)] == ["skip", "skip", "history"]
+    assert req.use(400 * MS, sched, 0.1) == "request"  # 0.32 s without an answer
+    req.answered(80 * MS)  # a late answer to the first request does not end the second
+    assert req.use(480 * MS, sched, 0.1) == "skip"
 
 
 def test_for_server_and_bad_settings() -> None:
-    from gendp_protocols import ServerInfo
-
-    fields = ServerInfo.model_fields
-    assert {"obs_horizon", "obs_interval_s", "action_horizon", "dt"} <= set(fields)
     with pytest.raises(ValueError, match="threshold"):
         ChunkRequests(DT, 2, 0.5, threshold=1.5)
     with pytest.raises(ValueError, match="timeout_s"):

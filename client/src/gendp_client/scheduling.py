@@ -390,7 +390,10 @@ class ChunkRequests:
     server keeps them for the observation horizon and runs no forward); every other frame is
     **skip** (neither captured for the server nor sent). A request is in flight from when
     it is sent until a chunk answering it (or a later frame) arrives, or ``timeout_s``
-    passes (a lost frame or chunk must not stop the requests).
+    passes (a lost frame or chunk must not stop the requests). Looking ahead for the
+    history frame, a request in flight is taken as answered ``delay_s`` after it was sent
+    with one chunk span of plan; a request is never sent without its history frames (the
+    server would otherwise pair it with an older frame than the policy was trained on).
 
     All times on the scheduler's clock (a simulation passes its simulated time).
     """
@@ -418,6 +421,7 @@ class ChunkRequests:
         self.timeout_ns = round(timeout_s * 1e9)
         self._lock = threading.Lock()
         self._in_flight_ns: int | None = None
+        self._sent: list[int] = []  # times of the last frames sent (request or history)
         self.counts: Counter[str] = Counter()
 
     @classmethod
@@ -430,26 +434,55 @@ class ChunkRequests:
         return max(self.threshold * self.chunk_span_s, delay_s + self.interval_ns * 1e-9)
 
     def _due(self, t_ns: int, planned_until: int | None, delay_s: float) -> bool:
+        """A request at ``t_ns`` by the rule (the in-flight timeout, the plan left)."""
         if self._in_flight_ns is not None and t_ns - self._in_flight_ns < self.timeout_ns:
             return False
         left_s = 0.0 if planned_until is None else max(0, planned_until - t_ns) * 1e-9
         return left_s <= self.lead_s(delay_s) + 1e-9
 
+    def _due_later(self, t_ns: int, planned_until: int | None, delay_s: float) -> bool:
+        """Whether a request will be due at the later frame ``t_ns``: a request in flight
+        counts as answered ``delay_s`` after it was sent, its chunk extending the plan by
+        one chunk span from then (what the answer will most likely bring)."""
+        sent = self._in_flight_ns
+        if sent is None or t_ns - sent >= self.timeout_ns:
+            return self._due(t_ns, planned_until, delay_s)
+        if t_ns < sent + round(delay_s * 1e9):
+            return False
+        expected = sent + round(self.chunk_span_s * 1e9)
+        planned = expected if planned_until is None else max(planned_until, expected)
+        left_s = max(0, planned - t_ns) * 1e-9
+        return left_s <= self.lead_s(delay_s) + 1e-9
+
+    def _history_sent(self, t_ns: int) -> bool:
+        """The ``obs_horizon - 1`` frames one, two, ... intervals before ``t_ns`` were sent."""
+        half = self.interval_ns // 2
+        return all(
+            any(abs(s - (t_ns - k * self.interval_ns)) <= half for s in self._sent)
+            for k in range(1, self.obs_horizon)
+        )
+
     def use(self, t_ns: int, scheduler: ActionScheduler, delay_s: float) -> FrameUse:
         """What the frame at ``t_ns`` is for: ``request``, ``history`` or ``skip``. A
-        ``request`` counts as sent (in flight) from ``t_ns``."""
+        ``request`` counts as sent (in flight) from ``t_ns``. A request is never sent
+        without the history frames before it: when one is due but they were not sent (an
+        answer came sooner or later than expected), this frame goes as history and the
+        request follows with the next."""
         planned = scheduler.planned_until_ns()
         with self._lock:
-            if self._due(t_ns, planned, delay_s):
+            if self._due(t_ns, planned, delay_s) and self._history_sent(t_ns):
                 self._in_flight_ns = t_ns
                 use: FrameUse = "request"
-            elif any(
-                self._due(t_ns + k * self.interval_ns, planned, delay_s)
+            elif self._due(t_ns, planned, delay_s) or any(
+                self._due_later(t_ns + k * self.interval_ns, planned, delay_s)
                 for k in range(1, self.obs_horizon)
             ):
                 use = "history"
             else:
                 use = "skip"
+            if use != "skip":
+                self._sent.append(t_ns)
+                del self._sent[: max(0, len(self._sent) - self.obs_horizon)]
             self.counts[use] += 1
             return use
 
@@ -463,6 +496,7 @@ class ChunkRequests:
     def reset(self) -> None:
         with self._lock:
             self._in_flight_ns = None
+            self._sent.clear()
 
 
 def prefixed_observation(
