@@ -228,32 +228,39 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
 
 
 def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
-    """Strict success (Wilson 95% bars) against injected delay, one line per mode; sync as
-    a dashed line at its rate."""
+    """Strict success (Wilson 95% bars), one line per mode, against the injected delay
+    (left) and against the measured frame -> chunk latency p50 (right: what the robot
+    waited, the mode's own compute included); sync as a dashed line at its rate."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     ok = [r for r in rows if "error" not in r]
-    for i, mode in enumerate(MODES):
-        pts = sorted((r["inject_delay_ms"], r["success"]) for r in ok if r["mode"] == mode)
-        if not pts:
-            continue
-        x = [d + (i - 1.5) * 4 for d, _ in pts]  # a little apart, so the bars do not overlap
-        y = [100 * s["rate"] for _, s in pts]
-        err = [[100 * (s["rate"] - s["ci95"][0]) for _, s in pts],
-               [100 * (s["ci95"][1] - s["rate"]) for _, s in pts]]  # fmt: skip
-        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=mode)
-    for r in ok:
-        if r["mode"] == "sync":
-            ax.axhline(100 * r["success"]["rate"], ls="--", color="grey", label="sync")
-    ax.set_xlabel("injected server delay (ms)")
-    ax.set_ylabel("strict success (%)")
-    ax.set_ylim(-5, 105)
-    ax.set_title(title)
-    ax.legend()
+    for ax, key, label in (
+        (axes[0], "inject_delay_ms", "injected server delay (ms)"),
+        (axes[1], "latency_ms_median", "measured frame -> chunk latency p50 (ms)"),
+    ):
+        for i, mode in enumerate(MODES):
+            pts = sorted(
+                (r[key], r["success"]) for r in ok if r["mode"] == mode and r.get(key) is not None
+            )
+            if not pts:
+                continue
+            x = [d + (i - 1.5) * 4 for d, _ in pts]  # a little apart: the bars do not overlap
+            y = [100 * s["rate"] for _, s in pts]
+            err = [[100 * (s["rate"] - s["ci95"][0]) for _, s in pts],
+                   [100 * (s["ci95"][1] - s["rate"]) for _, s in pts]]  # fmt: skip
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=mode)
+        for r in ok:
+            if r["mode"] == "sync":
+                ax.axhline(100 * r["success"]["rate"], ls="--", color="grey", label="sync")
+        ax.set_xlabel(label)
+        ax.set_ylim(-5, 105)
+    axes[0].set_ylabel("strict success (%)")
+    axes[0].legend()
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -261,7 +268,7 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, help="required unless --replot")
     ap.add_argument("--task", required=True)
     ap.add_argument("--split", default="seen")
     ap.add_argument("--episodes", type=int, default=20, help="per cell")
@@ -275,7 +282,17 @@ def main(argv: list[str] | None = None) -> int:
                     "--server-arg=--policy-backend --server-arg=onnx")  # fmt: skip
     ap.add_argument("--ready-timeout", type=float, default=300.0)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--replot", action="store_true",
+                    help="only redraw --out's success_vs_delay.png from its sweep.json")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.replot:
+        if args.out is None:
+            ap.error("--replot needs --out")
+        rows = json.loads((args.out / "sweep.json").read_text())["cells"]
+        plot(rows, args.out / "success_vs_delay.png", f"{args.task} ({args.split})")
+        return 0
+    if args.checkpoint is None:
+        ap.error("--checkpoint is required")
     args.out = args.out or Path("reports/latency-sweep") / f"{args.task}-{args.split}"
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [run_cell(args, mode, delay) for mode, delay in parse_cells(args.cells)]
