@@ -25,6 +25,16 @@ def _chunk(capture_ns: int, n: int = 8) -> ActionChunk:
     )
 
 
+def _first_chunk_in_hand(delay_s: float) -> tuple[ActionScheduler, ChunkRequests]:
+    """History at 0, the request at 0.08 s, its 8-step chunk (plan until 0.64 s) answered."""
+    sched = ActionScheduler(mode="latest", expiry_s=None)
+    req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
+    assert [req.use(k * 80 * MS, sched, delay_s) for k in (0, 1)] == ["history", "request"]
+    sched.add(_chunk(80 * MS))
+    req.answered(80 * MS)
+    return sched, req
+
+
 def test_first_request_follows_its_history_frame_then_waits_for_the_answer() -> None:
     sched = ActionScheduler(mode="latest", expiry_s=None)
     req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, timeout_s=1.0)
@@ -38,12 +48,8 @@ def test_first_request_follows_its_history_frame_then_waits_for_the_answer() -> 
 def test_cadence_over_a_chunk_history_then_request_when_half_used() -> None:
     """A chunk spans 7 steps (0.56 s); threshold 0.5 -> lead 0.28 s: with a 0.1 s delay the
     request is due once 0.28 s or less of the plan is left, the frame before it is history."""
-    sched = ActionScheduler(mode="latest", expiry_s=None)
-    req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
+    sched, req = _first_chunk_in_hand(0.1)
     assert req.lead_s(0.1) == pytest.approx(0.28)
-    assert [req.use(k * 80 * MS, sched, 0.1) for k in (0, 1)] == ["history", "request"]
-    sched.add(_chunk(80 * MS))
-    req.answered(80 * MS)
     # plan ends at 0.64 s: left 0.48, 0.40, 0.32 -> skip, skip, history; 0.24 -> request
     got = [req.use(k * 80 * MS, sched, 0.1) for k in range(2, 7)]
     assert got == ["skip", "skip", "history", "request", "skip"]
@@ -69,11 +75,7 @@ def test_the_history_frame_is_sent_while_the_request_is_still_in_flight() -> Non
 def test_a_request_never_goes_without_its_history_frame() -> None:
     """The delay estimate jumped: a request is due at once although the frame before was
     not sent; this frame goes as history and the request follows one frame later."""
-    sched = ActionScheduler(mode="latest", expiry_s=None)
-    req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
-    assert [req.use(k * 80 * MS, sched, 0.1) for k in (0, 1)] == ["history", "request"]
-    sched.add(_chunk(80 * MS))  # plan until 0.64 s
-    req.answered(80 * MS)
+    sched, req = _first_chunk_in_hand(0.1)
     assert [req.use(k * 80 * MS, sched, 0.1) for k in (2, 3)] == ["skip", "skip"]
     # 0.32 s left, the estimate now 0.4 s (lead 0.48): due, but 0.24 s was not sent
     assert [req.use(k * 80 * MS, sched, 0.4) for k in (4, 5)] == ["history", "request"]
@@ -81,12 +83,8 @@ def test_a_request_never_goes_without_its_history_frame() -> None:
 
 def test_a_long_delay_asks_earlier() -> None:
     """lead = delay + one frame when that is longer than threshold x span."""
-    sched = ActionScheduler(mode="latest", expiry_s=None)
-    req = ChunkRequests(DT, obs_horizon=2, chunk_span_s=7 * DT, threshold=0.5)
+    sched, req = _first_chunk_in_hand(0.4)
     assert req.lead_s(0.4) == pytest.approx(0.48)
-    assert [req.use(k * 80 * MS, sched, 0.4) for k in (0, 1)] == ["history", "request"]
-    sched.add(_chunk(80 * MS))
-    req.answered(80 * MS)
     assert req.use(160 * MS, sched, 0.4) == "request"  # 0.48 s left (0.08 s sent before)
 
 
