@@ -7,9 +7,9 @@ Uses the shared robot description :mod:`gendp_protocols.robot.vx300s` and the AL
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 from gendp_protocols.messages import ACTION_SPACES, ARM_JOINTS, Proprio
 from gendp_protocols.robot import vx300s
+from scipy.spatial import cKDTree
 
 _JOINTS_PER_ARM = ACTION_SPACES["joint_pos"]
 
