@@ -493,11 +493,6 @@ class ChunkRequests:
             if self._in_flight_ns is not None and obs_capture_time_ns >= self._in_flight_ns:
                 self._in_flight_ns = None
 
-    def reset(self) -> None:
-        with self._lock:
-            self._in_flight_ns = None
-            self._sent.clear()
-
 
 def prefixed_observation(
     obs: Observation,

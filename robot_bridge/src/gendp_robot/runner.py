@@ -183,21 +183,20 @@ class PolicyRunner:
                     log.warning("cameras fresh again: sending observations")
                     self.executor.paused = None
                 t_cap = max(f.capture_time_ns for f in frames)
-                q = self.executor.state_at(t_cap)
-                obs = make_observation(
-                    self.config.robot_id,
-                    self.episode_id,
-                    self.observations,
-                    frames,
-                    q,
-                    self.T_world_base,
-                )
                 if self.client.server_alive:
                     use = "request"
                     if self.requests is not None:
                         delay_s = self.client.delay.estimate_s()
                         use = self.requests.use(t_cap, self.executor.scheduler, delay_s)
-                    if use != "skip":
+                    if use != "skip":  # a skipped frame is not assembled at all
+                        obs = make_observation(
+                            self.config.robot_id,
+                            self.episode_id,
+                            self.observations,
+                            frames,
+                            self.executor.state_at(t_cap),
+                            self.T_world_base,
+                        )
                         self.client.publish(obs, history_only=use == "history")
                         self.observations += 1
                 next_t += interval
