@@ -443,6 +443,15 @@ def main() -> int:
     ).stdout
     budget = ["--max-minutes", str(args.train_minutes)] if "--max-minutes" in help_text else []
     if args.fresh or not checkpoint_matches(train_dir / "checkpoint", refs):
+        if train_dir.exists():
+            # a run in another descriptor space (or --fresh): kept aside, never trained on
+            stale = train_dir.with_name(f"{train_dir.name}.previous")
+            if stale.exists():
+                import shutil
+
+                shutil.rmtree(stale)
+            train_dir.rename(stale)
+            log(f"train: moved the earlier run to {stale}")
         run(
             [str(BIN / "gendp-train"), "--dataset", str(store), "--config",
              str(out / "train_config.yaml"), "--out", str(train_dir), *budget],

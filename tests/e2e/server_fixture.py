@@ -240,7 +240,8 @@ def small_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture
 def server_factory(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
-    """``server_factory(checkpoint, port, server_id=..., extra_args=[...], wait=True)``."""
+    """``server_factory(checkpoint, port, server_id=..., extra_args=[...], wait=True,
+    ready_timeout_s=90)``."""
     started: list[ServerProcess] = []
 
     def start(
@@ -250,6 +251,7 @@ def server_factory(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
         extra_args: list[str] | None = None,
         env: dict[str, str] | None = None,
         wait: bool = True,
+        ready_timeout_s: float = 90.0,
     ) -> ServerProcess:
         n = len(started)
         server = ServerProcess(
@@ -258,7 +260,7 @@ def server_factory(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
         started.append(server)
         server.start()
         if wait:
-            server.wait_ready()
+            server.wait_ready(ready_timeout_s)
         return server
 
     yield start

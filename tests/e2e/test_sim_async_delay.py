@@ -38,13 +38,17 @@ def test_rtc_async_episode_under_injected_delay(
         tmp_path / "ckpt", action_space="ee_pose", action_dim=10, action_limits=(lo, hi)
     )
     flags = ["--prefix-mode", "rtc", "--inject-delay-ms", str(DELAY_MS), "--max-obs-age-s", "30"]
-    server_factory(ckpt, port, extra_args=flags)
+    # an rtc server exports the denoiser's backward graph for ONNX Runtime at start-up
+    # (15-50 s on 2 cores); it then serves rtc on ONNX Runtime
+    server_factory(ckpt, port, extra_args=flags, ready_timeout_s=300)
     env = SimEnv("insert_pencil", width=160, height=120, robot_id="sim-rtc")
     with open_session(loopback(port)) as session:
         client = PolicyClient(session, "sim-rtc", accept_action_spaces=["ee_pose"])
         try:
             info = client.connect(timeout_s=60)
             assert info.prefix_mode == "rtc" and info.inject_delay_ms == DELAY_MS
+            # guided by the exported backward graph: the same chunks as torch's autograd
+            assert info.policy_backend == "onnx", info.policy_backend_reason
             # the eval refuses a mode the server does not serve, before the episode
             with pytest.raises(ValueError, match="--prefix-mode inpaint"):
                 run_async_policy_rollout(env, client, 0, "train", execution="inpaint")

@@ -19,8 +19,8 @@ import torch
 from gendp_server.policy import load_checkpoint
 from gendp_server.policy.backend import TOLERANCE
 from gendp_server.policy.diffusion import DdimPlan
-from gendp_server.policy.onnx_runtime import _OrtModule, writable_cache_dir
-from gendp_server.policy.prefix import PrefixConditioning
+from gendp_server.policy.onnx_runtime import VJP_FILE, _OrtModule, writable_cache_dir
+from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget, decay_weights
 from gendp_server.policy.testing import create_random_checkpoint
 
 
@@ -121,15 +121,63 @@ def test_auto_falls_back_to_torch_on_a_mismatch(tmp_path: Path, monkeypatch) -> 
     np.testing.assert_array_equal(pol.predict(x), ref)
 
 
-def test_auto_keeps_torch_for_rtc(tmp_path: Path) -> None:
-    """ONNX Runtime runs rtc without the denoiser's Jacobian: its chunks differ from torch's."""
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample"])
+def test_auto_runs_rtc_on_onnx_through_the_exported_backward_graph(
+    tmp_path: Path, prediction_type: str
+) -> None:
+    """An rtc server's export carries the denoiser's forward + backward graph: ONNX
+    Runtime's guided chunks are torch autograd's, so ``auto`` picks it. An export made
+    earlier without that graph (an inpaint server's) is made again with it."""
+    d = create_random_checkpoint(
+        tmp_path / "ck", num_points=40, noise={"prediction_type": prediction_type}
+    )
+    cache = tmp_path / "c"
+    plain = load_checkpoint(d, num_inference_steps=4, backend="auto", cache_dir=cache)
+    assert plain.backend.backend == "onnx" and plain.model.rtc_jacobian == "identity"
+    assert not (Path(plain.backend.export_dir or "") / VJP_FILE).exists()
+    rtc = PrefixConditioning("rtc")
+    pol = load_checkpoint(d, num_inference_steps=4, backend="auto", cache_dir=cache, prefix=rtc)
+    b = pol.backend
+    assert (b.backend, b.code, b.modes) == ("onnx", "matched", ("none", "rtc")), b
+    assert b.export_reused is False and b.export_dir == plain.backend.export_dir
+    assert (Path(b.export_dir or "") / VJP_FILE).is_file()
+    assert pol.model.rtc_jacobian == "exported"
+    assert b.max_abs_diff is not None and b.max_abs_diff <= TOLERANCE
+    # the same guided chunks as torch's autograd, on a prefix of its own
+    ref = load_checkpoint(d, num_inference_steps=4, backend="torch", prefix=rtc)
+    assert ref.model.rtc_jacobian == "autograd"
+    x = torch.rand(2, 2, 40, 5) * 0.2
+    h, dim = ref.horizon, ref.action_dim
+    w = np.zeros(h, np.float32)
+    w[1:4], w[4:7] = 1.0, decay_weights(3)
+    acts = (0.05 * np.cos(np.arange(h)[:, None] + np.arange(dim)[None])).astype(np.float32)
+    pt = PrefixTarget(acts * (w[:, None] > 0), w, w == 1)
+    want = ref.predict(x, generator=torch.Generator().manual_seed(3), prefixes=[pt, None])
+    got = pol.predict(x, generator=torch.Generator().manual_seed(3), prefixes=[pt, None])
+    np.testing.assert_allclose(got, want, atol=2e-4)
+    again = load_checkpoint(d, num_inference_steps=4, backend="auto", cache_dir=cache, prefix=rtc)
+    assert again.backend.export_reused is True and again.model.rtc_jacobian == "exported"
+
+
+def test_rtc_without_its_backward_graph(tmp_path: Path, monkeypatch) -> None:
+    """When the backward graph cannot be exported, ``auto`` keeps torch for rtc (with the
+    reason) and a requested ``onnx`` runs rtc without the Jacobian, saying so."""
+    from gendp_server.policy import onnx_runtime
+
+    def fail(*_: object, **__: object) -> None:
+        raise RuntimeError("no tracer today")
+
+    monkeypatch.setattr(onnx_runtime, "export_denoiser_vjp", fail)
     d = create_random_checkpoint(tmp_path / "ck", num_points=40)
-    pol = load_checkpoint(
-        d, num_inference_steps=4, backend="auto", cache_dir=tmp_path / "c",
-        prefix=PrefixConditioning("rtc"),
-    )  # fmt: skip
-    assert (pol.backend.backend, pol.backend.code) == ("torch", "mismatch")
-    assert pol.backend.modes == ("none", "rtc") and "Jacobian" in pol.backend.reason
+    rtc = PrefixConditioning("rtc")
+    auto = load_checkpoint(d, num_inference_steps=4, backend="auto", cache_dir=tmp_path / "a",
+                           prefix=rtc)  # fmt: skip
+    assert (auto.backend.backend, auto.backend.code) == ("torch", "export_failed")
+    assert "no tracer today" in auto.backend.reason and auto.model.rtc_jacobian == "autograd"
+    onnx = load_checkpoint(d, num_inference_steps=4, backend="onnx", cache_dir=tmp_path / "o",
+                           prefix=rtc)  # fmt: skip
+    assert onnx.backend.backend == "onnx" and onnx.model.rtc_jacobian == "identity"
+    assert "without the denoiser's Jacobian" in onnx.backend.reason
 
 
 def test_auto_falls_back_without_onnxruntime_or_when_export_fails(

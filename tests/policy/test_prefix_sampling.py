@@ -146,8 +146,8 @@ def test_loaded_policy_honours_prefixes_per_robot(
 ) -> None:
     """A checkpoint (random weights) through ``LoadedPolicy.predict``: robot 0 sends a
     prefix, robot 1 none; inpaint freezes robot 0's steps exactly and leaves robot 1's chunk
-    as it is without prefixes; rtc (exact VJP with torch, Jacobian-free with ONNX Runtime)
-    runs and pulls robot 0 toward its prefix."""
+    as it is without prefixes; rtc (the exact VJP: torch autograd, or ONNX Runtime running
+    the exported backward graph) runs and pulls robot 0 toward its prefix."""
     d = create_random_checkpoint(
         tmp_path / "ck", num_points=40, noise={"prediction_type": prediction_type}
     )

@@ -15,8 +15,11 @@ workspace axis, well below the arms' repeatability). ONNX Runtime's float32 kern
 reorder sums and differ from torch by ~1e-6 after 8 DDIM steps (measured: ~5e-6 on the
 tiny and small presets); an export that is wrong (an op exported differently, a broadcast
 or a timestep lost) differs by 1e-2 to 1, so 1e-3 separates the two with margin either way.
-``rtc`` is compared too; ONNX Runtime runs it without the denoiser's Jacobian (no autograd),
-so its guided chunks differ from torch's and ``auto`` keeps torch for an ``rtc`` server.
+``rtc`` is compared too: for an ``rtc`` server the export includes the denoiser's forward +
+backward graph (`gendp_server.policy.onnx_runtime.export_denoiser_vjp`), so ONNX Runtime's
+guided chunks are torch's autograd ones (measured on the demo checkpoint: ~1e-6 apart). An
+export without it (``onnxscript`` missing, a graph the tracer cannot take) leaves the
+Jacobian out: ``auto`` then keeps torch, a requested ``onnx`` says so in its reason.
 """
 
 from __future__ import annotations
@@ -140,12 +143,20 @@ def choose_backend(
     if requested == "onnx":
         if device.type != "cpu":
             raise ValueError(f"backend='onnx' runs on the CPU only, device={device}")
-        export = attach_onnx(model, model_sha256, cache_dir, onnx_dir)
+        rtc = (prefix or PrefixConditioning()).mode == "rtc"
+        note = ""
+        try:
+            export = attach_onnx(model, model_sha256, cache_dir, onnx_dir, vjp=rtc)
+        except Exception as e:  # noqa: BLE001 - only the VJP graph is optional
+            if not rtc:
+                raise
+            export = attach_onnx(model, model_sha256, cache_dir, onnx_dir)
+            note = f"; rtc without the denoiser's Jacobian: its export failed ({_short(e)})"
         return BackendChoice(
             requested,
             "onnx",
             "requested",
-            "onnx requested (not checked against torch)",
+            f"onnx requested (not checked against torch){note}",
             export_dir=str(export.directory),
             export_reused=export.reused,
             seconds=time.perf_counter() - t0,
@@ -175,7 +186,7 @@ def choose_backend(
         model.encoder, model.denoiser = torch_modules
 
     try:
-        export = attach_onnx(model, model_sha256, cache_dir, onnx_dir)
+        export = attach_onnx(model, model_sha256, cache_dir, onnx_dir, vjp=mode == "rtc")
     except Exception as e:  # noqa: BLE001 - any failure to export leaves torch serving
         restore()
         return torch_because("export_failed", f"ONNX export failed: {_short(e)}", modes=modes)
@@ -193,7 +204,9 @@ def choose_backend(
     worst = diffs[worst_mode]
     if not math.isfinite(worst) or worst > tolerance:
         restore()
-        hint = " (ONNX Runtime leaves the denoiser's Jacobian out of rtc)" * (worst_mode == "rtc")
+        hint = ""
+        if worst_mode == "rtc" and model.rtc_jacobian == "identity":
+            hint = " (ONNX Runtime leaves the denoiser's Jacobian out of rtc)"
         return torch_because(
             "mismatch",
             f"ONNX chunks differ from torch: max |onnx - torch| {worst:.2e} > {tolerance:.0e} "

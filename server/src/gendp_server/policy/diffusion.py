@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -155,6 +156,12 @@ class DiffusionPolicy(nn.Module):
         self.inference_scheduler = make_inference_scheduler(config)
         self.num_inference_steps = config.noise.num_inference_steps
         self._plans: dict[tuple[int, str], DdimPlan] = {}
+        self.denoiser_vjp: Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = (
+            None
+        )
+        """``(x, t, cond, y, w, c_x, c_out) -> (output, x0, (dx0/dx)^T (w (y - x0)))`` with
+        ``x0 = c_x x + c_out output``, for a denoiser without autograd (ONNX Runtime running
+        the exported backward graph, `gendp_server.policy.onnx_runtime`)."""
 
     def set_num_inference_steps(self, n: int) -> None:
         if n <= 0 or n > self.config.noise.num_train_timesteps:
@@ -243,10 +250,9 @@ class DiffusionPolicy(nn.Module):
         if prefix.mode != "rtc":
             raise ValueError(f"prefix mode {prefix.mode!r} is not none, inpaint or rtc")
         w = prefix.weights.to(x)[..., None]
-        exact = isinstance(self.denoiser, ConditionalUnet1D)
         for i, t in steps:
             a = plan.alpha_bar[i]
-            out, x0, vjp = self._guided_x0(x, t, cond, y, w, a, exact)
+            out, x0, vjp = self._guided_x0(x, t, cond, y, w, a)
             out = self._rtc_output(out, x0, vjp, y, w, a, prefix.beta)
             x = plan.step(i, out, x)
         return x
@@ -309,13 +315,21 @@ class DiffusionPolicy(nn.Module):
         if prefix.mode != "rtc":
             raise ValueError(f"prefix mode {prefix.mode!r} is not none, inpaint or rtc")
         w = prefix.weights.to(x)[..., None]
-        exact = isinstance(self.denoiser, ConditionalUnet1D)
         for t in sched.timesteps:
             a = float(sched.alphas_cumprod[int(t)])
-            out, x0, vjp = self._guided_x0(x, t, cond, y, w, a, exact)
+            out, x0, vjp = self._guided_x0(x, t, cond, y, w, a)
             out = self._rtc_output(out, x0, vjp, y, w, a, prefix.beta)
             x = sched.step(out, t, x, generator=generator).prev_sample
         return x
+
+    @property
+    def rtc_jacobian(self) -> str:
+        """How RTC's guidance gets the denoiser's vector-Jacobian product: ``autograd``
+        (the torch network), ``exported`` (ONNX Runtime running the exported backward
+        graph) or ``identity`` (neither: the network's Jacobian left out)."""
+        if isinstance(self.denoiser, ConditionalUnet1D):
+            return "autograd"
+        return "exported" if self.denoiser_vjp is not None else "identity"
 
     def _guided_x0(
         self,
@@ -325,28 +339,34 @@ class DiffusionPolicy(nn.Module):
         y: torch.Tensor,
         w: torch.Tensor,
         a: float,
-        exact: bool,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(model output, predicted x0, VJP ``W (y - x0)^T dx0/dx``). ``exact`` pulls the
-        error back through the torch denoiser; otherwise (ONNX Runtime: no autograd) the
-        network's Jacobian is left out, ``dx0/dx ~ I / sqrt(a)``."""
+        """(model output, predicted x0, VJP ``W (y - x0)^T dx0/dx``), the VJP as
+        `rtc_jacobian` says: pulled back through the torch denoiser, through the exported
+        backward graph (the same numbers, no autograd), or with the network's Jacobian
+        left out (``dx0/dx ~ I / sqrt(a)``)."""
         eps_type = self.config.noise.prediction_type == "epsilon"
+        sa, s1 = a**0.5, max(1.0 - a, 0.0) ** 0.5
 
         def to_x0(out: torch.Tensor, xt: torch.Tensor) -> torch.Tensor:
-            if eps_type:
-                return (xt - (1.0 - a) ** 0.5 * out) / a**0.5
-            return out
+            return (xt - s1 * out) / sa if eps_type else out
 
-        if not exact:
+        how = self.rtc_jacobian
+        if how == "autograd":
+            with torch.enable_grad():
+                xg = x.detach().requires_grad_(True)
+                out = self.denoiser(xg, t, cond)
+                x0 = to_x0(out, xg)
+                (vjp,) = torch.autograd.grad(x0, xg, grad_outputs=(w * (y - x0)).detach())
+            return out.detach(), x0.detach(), vjp
+        if how == "identity":
             out = self.denoiser(x, t, cond)
             x0 = to_x0(out, x)
-            return out, x0, w * (y - x0) / a**0.5
-        with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
-            out = self.denoiser(xg, t, cond)
-            x0 = to_x0(out, xg)
-            (vjp,) = torch.autograd.grad(x0, xg, grad_outputs=(w * (y - x0)).detach())
-        return out.detach(), x0.detach(), vjp
+            return out, x0, w * (y - x0) / sa
+        # the exported graph: forward and backward in one call, x0 = c_x x + c_out out
+        # (sample prediction: 0, 1; epsilon: 1 / sqrt(a), -sqrt(1 - a) / sqrt(a))
+        assert self.denoiser_vjp is not None
+        c_x, c_out = (1.0 / sa, -s1 / sa) if eps_type else (0.0, 1.0)
+        return self.denoiser_vjp(x, t, cond, y, w, c_x, c_out)
 
     @torch.no_grad()
     def predict_actions(

@@ -38,8 +38,8 @@ class PrefixConditioning:
 
     mode: ``none`` ignores it (today's chunks), ``inpaint`` overwrites the frozen steps at
     every denoising step (no extra cost), ``rtc`` guides through the denoiser's
-    vector-Jacobian product (a backward pass per step with torch). beta: RTC's guidance
-    clip. decay_steps: steps after the frozen ones that RTC guides with decaying weights
+    vector-Jacobian product (a backward pass per step: torch autograd, or ONNX Runtime
+    running the exported backward graph). beta: RTC's guidance clip. decay_steps: steps after the frozen ones that RTC guides with decaying weights
     toward the rest of the client's plan (None: as many as the plan covers).
     """
 

@@ -36,7 +36,7 @@ class PrefixSettings(BaseModel):
     mode: Literal["none", "inpaint", "rtc"] = "inpaint"
     """``none``: ignore it; ``inpaint``: overwrite the frozen steps at each denoising step
     (free); ``rtc``: soft-masked guidance through the denoiser's vector-Jacobian product
-    (a backward pass per step with torch; ONNX Runtime leaves the network's Jacobian out)."""
+    (a backward pass per step; ONNX Runtime runs the exported backward graph)."""
     beta: float = Field(default=5.0, gt=0, allow_inf_nan=False)
     """RTC's guidance clip."""
     decay_steps: int | None = Field(default=None, ge=0)
