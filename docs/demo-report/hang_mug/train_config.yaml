@@ -4,7 +4,8 @@
   "references": "references",
   "fields": {
     "backbone": {
-      "kind": "rgb"
+      "kind": "learned",
+      "model": "backbone"
     },
     "num_points": 512,
     "pixel_stride": 2,

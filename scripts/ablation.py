@@ -1,0 +1,234 @@
+"""What the semantic fields buy (issue 24 item 6, GenDP's Table 2, our version).
+
+    .venv/bin/python scripts/ablation.py --task insert_pencil --steps 1057 \\
+        --variants xyz rgb learned --out reports/ablation/insert_pencil
+
+On one `make demo` run's demonstrations (``--demo``, default ``reports/demo/TASK``: its
+``demos.zarr``, ``train_config.yaml``, ``reference_picks.json`` and learned backbone), it
+trains one policy per variant with the same preset, the same demonstrations, the same seed
+and the same number of optimizer steps (``--steps``, no time cap), and evaluates each on
+the seen and unseen splits (``gendp-sim eval``, synchronous, seeds 1000 on, strict check
+and GenDP's criterion, Wilson 95% intervals). Variants:
+
+- ``xyz``: no semantic channels (the policy sees the point cloud only: DP3).
+- ``rgb``: the channels from the ``rgb-centred`` weight-free stand-in, references picked
+  at the demo's reference pixels.
+- ``learned``: the demo's learned backbone and references (the demo's own configuration).
+  ``--reuse-learned`` takes the demo's trained checkpoint and its committed evaluation
+  instead, when that checkpoint stopped at exactly ``--steps`` steps.
+
+Not here: the ``oracle`` row (the simulator's part labels as the channels). It needs the
+label images to reach the server at evaluation time, which the sim bridge does not send
+(labels are training data only); see the report.
+
+Writes ``--out/VARIANT/`` (train config, checkpoint, eval reports, logs), ``ablation.json``
+and ``ABLATION.md``. It needs the server, the trainer and the sim bridge, so it lives in
+``scripts/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import demo  # noqa: E402  (scripts/demo.py: run, run_concurrently, free_port, wait_ready)
+
+ROOT = demo.ROOT
+BIN = demo.BIN
+VARIANTS = ("xyz", "rgb", "learned")
+NOTES = {
+    "xyz": "no semantic channels (point cloud only)",
+    "rgb": "rgb-centred stand-in channels (pixel colour centred on mid-grey)",
+    "learned": "learned backbone channels (the demo's)",
+}
+
+
+def variant_config(base: dict[str, Any], variant: str, demo_dir: Path, out: Path) -> dict:
+    """The demo's training config with the variant's fields (paths made absolute)."""
+    cfg = json.loads(json.dumps(base))
+    fields = cfg.setdefault("fields", {})
+    backbone = fields.get("backbone", {})
+    if backbone.get("model") and not Path(backbone["model"]).is_absolute():
+        backbone["model"] = str((demo_dir / backbone["model"]).resolve())
+    refs = cfg.get("references")
+    if refs and not Path(refs).is_absolute():
+        cfg["references"] = str((demo_dir / refs).resolve())
+    if variant == "xyz":
+        cfg["references"] = None
+        fields["backbone"] = {"kind": "rgb"}  # computed, then unused: no references
+    elif variant == "rgb":
+        cfg["references"] = str(out / "references")
+        fields["backbone"] = {"kind": "rgb"}
+    elif variant != "learned":
+        raise SystemExit(f"variant {variant!r}: one of {VARIANTS}")
+    return cfg
+
+
+def rgb_references(demo_dir: Path, out: Path, timings: dict, env: dict) -> None:
+    """Reference descriptors in the rgb space at the demo's reference pixels."""
+    picks = json.loads((demo_dir / "reference_picks.json").read_text())
+    images = sorted({i for p in picks.values() for i in p})
+    demo.run(
+        [str(BIN / "gendp-fields"), "make-references", "--backbone", "rgb", "--images", *images,
+         "--points", "reference_picks.json", "--out", str(out / "references")],
+        "rgb references", timings, env, cwd=demo_dir,
+    )  # fmt: skip
+
+
+def trained_steps(train_dir: Path) -> int | None:
+    try:
+        return int(json.loads((train_dir / "metrics.json").read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def evaluate(
+    ckpt: Path, task: str, episodes: int, out: Path, timings: dict, env: dict
+) -> dict[str, Any]:
+    """Serve ``ckpt`` alone and run the seen and unseen evals at once against it."""
+    port = demo.free_port()
+    log_path = out / "server.log"
+    with log_path.open("w") as fh:
+        server = subprocess.Popen(
+            [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
+             "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json"],
+            cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
+        )  # fmt: skip
+    try:
+        demo.wait_ready(server, log_path, 300)
+        cmds = {
+            split: [str(BIN / "gendp-sim"), "eval", "--task", task, "--split", split,
+                    "--episodes", str(episodes), "--seed-start", "1000",
+                    "--robot-id", f"ablation-{split}", "--connect", f"tcp/127.0.0.1:{port}",
+                    "--gif-episodes", "0", "--out", str(out / f"eval-{split}")]
+            for split in ("seen", "unseen")
+        }  # fmt: skip
+        demo.run_concurrently(cmds, out, "eval", timings, env)
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    return {s: json.loads((out / f"eval-{s}" / "success.json").read_text()) for s in cmds}
+
+
+def write_report(out: Path, args: argparse.Namespace, rows: dict[str, dict]) -> None:
+    def format_rate(r: dict[str, Any]) -> str:
+        lo, hi = r["ci95"]
+        return f"{r['successes']}/{r['n']} ({100 * r['rate']:.0f}%, {100 * lo:.0f}-{100 * hi:.0f}%)"
+
+    lines = [
+        f"# Semantic-field ablation: {args.task}",
+        "",
+        f"Same demonstrations (`{os.path.relpath(args.demo / 'demos.zarr', ROOT)}`), preset "
+        f"and seed; **{args.steps} optimizer steps** each; evaluation synchronous, seeds "
+        f"1000-{999 + args.eval_episodes} per split, n = {args.eval_episodes}. Rates with "
+        "Wilson 95% intervals.",
+        "",
+        "| variant | channels | strict seen | strict unseen | GenDP seen | GenDP unseen |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for name, row in rows.items():
+        t = row["tables"]
+        cells = [format_rate(t[s]["success"]) for s in ("seen", "unseen")]
+        cells += [format_rate(t[s]["gendp_criterion"]) for s in ("seen", "unseen")]
+        lines.append(f"| {name} | {NOTES[name]} | " + " | ".join(cells) + " |")
+    lines += ["", "How each row was made:", ""]
+    for name, row in rows.items():
+        lines.append(f"- `{name}`: {row['how']}")
+    lines += ["", "Command:", "", "```", " ".join(["python", *sys.argv]), "```", ""]
+    (out / "ABLATION.md").write_text("\n".join(lines))
+    (out / "ablation.json").write_text(
+        json.dumps(
+            {"args": vars(args) | {"demo": str(args.demo), "out": str(args.out)}, "rows": rows},
+            indent=2,
+            default=str,
+        )
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--task", default="insert_pencil", choices=["insert_pencil", "hang_mug"])
+    ap.add_argument("--demo", type=Path, default=None, help="default reports/demo/TASK")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--steps", type=int, required=True, help="optimizer steps per variant")
+    ap.add_argument("--eval-episodes", type=int, default=20, help="per split")
+    ap.add_argument("--reuse-learned", action="store_true",
+                    help="the demo's checkpoint and evaluation for `learned` (same steps)")  # fmt: skip
+    ap.add_argument("--out", type=Path, default=None, help="default reports/ablation/TASK")
+    args = ap.parse_args()
+    args.demo = (args.demo or ROOT / "reports" / "demo" / args.task).resolve()
+    args.out = (args.out or ROOT / "reports" / "ablation" / args.task).resolve()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    base = json.loads((args.demo / "train_config.yaml").read_text())
+    store = args.demo / "demos.zarr"
+    rows: dict[str, dict] = {}
+    if (out / "ablation.json").is_file():  # a rerun keeps the rows it already has
+        rows = json.loads((out / "ablation.json").read_text()).get("rows", {})
+    for variant in args.variants:
+        timings: dict[str, float] = {}
+        vdir = out / variant
+        vdir.mkdir(exist_ok=True)
+        if variant == "learned" and args.reuse_learned:
+            steps = trained_steps(args.demo / "train")
+            if steps != args.steps:
+                raise SystemExit(f"--reuse-learned: the demo's checkpoint has {steps} steps, "
+                                 f"not {args.steps}")  # fmt: skip
+            tables = {s: json.loads((args.demo / f"eval-{s}" / "success.json").read_text())
+                      for s in ("seen", "unseen")}  # fmt: skip
+            rows[variant] = {
+                "tables": tables,
+                "steps": steps,
+                "how": (
+                    f"the demo's checkpoint ({steps} steps) and its own evaluation, same seeds"
+                ),
+            }
+            continue
+        if variant == "rgb":
+            rgb_references(args.demo, vdir, timings, env)
+        cfg = variant_config(base, variant, args.demo, vdir)
+        cfg["num_steps"] = args.steps
+        (vdir / "train_config.yaml").write_text(json.dumps(cfg, indent=2))
+        train_dir = vdir / "train"
+        if trained_steps(train_dir) != args.steps:
+            if train_dir.exists():
+                import shutil
+
+                shutil.rmtree(train_dir)
+            demo.run(
+                [str(BIN / "gendp-train"), "--dataset", str(store), "--config",
+                 str(vdir / "train_config.yaml"), "--out", str(train_dir)],
+                f"train {variant}", timings, env,
+            )  # fmt: skip
+        t0 = time.monotonic()
+        tables = evaluate(train_dir / "checkpoint", args.task, args.eval_episodes, vdir,
+                          timings, env)  # fmt: skip
+        timings["eval"] = time.monotonic() - t0
+        rows[variant] = {
+            "tables": tables, "steps": trained_steps(train_dir), "timings_s": timings,
+            "how": f"trained here ({trained_steps(train_dir)} steps, "
+                   f"{timings.get(f'train {variant}', 0) / 60:.1f} min), evaluated here",
+        }  # fmt: skip
+        write_report(out, args, rows)
+        demo.log(f"{variant}: strict seen {tables['seen']['success_rate']:.0%}, "
+                 f"unseen {tables['unseen']['success_rate']:.0%}")  # fmt: skip
+    write_report(out, args, rows)
+    demo.log(f"report: {out / 'ABLATION.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
