@@ -16,10 +16,12 @@ and GenDP's criterion, Wilson 95% intervals). Variants:
 - ``learned``: the demo's learned backbone and references (the demo's own configuration).
   ``--reuse-learned`` takes the demo's trained checkpoint and its committed evaluation
   instead, when that checkpoint stopped at exactly ``--steps`` steps.
-
-Not here: the ``oracle`` row (the simulator's part labels as the channels). It needs the
-label images to reach the server at evaluation time, which the sim bridge does not send
-(labels are training data only); see the report.
+- ``oracle`` (privileged, the upper bound): the simulator's part labels as the channels.
+  The demonstrations are copied with each camera's colour replaced by its part labels
+  coded as colour (`gendp_sim.labels.oracle_image`: each reference part a primary, the
+  rest grey; the store must have been collected with ``--labels``), the ``rgb`` backbone
+  reads them (cosine 1 on the part, 0 elsewhere), and the evaluation's cameras send the
+  same coded labels (``gendp-sim eval --oracle-images``).
 
 Writes ``--out/VARIANT/`` (train config, checkpoint, eval reports, logs), ``ablation.json``
 and ``ABLATION.md``. It needs the server, the trainer and the sim bridge, so it lives in
@@ -43,11 +45,12 @@ import demo  # noqa: E402  (scripts/demo.py: run, run_concurrently, free_port, w
 
 ROOT = demo.ROOT
 BIN = demo.BIN
-VARIANTS = ("xyz", "rgb", "learned")
+VARIANTS = ("xyz", "rgb", "learned", "oracle")
 NOTES = {
     "xyz": "no semantic channels (point cloud only)",
     "rgb": "rgb-centred stand-in channels (pixel colour centred on mid-grey)",
     "learned": "learned backbone channels (the demo's)",
+    "oracle": "the simulator's part labels (privileged: the upper bound)",
 }
 
 
@@ -64,7 +67,7 @@ def variant_config(base: dict[str, Any], variant: str, demo_dir: Path, out: Path
     if variant == "xyz":
         cfg["references"] = None
         fields["backbone"] = {"kind": "rgb"}  # computed, then unused: no references
-    elif variant == "rgb":
+    elif variant in ("rgb", "oracle"):
         cfg["references"] = str(out / "references")
         fields["backbone"] = {"kind": "rgb"}
     elif variant != "learned":
@@ -83,6 +86,58 @@ def rgb_references(demo_dir: Path, out: Path, timings: dict, env: dict) -> None:
     )  # fmt: skip
 
 
+def oracle_store(src: Path, dst: Path, task: str) -> None:
+    """``src``'s finished episodes with every camera's colour replaced by its coded part
+    labels (lossless), labels and everything else unchanged; resumed by episode count."""
+    from gendp_protocols.episodes import EpisodeStore
+    from gendp_sim.labels import oracle_image, oracle_lut, part_table
+    from gendp_sim.tasks import TASKS
+
+    source = EpisodeStore(src, mode="r")
+    episodes = source.episodes()
+    if not episodes or not source.has_labels(episodes[0].index):
+        raise SystemExit(f"oracle: {src} has no part labels (collect with --labels)")
+    lut = oracle_lut(part_table(task), TASKS[task].reference_channels)
+    target = EpisodeStore(dst, mode="a", color_codec="zstd")
+    done = len(target.episodes())
+    for n, info in enumerate(episodes[done:], start=done):
+        w = target.begin_episode({**info.meta, "oracle_images": True, "oracle_of": info.name})
+        labels = {c: source.read_labels(info.index, c) for c in info.cameras}
+        for t in range(info.length):
+            obs = source.read_observation(info.index, t)
+            lab = [labels[c.name][t] for c in obs.cameras]
+            cams = [c.model_copy(update={"color": oracle_image(x, lut)})
+                    for c, x in zip(obs.cameras, lab)]  # fmt: skip
+            w.append(obs.model_copy(update={"cameras": cams}), labels=lab)
+        w.finish(success=info.success)
+        demo.log(f"oracle store: episode {n + 1}/{len(episodes)}")
+
+
+def oracle_references(demo_dir: Path, out: Path, task: str, timings: dict, env: dict) -> None:
+    """References in the rgb space on oracle images of the demo's reference scene (seed 0,
+    train split) at the demo's reference pixels (they lie on the parts by construction)."""
+    import cv2
+    from gendp_protocols.episodes import EpisodeStore
+    from gendp_sim.env import SimEnv
+
+    store = EpisodeStore(demo_dir / "demos.zarr", mode="r")
+    h, w = store.read_observation(store.episodes()[0].index, 0).cameras[0].color.shape[:2]
+    sim = SimEnv(task, w, h, oracle_images=True)
+    sim.reset(seed=0, split="train")
+    (out / "reference_images").mkdir(parents=True, exist_ok=True)
+    for cam in sim.observe().cameras:
+        img = cv2.cvtColor(cam.color, cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(out / "reference_images" / f"{cam.name}.png"), img)
+    picks = json.loads((demo_dir / "reference_picks.json").read_text())
+    (out / "reference_picks.json").write_text(json.dumps(picks, indent=2))
+    images = sorted({i for p in picks.values() for i in p})
+    demo.run(
+        [str(BIN / "gendp-fields"), "make-references", "--backbone", "rgb", "--images", *images,
+         "--points", "reference_picks.json", "--out", str(out / "references")],
+        "oracle references", timings, env, cwd=out,
+    )  # fmt: skip
+
+
 def trained_steps(train_dir: Path) -> int | None:
     try:
         return int(json.loads((train_dir / "metrics.json").read_text())["step"])
@@ -91,8 +146,9 @@ def trained_steps(train_dir: Path) -> int | None:
 
 
 def evaluate(
-    ckpt: Path, task: str, episodes: int, out: Path, timings: dict, env: dict
-) -> dict[str, Any]:
+    ckpt: Path, task: str, episodes: int, out: Path, timings: dict, env: dict,
+    oracle: bool = False,
+) -> dict[str, Any]:  # fmt: skip
     """Serve ``ckpt`` alone and run the seen and unseen evals at once against it."""
     port = demo.free_port()
     log_path = out / "server.log"
@@ -108,7 +164,8 @@ def evaluate(
             split: [str(BIN / "gendp-sim"), "eval", "--task", task, "--split", split,
                     "--episodes", str(episodes), "--seed-start", "1000",
                     "--robot-id", f"ablation-{split}", "--connect", f"tcp/127.0.0.1:{port}",
-                    "--gif-episodes", "0", "--out", str(out / f"eval-{split}")]
+                    "--gif-episodes", "0", "--out", str(out / f"eval-{split}"),
+                    *(["--oracle-images"] if oracle else [])]
             for split in ("seen", "unseen")
         }  # fmt: skip
         demo.run_concurrently(cmds, out, "eval", timings, env)
@@ -119,6 +176,16 @@ def evaluate(
         except subprocess.TimeoutExpired:
             server.kill()
     return {s: json.loads((out / f"eval-{s}" / "success.json").read_text()) for s in cmds}
+
+
+def saved_rows(out: Path) -> dict[str, dict]:
+    """Every variant's row on disk (``VARIANT/row.json``), in `VARIANTS` order: runs of
+    different variants into the same ``--out`` (one after another or at once) add up."""
+    rows = {}
+    for v in VARIANTS:
+        if (out / v / "row.json").is_file():
+            rows[v] = json.loads((out / v / "row.json").read_text())
+    return rows
 
 
 def write_report(out: Path, args: argparse.Namespace, rows: dict[str, dict]) -> None:
@@ -166,6 +233,9 @@ def main() -> int:
     ap.add_argument("--reuse-learned", action="store_true",
                     help="the demo's checkpoint and evaluation for `learned` (same steps)")  # fmt: skip
     ap.add_argument("--out", type=Path, default=None, help="default reports/ablation/TASK")
+    ap.add_argument(
+        "--report-only", action="store_true", help="rewrite the report from the rows on disk"
+    )
     args = ap.parse_args()
     args.demo = (args.demo or ROOT / "reports" / "demo" / args.task).resolve()
     args.out = (args.out or ROOT / "reports" / "ablation" / args.task).resolve()
@@ -175,9 +245,9 @@ def main() -> int:
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     base = json.loads((args.demo / "train_config.yaml").read_text())
     store = args.demo / "demos.zarr"
-    rows: dict[str, dict] = {}
-    if (out / "ablation.json").is_file():  # a rerun keeps the rows it already has
-        rows = json.loads((out / "ablation.json").read_text()).get("rows", {})
+    if args.report_only:
+        write_report(out, args, saved_rows(out))
+        return 0
     for variant in args.variants:
         timings: dict[str, float] = {}
         vdir = out / variant
@@ -189,16 +259,24 @@ def main() -> int:
                                  f"not {args.steps}")  # fmt: skip
             tables = {s: json.loads((args.demo / f"eval-{s}" / "success.json").read_text())
                       for s in ("seen", "unseen")}  # fmt: skip
-            rows[variant] = {
+            row = {
                 "tables": tables,
                 "steps": steps,
                 "how": (
                     f"the demo's checkpoint ({steps} steps) and its own evaluation, same seeds"
                 ),
             }
+            (vdir / "row.json").write_text(json.dumps(row, indent=2, default=str))
             continue
+        data = store
         if variant == "rgb":
             rgb_references(args.demo, vdir, timings, env)
+        if variant == "oracle":
+            data = vdir / "demos-oracle.zarr"
+            t0 = time.monotonic()
+            oracle_store(store, data, args.task)
+            timings["oracle store"] = time.monotonic() - t0
+            oracle_references(args.demo, vdir, args.task, timings, env)
         cfg = variant_config(base, variant, args.demo, vdir)
         cfg["num_steps"] = args.steps
         (vdir / "train_config.yaml").write_text(json.dumps(cfg, indent=2))
@@ -209,23 +287,24 @@ def main() -> int:
 
                 shutil.rmtree(train_dir)
             demo.run(
-                [str(BIN / "gendp-train"), "--dataset", str(store), "--config",
+                [str(BIN / "gendp-train"), "--dataset", str(data), "--config",
                  str(vdir / "train_config.yaml"), "--out", str(train_dir)],
                 f"train {variant}", timings, env,
             )  # fmt: skip
         t0 = time.monotonic()
         tables = evaluate(train_dir / "checkpoint", args.task, args.eval_episodes, vdir,
-                          timings, env)  # fmt: skip
+                          timings, env, oracle=variant == "oracle")  # fmt: skip
         timings["eval"] = time.monotonic() - t0
-        rows[variant] = {
+        row = {
             "tables": tables, "steps": trained_steps(train_dir), "timings_s": timings,
             "how": f"trained here ({trained_steps(train_dir)} steps, "
                    f"{timings.get(f'train {variant}', 0) / 60:.1f} min), evaluated here",
         }  # fmt: skip
-        write_report(out, args, rows)
+        (vdir / "row.json").write_text(json.dumps(row, indent=2, default=str))
+        write_report(out, args, saved_rows(out))
         demo.log(f"{variant}: strict seen {tables['seen']['success_rate']:.0%}, "
                  f"unseen {tables['unseen']['success_rate']:.0%}")  # fmt: skip
-    write_report(out, args, rows)
+    write_report(out, args, saved_rows(out))
     demo.log(f"report: {out / 'ABLATION.md'}")
     return 0
 

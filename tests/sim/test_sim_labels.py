@@ -150,3 +150,37 @@ def test_reference_pixels_lie_deep_inside_their_part(labelled) -> None:
     with pytest.raises(ValueError, match="seen in no camera"):
         blank = [np.zeros_like(lab) for lab in labels]
         reference_pixels(table, blank, [c.depth for c in obs.cameras], channels)
+
+
+def test_oracle_images_make_the_rgb_channels_the_true_part_labels(labelled) -> None:
+    """The ablation's privileged row: an oracle SimEnv sends coded part labels as colour;
+    through the rgb backbone and references taken on them, each channel is 1 on its
+    part's pixels and 0 everywhere else (checked against the simulator's own labels)."""
+    import torch
+    from gendp_server.fields.backbones import RgbBackbone
+    from gendp_server.fields.semantic import semantic_fields
+    from gendp_sim.labels import ORACLE_BACKGROUND, ORACLE_COLORS, oracle_image, oracle_lut
+
+    env = labelled[0]
+    table = env.part_table()
+    channels = env.task.reference_channels
+    lut = oracle_lut(table, channels)
+    oracle = SimEnv(env.task.name, W, H, oracle_images=True)
+    oracle.reset(seed=env.seed, split=env.split)
+    obs = oracle.observe()
+    _, labels = oracle.observe_labelled()  # the simulator's labels of the same scene
+    assert all(np.array_equal(c.color, lut[lab]) for c, lab in zip(obs.cameras, labels))
+    feats = RgbBackbone().extract(torch.from_numpy(np.stack([c.color for c in obs.cameras])))
+    refs = torch.tensor(ORACLE_COLORS[: len(channels)], dtype=torch.float32) / 255.0
+    refs = refs - RgbBackbone.centre
+    sim = semantic_fields(feats.permute(0, 2, 3, 1).reshape(1, -1, 3), refs)[0]  # (N, M)
+    lab = np.stack(labels).reshape(-1)
+    parts = [i for p in channels.values() for i in table.ids_of(p)]
+    for k, part in enumerate(channels.values()):
+        on = np.isin(lab, table.ids_of(part))
+        assert on.any()
+        np.testing.assert_allclose(sim[on, k].numpy(), 1.0, atol=1e-5)
+        assert float(sim[~on, k].max()) <= 1e-6
+    colors = np.stack([c.color for c in obs.cameras]).reshape(-1, 3)
+    assert (colors[~np.isin(lab, parts)] == ORACLE_BACKGROUND).all()
+    assert oracle_image(labels[0], lut).shape == (H, W, 3)

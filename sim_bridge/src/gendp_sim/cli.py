@@ -130,6 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="expert only: physics without cameras (no GIF), for measuring success cheaply",
     )
     e.add_argument("--workers", type=int, default=1, help="expert only: parallel processes")
+    e.add_argument(
+        "--oracle-images",
+        action="store_true",
+        help="privileged, for the ablation's upper bound: send each camera's part labels "
+        "coded as colour (gendp_sim.labels.oracle_image) instead of its colour image",
+    )
 
     lf = sub.add_parser(
         "labelled-frames",
@@ -219,7 +225,8 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                 except ValueError as e:
                     raise SystemExit(f"gendp-sim: {e}") from None
             h, w = info.image_size
-            env = SimEnv(args.task, args.width or w, args.height or h, robot_id=args.robot_id)
+            env = SimEnv(args.task, args.width or w, args.height or h, robot_id=args.robot_id,
+                         oracle_images=getattr(args, "oracle_images", False))  # fmt: skip
             for i, s in enumerate(seeds):
                 every = gif_every if i < gif_eps else 0
                 if args.mode == "async":
@@ -304,6 +311,8 @@ def _report(args: argparse.Namespace, results: list, default_out: str | None) ->
         table["execution"] = args.execution
     if getattr(args, "async_stats", None):
         table["async"] = async_summary(args.async_stats)
+    if getattr(args, "oracle_images", False):
+        table["oracle_images"] = True  # privileged: the cameras sent coded part labels
     out = args.out or default_out
     if out:
         paths = write_report(Path(out), table, results, getattr(args, "gif_episodes", 4))

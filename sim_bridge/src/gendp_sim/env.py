@@ -17,7 +17,7 @@ import numpy as np
 from gendp_protocols import Observation, Proprio
 
 from gendp_sim.cameras import CameraSpec
-from gendp_sim.labels import PartLabeler, PartTable, part_table
+from gendp_sim.labels import PartLabeler, PartTable, oracle_image, oracle_lut, part_table
 from gendp_sim.scene import CONTROL_DT, Workcell
 from gendp_sim.tasks import Task, make_task
 from gendp_sim.tasks.base import split_name
@@ -34,6 +34,7 @@ class SimEnv:
         render: bool = True,
         robot_id: str = "sim",
         cameras: list[CameraSpec] | None = None,
+        oracle_images: bool = False,
     ):
         self.task = make_task(task) if isinstance(task, str) else task
         self.width, self.height, self.render = width, height, render
@@ -47,6 +48,10 @@ class SimEnv:
         self.t0_ns = 0
         self.seq = 0
         self._labeler: tuple[Workcell, PartLabeler] | None = None
+        self.oracle_images = oracle_images
+        """Privileged (the ablation's upper bound): :meth:`observe` sends each camera's
+        part labels coded as colour (:func:`gendp_sim.labels.oracle_image`) instead of
+        its colour image."""
 
     # ------------------------------------------------------------ episode
     def reset(self, seed: int, split: str = "train") -> Observation | None:
@@ -110,6 +115,12 @@ class SimEnv:
         """
         if self.cell.rig is None:
             raise RuntimeError("observe: this SimEnv was created with render=False")
+        if self.oracle_images:
+            obs, labels = self.observe_labelled(demo_action, demo_action_space, capture_time_ns)
+            lut = oracle_lut(self.part_table(), self.task.reference_channels)
+            cams = [c.model_copy(update={"color": oracle_image(lab, lut)})
+                    for c, lab in zip(obs.cameras, labels)]  # fmt: skip
+            return obs.model_copy(update={"cameras": cams})
         t = self.time_ns if capture_time_ns is None else int(capture_time_ns)
         return self._observation(self.cell.rig.capture(t), t, demo_action, demo_action_space)
 

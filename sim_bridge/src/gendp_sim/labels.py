@@ -163,3 +163,31 @@ def _lut(mapping: dict[int, int]) -> np.ndarray:
     for k, v in mapping.items():
         lut[k] = v
     return lut
+
+
+ORACLE_BACKGROUND = 128
+"""Grey of an oracle image everywhere but the channels' parts (the rgb-centred origin)."""
+ORACLE_COLORS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))
+"""Colour of the oracle image on channel k's part: a primary, so that in the rgb-centred
+backbone's space (``colour / 255 - 0.5``) channel k's pixels have cosine 1 with channel k's
+reference and -1/3 (clamped to 0) with every other channel's and with the grey background."""
+
+
+def oracle_lut(table: PartTable, channels: dict[str, str]) -> np.ndarray:
+    """(256, 3) uint8 colour of every label id in an oracle image of ``channels``
+    (``Task.reference_channels``: channel name -> part or object name)."""
+    if len(channels) > len(ORACLE_COLORS):
+        raise ValueError(f"oracle images: {len(channels)} channels, at most {len(ORACLE_COLORS)}")
+    lut = np.full((256, 3), ORACLE_BACKGROUND, np.uint8)
+    for color, part in zip(ORACLE_COLORS, channels.values()):
+        lut[list(table.ids_of(part))] = color
+    return lut
+
+
+def oracle_image(labels: np.ndarray, lut: np.ndarray) -> np.ndarray:
+    """The privileged colour image of a part-label image: each reference channel's part
+    in its primary colour, everything else grey (`oracle_lut`). Served in place of the
+    camera's colour with the ``rgb`` backbone and references taken on such images, the
+    semantic channels are the true part labels: the ablation's upper bound, never a
+    policy input otherwise."""
+    return lut[labels]

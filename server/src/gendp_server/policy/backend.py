@@ -184,6 +184,7 @@ def choose_backend(
 
     def restore() -> None:
         model.encoder, model.denoiser = torch_modules
+        model.denoiser_vjp = None
 
     try:
         export = attach_onnx(model, model_sha256, cache_dir, onnx_dir, vjp=mode == "rtc")
