@@ -64,24 +64,31 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     assert (out / "eval-seen" / "rollouts.gif").stat().st_size > 0
     assert list((out / "fields").glob("*.png"))
     assert (ckpt / "model.safetensors").exists()
-    # the ablation (scripts/ablation.py) on this demo's demonstrations: xyz-only and rgb
-    # retrained for the same steps, learned taken from the demo (same steps)
+    # the ablation (scripts/ablation.py) on this demo's demonstrations: xyz-only, rgb and
+    # the privileged oracle retrained for the same steps, learned taken from the demo
     abl = tmp_path / "ablation"
     cmd = [
         sys.executable, str(ROOT / "scripts" / "ablation.py"), "--demo", str(out),
         "--steps", str(json.loads((out / "train" / "metrics.json").read_text())["step"]),
-        "--eval-episodes", "1", "--variants", "xyz", "rgb", "learned", "--reuse-learned",
+        "--eval-episodes", "1", "--variants", "xyz", "rgb", "learned", "oracle", "--reuse-learned",
         "--out", str(abl),
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     rows = json.loads((abl / "ablation.json").read_text())["rows"]
-    assert list(rows) == ["xyz", "rgb", "learned"]
+    assert list(rows) == ["xyz", "rgb", "learned", "oracle"]
     for row in rows.values():
         assert {s: t["success"]["n"] for s, t in row["tables"].items()} == {"seen": 1, "unseen": 1}
     xyz = json.loads((abl / "xyz" / "train" / "checkpoint" / "config.json").read_text())
     rgb = json.loads((abl / "rgb" / "train" / "checkpoint" / "config.json").read_text())
     assert xyz["policy"]["num_fields"] == 0 and xyz.get("references") in (None, {})
     assert rgb["policy"]["num_fields"] == 2 and rgb["fields"]["backbone"]["kind"] == "rgb"
+    # the oracle trained on coded part labels and was evaluated on them
+    assert all(t.get("oracle_images") for t in rows["oracle"]["tables"].values())
+    assert not any(t.get("oracle_images") for t in rows["xyz"]["tables"].values())
+    oracle = json.loads((abl / "oracle" / "train" / "checkpoint" / "config.json").read_text())
+    assert oracle["policy"]["num_fields"] == 2 and oracle["references"]["descriptor_space"] == (
+        "rgb-centred"
+    )
     md = (abl / "ABLATION.md").read_text()
-    assert "| xyz |" in md and "| learned |" in md and "Wilson" in md
+    assert "| xyz |" in md and "| oracle |" in md and "Wilson" in md
