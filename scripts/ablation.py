@@ -188,6 +188,34 @@ def saved_rows(out: Path) -> dict[str, dict]:
     return rows
 
 
+def plot(out: Path, task: str, rows: dict[str, dict]) -> None:
+    """``ablation.png``: strict success per variant and split, with Wilson intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for ax, check, title in zip(axes, ("success", "gendp_criterion"),
+                                ("strict", "GenDP's criterion")):  # fmt: skip
+        for j, split in enumerate(("seen", "unseen")):
+            xs = [i + (j - 0.5) * 0.38 for i in range(len(rows))]
+            r = [row["tables"][split][check] for row in rows.values()]
+            y = [100 * x["rate"] for x in r]
+            err = [[y[i] - 100 * x["ci95"][0] for i, x in enumerate(r)],
+                   [100 * x["ci95"][1] - y[i] for i, x in enumerate(r)]]  # fmt: skip
+            ax.bar(xs, y, 0.36, yerr=err, capsize=3, label=split)
+        ax.set_xticks(range(len(rows)), list(rows))
+        ax.set_title(f"{task}: {title} (n = 20, Wilson 95%)")
+        ax.set_ylim(0, 100)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("success (%)")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(out / "ablation.png", dpi=110)
+    plt.close(fig)
+
+
 def write_report(out: Path, args: argparse.Namespace, rows: dict[str, dict]) -> None:
     def format_rate(r: dict[str, Any]) -> str:
         lo, hi = r["ci95"]
@@ -212,7 +240,12 @@ def write_report(out: Path, args: argparse.Namespace, rows: dict[str, dict]) -> 
     lines += ["", "How each row was made:", ""]
     for name, row in rows.items():
         lines.append(f"- `{name}`: {row['how']}")
-    lines += ["", "Command:", "", "```", " ".join(["python", *sys.argv]), "```", ""]
+    if not args.report_only:  # a rewrite from the rows on disk has no command of its own
+        lines += ["", "Last command:", "", "```", " ".join(["python", *sys.argv]), "```"]
+    lines.append("")
+    if rows:
+        plot(out, args.task, rows)
+        lines += ["![ablation](ablation.png)", ""]
     (out / "ABLATION.md").write_text("\n".join(lines))
     (out / "ablation.json").write_text(
         json.dumps(
