@@ -33,7 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
+import shutil
 import subprocess
 import sys
 import time
@@ -75,14 +75,15 @@ def variant_config(base: dict[str, Any], variant: str, demo_dir: Path, out: Path
     return cfg
 
 
-def rgb_references(demo_dir: Path, out: Path, timings: dict, env: dict) -> None:
-    """Reference descriptors in the rgb space at the demo's reference pixels."""
-    picks = json.loads((demo_dir / "reference_picks.json").read_text())
+def rgb_references(picks_dir: Path, out: Path, step: str, timings: dict, env: dict) -> None:
+    """Reference descriptors in the rgb space at ``picks_dir/reference_picks.json``'s
+    pixels (image paths relative to ``picks_dir``), written to ``out/references``."""
+    picks = json.loads((picks_dir / "reference_picks.json").read_text())
     images = sorted({i for p in picks.values() for i in p})
     demo.run(
         [str(BIN / "gendp-fields"), "make-references", "--backbone", "rgb", "--images", *images,
          "--points", "reference_picks.json", "--out", str(out / "references")],
-        "rgb references", timings, env, cwd=demo_dir,
+        step, timings, env, cwd=picks_dir,
     )  # fmt: skip
 
 
@@ -128,14 +129,8 @@ def oracle_references(demo_dir: Path, out: Path, task: str, timings: dict, env: 
     for cam in sim.observe().cameras:
         img = cv2.cvtColor(cam.color, cv2.COLOR_RGB2BGR)
         cv2.imwrite(str(out / "reference_images" / f"{cam.name}.png"), img)
-    picks = json.loads((demo_dir / "reference_picks.json").read_text())
-    (out / "reference_picks.json").write_text(json.dumps(picks, indent=2))
-    images = sorted({i for p in picks.values() for i in p})
-    demo.run(
-        [str(BIN / "gendp-fields"), "make-references", "--backbone", "rgb", "--images", *images,
-         "--points", "reference_picks.json", "--out", str(out / "references")],
-        "oracle references", timings, env, cwd=out,
-    )  # fmt: skip
+    shutil.copy(demo_dir / "reference_picks.json", out / "reference_picks.json")
+    rgb_references(out, out, "oracle references", timings, env)
 
 
 def trained_steps(train_dir: Path) -> int | None:
@@ -170,11 +165,7 @@ def evaluate(
         }  # fmt: skip
         demo.run_concurrently(cmds, out, "eval", timings, env)
     finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(30)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        demo.stop_server(server)
     return {s: json.loads((out / f"eval-{s}" / "success.json").read_text()) for s in cmds}
 
 
@@ -303,7 +294,7 @@ def main() -> int:
             continue
         data = store
         if variant == "rgb":
-            rgb_references(args.demo, vdir, timings, env)
+            rgb_references(args.demo, vdir, "rgb references", timings, env)
         if variant == "oracle":
             data = vdir / "demos-oracle.zarr"
             t0 = time.monotonic()
@@ -316,8 +307,6 @@ def main() -> int:
         train_dir = vdir / "train"
         if trained_steps(train_dir) != args.steps:
             if train_dir.exists():
-                import shutil
-
                 shutil.rmtree(train_dir)
             demo.run(
                 [str(BIN / "gendp-train"), "--dataset", str(data), "--config",

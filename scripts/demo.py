@@ -102,6 +102,15 @@ def run_concurrently(
     log(f"{step}: done in {time.monotonic() - t0:.0f} s")
 
 
+def stop_server(server: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """SIGTERM, then kill if it has not exited within ``timeout_s``."""
+    server.send_signal(signal.SIGTERM)
+    try:
+        server.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        server.kill()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -504,11 +513,7 @@ def main() -> int:
         latency = scrape_latency(metrics_port)
         counts = scrape_counts(metrics_port)
     finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(30)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_server(server)
 
     # 6. pictures and report
     run(

@@ -12,7 +12,8 @@ input gradient of each convolution written as the transposed convolution, export
 torch's dynamo exporter) and checked against torch's autograd before it is kept. It is
 made only for a server whose prefix mode is ``rtc`` (``vjp=True``), in the same cache
 directory. Measured on the demo checkpoint, one thread: 6.0 ms per denoising step against
-24 ms for torch's forward and backward.
+24 ms for torch's forward and backward (a batch-dynamic trace of the same graph; the batch-1
+trace was timed per chunk only: 66 ms against 163 ms, on a loaded box).
 
 Exports live in a cache (`attach_onnx`), never beside the checkpoint (which may be a
 read-only mount): ``<cache>/onnx/<model sha256[:12]>-<key[:12]>/``, the key hashing
