@@ -109,6 +109,33 @@ def test_gendp_robot_run_on_the_simulated_rig(rehearsal: Rehearsal, server, caps
     )
 
 
+def test_evaluate_judges_each_seed_through_gendp_robot_run(
+    rehearsal: Rehearsal, server, tmp_path
+) -> None:
+    """``gendp-rehearsal evaluate``'s loop: reset to each seed, ``gendp-robot run --json``,
+    the task's checks on the scene it left, the table ``gendp-sim eval`` writes."""
+    from gendp_rehearsal.evaluate import evaluate
+
+    table = evaluate(rehearsal, "insert_pencil", [3, 4], "train", 4.0, tmp_path, 90.0)
+    assert table["episodes"] == 2 and table["failed_runs"] == []
+    assert table["success"]["n"] == 2 and len(table["success"]["ci95"]) == 2
+    assert set(table["milestones"]) == {"lifted", "upright", "in_hole", "released"}
+    rows = table["per_episode"]
+    assert [r["seed"] for r in rows] == [3, 4]
+    task = rehearsal.world.env.task
+    assert [r["instance_index"] for r in rows] == [
+        task.instance_for_episode("train", s)[0] for s in (3, 4)
+    ]
+    for r in rows:  # each seed ran its own session through the bridge, chunks executed
+        run = r["run"]
+        assert run["chunks_admitted"] >= 1 and run["executed_ticks"] >= 20, run
+        assert run["timing"]["ticks"] > 100 and run["timing"]["tick_p99_ms"] > 0
+        assert r["workspace_samples"] > 10 and r["outside_workspace"] == 0
+    assert table["executor"]["ticks"] == sum(r["run"]["timing"]["ticks"] for r in rows)
+    assert (tmp_path / "REPORT.md").read_text().startswith("# insert_pencil (train)")
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2
+
+
 def test_faults_in_the_loop_camera_unplugged_server_killed_then_safe_stop(
     rehearsal: Rehearsal, server: ServerProcess
 ) -> None:

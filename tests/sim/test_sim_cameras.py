@@ -52,3 +52,21 @@ def test_depth_intrinsics_and_extrinsics_agree_with_the_scene() -> None:
         assert np.abs(pts[on_table][:, 2]).max() < 0.005, frame.name
         # the camera looks at the workspace: optical axis (OpenCV z) points down and inwards
         assert frame.T_world_camera[2, 2] < -0.3
+
+
+def test_camera_specs_by_count_by_the_servers_names_or_all() -> None:
+    import pytest
+    from gendp_sim.cameras import camera_specs, default_rig
+
+    rig = default_rig()
+    assert camera_specs() == rig
+    assert camera_specs(2) == rig[:2]
+    assert [c.name for c in camera_specs(None, ["camera_2", "camera_0"])] == [
+        "camera_2",
+        "camera_0",
+    ]
+    assert camera_specs(3, ["camera_0"]) == rig[:3]  # an explicit count wins
+    with pytest.raises(ValueError, match="cam_high"):
+        camera_specs(None, ["camera_0", "cam_high"])
+    with pytest.raises(ValueError, match="1..4"):
+        camera_specs(5)

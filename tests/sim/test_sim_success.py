@@ -165,18 +165,21 @@ def test_an_episode_ends_early_only_after_the_strict_check_held_at_rest() -> Non
     env = SimEnv("insert_pencil", render=False)
     env.reset(2, "train")
     checks = _EpisodeChecks(env)
+    never = _EpisodeChecks(env, early_end=False)  # gendp-sim eval --no-early-end
     script = env.task.expert()
     step = 0
     for action in itertools.islice(script, PENCIL_STEPS_BEFORE_RELEASE):
         env.step(action, "ee_pose")
         step += 1
         checks.update(step)
+        never.update(step)
         assert not checks.may_end
     assert checks.gendp and env.task.in_hole() and checks.streak == 0
     for action in script:  # open and withdraw
         env.step(action, "ee_pose")
         step += 1
         checks.update(step)
+        never.update(step)
     first = checks.streak_start
     assert first is not None and first > PENCIL_STEPS_BEFORE_RELEASE
     held = 0
@@ -185,7 +188,9 @@ def test_an_episode_ends_early_only_after_the_strict_check_held_at_rest() -> Non
         step += 1
         held += 1
         checks.update(step)
+        never.update(step)
         assert held <= EARLY_END_STEPS + 5
+    assert never.resting_streak >= EARLY_END_STEPS and not never.may_end
     result = checks.finish(RolloutResult(2, "train", 2, False, step))
     assert result.success and result.gendp_criterion
     assert result.steps_to_success == first

@@ -125,3 +125,14 @@ def test_gendp_train_command_from_store(
     (out / "checkpoint" / "model.safetensors").write_bytes(b"\0" * 64)
     assert main(["inspect", str(out / "checkpoint")]) == 2
     assert "sha256" in capsys.readouterr().err
+
+
+def test_episode_dt_prefers_the_stores_own_step_over_camera_intervals() -> None:
+    """A robot-recorded store names ``record_hz`` (25 Hz), its cameras run at 30 fps:
+    the step is the recorder's 40 ms, not the 33 ms between camera frames."""
+    from gendp_server.training.from_store import _episode_dt
+
+    assert _episode_dt({"dt": 0.08, "record_hz": 25.0}, 0.0333) == 0.08
+    assert _episode_dt({"record_hz": 25.0}, 0.0333) == pytest.approx(0.04)
+    assert _episode_dt({}, 0.0333) == 0.0333
+    assert _episode_dt({}, None) is None

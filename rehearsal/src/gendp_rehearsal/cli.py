@@ -2,6 +2,7 @@
 
     gendp-rehearsal --workdir runs/rig checklist                 # check, grippers, board, record, stop
     gendp-rehearsal --workdir runs/rig record-episodes --episodes 20   # seeds 0..19, teleop
+    gendp-rehearsal --workdir runs/rig evaluate --connect tcp/127.0.0.1:7447 --episodes 20
     gendp-rehearsal --workdir runs/rig robot -- check --seconds 3
     gendp-rehearsal --workdir runs/rig robot -- record --task insert_pencil --duration 60
     gendp-rehearsal --workdir runs/rig robot -- run --connect tcp/127.0.0.1:7447 --duration 20
@@ -87,6 +88,31 @@ def checklist(rehearsal, task: str, seconds: float = 3.0) -> dict:
     return out
 
 
+def _evaluate(rehearsal, args: argparse.Namespace) -> int:
+    from gendp_client.session import SessionConfig
+
+    from gendp_rehearsal.evaluate import evaluate
+
+    cfg = rehearsal.config()
+    cfg.zenoh = SessionConfig(
+        mode="peer", connect=list(args.connect), multicast_scouting=False, gossip_scouting=False
+    )
+    cfg.dump(rehearsal.config_path)
+    first = args.seed if args.first_seed is None else args.first_seed
+    seeds = list(range(first, first + args.episodes))
+    t0 = time.monotonic()
+    table = evaluate(
+        rehearsal, args.task, seeds, args.split, args.duration, args.out, args.connect_timeout
+    )
+    s, g = table["success"], table["gendp_criterion"]
+    print(
+        f"{table['episodes']} episodes in {time.monotonic() - t0:.0f} s: strict "
+        f"{s['successes']}/{s['n']}, GenDP's criterion {g['successes']}/{g['n']}; "
+        f"report {args.out / 'REPORT.md'}"
+    )
+    return 0 if not table["failed_runs"] else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="gendp-rehearsal", description=__doc__.split("\n")[0])
     p.add_argument("--workdir", type=Path, required=True, help="robot.yaml, calibration, episodes")
@@ -104,6 +130,15 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("record-episodes", help="N teleop episodes (one record session each)")
     e.add_argument("--episodes", type=int, default=1)
     e.add_argument("--first-seed", type=int, help="default: --seed")
+    v = sub.add_parser(
+        "evaluate", help="closed loop: one `gendp-robot run` per seed, judged by the task"
+    )
+    v.add_argument("--connect", nargs="+", required=True, help="the server's zenoh endpoint(s)")
+    v.add_argument("--episodes", type=int, default=20)
+    v.add_argument("--first-seed", type=int, help="default: --seed")
+    v.add_argument("--duration", type=float, default=16.0, help="seconds per episode")
+    v.add_argument("--connect-timeout", type=float, default=60.0)
+    v.add_argument("--out", type=Path, required=True, help="report directory")
     r = sub.add_parser("robot", help="one gendp-robot command on the simulated rig")
     r.add_argument("robot_args", nargs=argparse.REMAINDER)
     args = p.parse_args(argv)
@@ -141,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.workdir / 'sim_episodes.jsonl'}"
             )
             return 0 if all(r["rc"] == 0 for r in rows) else 1
+        if args.command == "evaluate":
+            return _evaluate(rehearsal, args)
         robot_args = [a for a in args.robot_args if a != "--"] or ["check"]
         before = None
         if robot_args[0] == "record":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import time
@@ -142,6 +143,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if estop.triggered:
         kind = "hard stop" if estop.hard else "safe stop"
         print(f"{kind}: {estop.reason}; torque {'off' if summary.torque_disabled else 'ON'}")
+    if args.json is not None:
+        out = summary.to_json()
+        out["stop"] = None if not estop.triggered else {"hard": estop.hard, "reason": estop.reason}
+        args.json.write_text(json.dumps(out, indent=2))
     return 0
 
 
@@ -341,6 +346,7 @@ def main(argv: list[str] | None = None, prompt=None) -> int:
     x.add_argument("--duration", type=float)
     x.add_argument("--connect-timeout", type=float, default=30.0)
     x.add_argument("--replay", type=Path, help="with --fake: cameras replay this episode store")
+    x.add_argument("--json", type=Path, help="also write the run's summary as JSON")
     x.set_defaults(fn=cmd_run)
 
     y = sub.add_parser("replay", help="replay a recorded episode's actions on the puppets")

@@ -8,6 +8,7 @@ request cadence, ``control.requests``, says).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import uuid
@@ -84,6 +85,17 @@ class RunSummary:
     frame_uses: dict[str, int] | None = None
     """Request cadence (``control.requests = cadence``): frames sent as requests, as
     history, and not sent."""
+
+    def to_json(self) -> dict:
+        """JSON-able: the counts, the loop's timing, and which server and policy ran."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["timing"] = dataclasses.asdict(self.timing)
+        out["server"] = {
+            "server_id": self.server.server_id,
+            "policy_name": self.server.policy_name,
+            "action_space": self.server.action_space,
+        }
+        return out
 
 
 class PolicyRunner:

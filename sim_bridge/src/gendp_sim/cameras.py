@@ -52,6 +52,24 @@ def default_rig(center: tuple[float, float, float] = (-0.08, 0.0, 0.1)) -> list[
     return specs
 
 
+def camera_specs(count: int | None = None, names: list[str] | None = None) -> list[CameraSpec]:
+    """The cameras of :func:`default_rig` a run uses: its first ``count`` when given, else
+    the ones named in ``names`` (a server's ``ServerInfo.cameras``, in that order), else
+    all of them. An unknown name or a count outside 1..4 is refused."""
+    rig = default_rig()
+    if count is not None:
+        if not 1 <= count <= len(rig):
+            raise ValueError(f"cameras: {count} is not in 1..{len(rig)}")
+        return rig[:count]
+    if names:
+        by_name = {c.name: c for c in rig}
+        unknown = [n for n in names if n not in by_name]
+        if unknown:
+            raise ValueError(f"cameras {unknown} are not in the sim's rig {sorted(by_name)}")
+        return [by_name[n] for n in names]
+    return rig
+
+
 def look_at(
     eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0, 0, 1.0])
 ) -> np.ndarray:

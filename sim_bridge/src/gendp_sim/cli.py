@@ -13,6 +13,7 @@ import json
 import sys
 from pathlib import Path
 
+from gendp_sim.cameras import camera_specs
 from gendp_sim.tasks import TASKS
 
 
@@ -26,6 +27,12 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--height", type=int, default=None, help="camera height (default 480 or the server's)"
     )
     p.add_argument("--seed-start", type=int, default=0, help="first episode seed")
+    p.add_argument(
+        "--cameras",
+        type=int,
+        default=None,
+        help="the first N cameras of the default rig (default: all 4, or the server's)",
+    )
 
 
 def _server_args(p: argparse.ArgumentParser) -> None:
@@ -62,6 +69,13 @@ def _server_args(p: argparse.ArgumentParser) -> None:
         "gendp_client.ChunkRequests), or with every frame (every: a forward per frame)",
     )
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes (default: task's)")
+    p.add_argument(
+        "--no-early-end",
+        dest="early_end",
+        action="store_false",
+        help="run every episode to --max-steps (default: end once the strict check has "
+        "held at rest), then judge it",
+    )
     p.add_argument(
         "--mode",
         default="sync",
@@ -177,6 +191,7 @@ def _collect(args: argparse.Namespace) -> int:
         color_codec=args.color_codec,
         faults=faults,
         labels=args.labels,
+        cameras=args.cameras,
     )
     try:
         results = collect(
@@ -225,21 +240,26 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                 except ValueError as e:
                     raise SystemExit(f"gendp-sim: {e}") from None
             h, w = info.image_size
+            try:
+                specs = camera_specs(args.cameras, info.cameras)
+            except ValueError as e:
+                raise SystemExit(f"gendp-sim: server {info.server_id}: {e}") from None
             env = SimEnv(args.task, args.width or w, args.height or h, robot_id=args.robot_id,
+                         cameras=specs,
                          oracle_images=getattr(args, "oracle_images", False))  # fmt: skip
             for i, s in enumerate(seeds):
                 every = gif_every if i < gif_eps else 0
                 if args.mode == "async":
                     r, stats = run_async_policy_rollout(
                         env, client, s, args.split, args.real_time_factor, args.execution,
-                        args.expiry, every, args.max_steps, args.requests,
+                        args.expiry, every, args.max_steps, args.requests, args.early_end,
                     )  # fmt: skip
                     args.async_stats.append(stats)
                     line = {**_episode_line(r), "mode": "async", **stats.summary()}
                 else:
                     r = run_policy_rollout(
                         env, client, s, args.split, args.execution, args.infer_timeout,
-                        every, args.max_steps, args.replan_steps,
+                        every, args.max_steps, args.replan_steps, args.early_end,
                     )  # fmt: skip
                     line = {**_episode_line(r), "mode": "sync", "execution": args.execution}
                 print(json.dumps(line), flush=True)

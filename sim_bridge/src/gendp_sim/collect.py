@@ -33,6 +33,7 @@ import numpy as np
 from gendp_protocols.episodes import EpisodeStore
 from tqdm import tqdm
 
+from gendp_sim.cameras import camera_specs
 from gendp_sim.env import SimEnv
 from gendp_sim.scene import CONTROL_DT
 
@@ -50,6 +51,8 @@ class CollectConfig:
     color_codec: str = "jpeg"
     labels: bool = False
     """Also store each camera's part-label image (``cameras/<name>/labels``)."""
+    cameras: int | None = None
+    """The first N cameras of the default rig (None: all)."""
     faults: dict[int, str] = field(default_factory=dict)
     """Fault injection for tests: seed -> ``"raise"`` (the take raises) or ``"exit"``
     (the worker process dies mid-take)."""
@@ -148,7 +151,7 @@ def _take(env: SimEnv, store: EpisodeStore, cfg: CollectConfig, seed: int) -> Ep
 def _worker(cfg: CollectConfig, wid: int, seeds: Any, results: Any) -> None:
     """Take seeds from ``seeds`` until a ``None``; report ``("start", wid, seed)`` before
     each take and ``("done", wid, EpisodeResult)`` after it."""
-    env = SimEnv(cfg.task, cfg.width, cfg.height, render=True)
+    env = SimEnv(cfg.task, cfg.width, cfg.height, render=True, cameras=camera_specs(cfg.cameras))
     store = EpisodeStore(cfg.out, color_codec=cfg.color_codec)
     while (seed := seeds.get()) is not None:
         results.put(("start", wid, seed))

@@ -15,7 +15,9 @@ published (wall-clock stamped too, marked ``history_only`` so the server keeps i
 
 Episodes run to the end: a policy gets the task's whole ``max_steps``; success never
 stops an episode. The one early end: the strict check (object released and in place)
-has held for ``EARLY_END_STEPS`` consecutive control steps with the object at rest.
+has held for ``EARLY_END_STEPS`` consecutive control steps with the object at rest
+(``early_end=False``, ``gendp-sim eval --no-early-end``: not even then, as a run of
+``gendp-robot run`` on the rehearsal's rig lasts its whole ``--duration``).
 Then (and at the step limit, or when the expert's script ends) the end state is judged
 by ``Task.judge_end_state`` (settle, check, settle, check). GenDP's criterion counts if
 it held at any control step. ``steps_to_success`` is the first step of the final run of
@@ -71,8 +73,9 @@ request, with a freshly rendered observation, before the episode fails."""
 class _EpisodeChecks:
     """Per control step: milestones reached, GenDP's criterion, the strict-check streak."""
 
-    def __init__(self, env: SimEnv) -> None:
+    def __init__(self, env: SimEnv, early_end: bool = True) -> None:
         self.task = env.task
+        self.early_end = early_end
         self.seen: set[str] = set()
         self.gendp = False
         self.streak_start: int | None = None
@@ -93,8 +96,9 @@ class _EpisodeChecks:
 
     @property
     def may_end(self) -> bool:
-        """The strict check held at rest for ``EARLY_END_STEPS`` consecutive steps."""
-        return self.resting_streak >= EARLY_END_STEPS
+        """The strict check held at rest for ``EARLY_END_STEPS`` consecutive steps (never,
+        without ``early_end``: the episode runs to its step limit)."""
+        return self.early_end and self.resting_streak >= EARLY_END_STEPS
 
     def ordered(self) -> list[str]:
         return [m for m in self.task.milestones if m in self.seen]
@@ -159,6 +163,7 @@ def run_policy_rollout(
     record_every: int = 0,
     max_steps: int | None = None,
     replan_steps: int | None = None,
+    early_end: bool = True,
 ) -> RolloutResult:
     """One closed-loop episode against the server ``client`` is connected to.
 
@@ -188,7 +193,7 @@ def run_policy_rollout(
     limit = max_steps or env.task.max_steps
     frames: list[np.ndarray] = []
     holds = chunks = steps = retries = 0
-    checks = _EpisodeChecks(env)
+    checks = _EpisodeChecks(env, early_end)
     ended_early = False
     # the scheduler runs on simulated time (the sim pauses while the server infers): each
     # chunk is moved from its frame's wall-clock capture time to the simulated time of
@@ -381,6 +386,7 @@ def run_async_policy_rollout(
     record_every: int = 0,
     max_steps: int | None = None,
     requests: str = "cadence",
+    early_end: bool = True,
 ) -> tuple[RolloutResult, AsyncStats]:
     """One episode where the world does not wait for the server.
 
@@ -460,7 +466,7 @@ def run_async_policy_rollout(
     client.on_chunk = on_chunk
     frames: list[np.ndarray] = []
     holds = steps = 0
-    checks = _EpisodeChecks(env)
+    checks = _EpisodeChecks(env, early_end)
     ended_early = False
     t0 = time.monotonic()
     try:

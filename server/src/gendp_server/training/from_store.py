@@ -34,6 +34,18 @@ def _median_interval_s(times_ns: np.ndarray) -> float | None:
     return float(np.median(d)) * 1e-9 if len(d) else None
 
 
+def _episode_dt(meta: dict, interval_s: float | None) -> float | None:
+    """Seconds between recorded steps: the store's ``dt`` (``gendp-sim collect``), else
+    ``1 / record_hz`` (``gendp-robot record``), else the median interval between capture
+    times. The last is the camera period when cameras run slower (or, under jitter,
+    faster) than the recorder, so it is only the fallback."""
+    if meta.get("dt"):
+        return float(meta["dt"])
+    if meta.get("record_hz"):
+        return 1.0 / float(meta["record_hz"])
+    return interval_s
+
+
 def fields_config_for(cfg: TrainConfig) -> Any:
     """`FieldsConfig` of the run: ``cfg.fields`` with K defaulting to the policy preset's."""
     from gendp_server.fields.config import FieldsConfig
@@ -106,7 +118,7 @@ def load_store_data(
         fields=pipeline.config.model_dump(mode="json"),
         references=pipeline.references,
         dataset_hash=dataset_hash,
-        dt=dict(infos[0].meta).get("dt", interval),
+        dt=_episode_dt(dict(infos[0].meta), interval),
         obs_interval_s=interval,
     )
     return data, stats

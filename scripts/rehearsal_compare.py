@@ -1,0 +1,349 @@
+"""The dress rehearsal's two comparisons (issue 26 items 3 and 4), end to end.
+
+    .venv/bin/python scripts/rehearsal_compare.py --task insert_pencil --episodes 50 \\
+        --steps 1200 --eval-episodes 20 --out reports/rehearsal/insert_pencil
+
+1. **record**: ``gendp-rehearsal record-episodes``: N teleop episodes (seeds 0..N-1, train
+   split) through ``gendp-robot record`` on the simulated ALOHA (the scripted operator at
+   the leaders, the bridge's recorder, ``source: teleop``, leader joints as actions).
+2. **collect**: ``gendp-sim collect`` of the same seeds with the same cameras (the rig's
+   first C cameras at W x H), ``joint_pos`` actions, every control step (25 Hz, as the
+   bridge records).
+3. **train**: one policy on each store with the same configuration (the demo's preset, its
+   learned backbone and references, every pixel back-projected at these small renders) and
+   the same number of optimizer steps (``--steps``, no time cap).
+4. **evaluate**, each checkpoint served alone (``gendp-server serve``), seeds 1000.. of
+   the train split (the instances the demonstrations came from, new initial poses),
+   every episode ``--duration`` seconds, judged at its end (``--no-early-end``: a
+   ``gendp-robot run`` lasts its duration whatever the scene shows):
+   - ``sim-sync``: ``gendp-sim eval`` synchronous: both checkpoints (item 3: the same
+     evaluation for the two training sources);
+   - ``sim-async``: ``gendp-sim eval --mode async --real-time-factor 1``;
+   - ``robot``: ``gendp-rehearsal evaluate``: ``gendp-robot run`` on the simulated rig at
+     real time (item 4: beside ``sim-async``, same seeds, same real-time factor).
+
+Every step is skipped when its output is already there (delete it to redo). Writes
+``--out/REPORT.md`` (table, per-arm figures), ``compare.json`` and ``compare.png``. It needs
+the server, the trainer and both bridges, so it lives in ``scripts/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import demo  # noqa: E402  (scripts/demo.py: run, free_port, wait_ready, stop_server, log)
+
+ROOT = demo.ROOT
+BIN = demo.BIN
+SOURCES = ("rig", "sim")
+SOURCE_NOTES = {
+    "rig": "episodes recorded through gendp-robot record (teleop, the scripted operator)",
+    "sim": "episodes collected by gendp-sim collect (the scripted expert)",
+}
+EVALS = ("sim-sync", "sim-async", "robot")
+EVAL_NOTES = {
+    "sim-sync": "gendp-sim eval, synchronous (the sim waits for each chunk)",
+    "sim-async": "gendp-sim eval --mode async, real-time factor 1",
+    "robot": "gendp-robot run on the simulated ALOHA (gendp-rehearsal evaluate), real time",
+}
+
+
+def world_args(args: argparse.Namespace) -> list[str]:
+    return ["--task", args.task, "--cameras", str(args.cameras),
+            "--width", str(args.width), "--height", str(args.height)]  # fmt: skip
+
+
+def episodes_in(store: Path) -> int:
+    if not store.exists():
+        return 0
+    from gendp_protocols.episodes import EpisodeStore
+
+    return len(EpisodeStore(store, mode="r").episodes())
+
+
+def record(args: argparse.Namespace, timings: dict, env: dict) -> Path:
+    workdir = args.out / "rig"
+    store = workdir / "episodes.zarr"
+    have = episodes_in(store)
+    if have >= args.episodes:
+        demo.log(f"record: {store} has {have} episodes (delete it to record again)")
+        return store
+    if have:
+        raise SystemExit(f"{store} holds {have} of {args.episodes} episodes: delete it")
+    demo.run(
+        [str(BIN / "gendp-rehearsal"), "--workdir", str(workdir), *world_args(args),
+         "--fps", str(args.fps), "record-episodes", "--episodes", str(args.episodes),
+         "--first-seed", "0"],
+        "record (rig)", timings, env,
+    )  # fmt: skip
+    return store
+
+
+def collect(args: argparse.Namespace, timings: dict, env: dict) -> Path:
+    store = args.out / "sim_collect.zarr"
+    have = episodes_in(store)
+    if have >= args.episodes:
+        demo.log(f"collect: {store} has {have} episodes (delete it to collect again)")
+        return store
+    demo.run(
+        [str(BIN / "gendp-sim"), "collect", *world_args(args), "--split", "train",
+         "--episodes", str(args.episodes), "--out", str(store), "--action-space", "joint_pos",
+         "--record-every", "1", "--workers", str(args.workers),
+         *(["--resume"] if have else [])],
+        "collect (sim)", timings, env,
+    )  # fmt: skip
+    return store
+
+
+def train_config(args: argparse.Namespace) -> Path:
+    """The demo's training configuration (preset, backbone, references, scene handling)
+    with every pixel back-projected (the renders here are a quarter of the demo's) and a
+    fixed number of steps."""
+    cfg = json.loads((args.demo / "train_config.yaml").read_text())
+    cfg["num_steps"] = args.steps
+    cfg["fields"]["pixel_stride"] = 1
+    path = args.out / "train_config.yaml"
+    path.write_text(json.dumps(cfg, indent=2))
+    return path
+
+
+def train(args: argparse.Namespace, source: str, store: Path, timings: dict, env: dict) -> Path:
+    out = args.out / f"train-{source}"
+    ckpt = out / "checkpoint"
+    if ckpt.exists():
+        demo.log(f"train {source}: reusing {ckpt} (delete {out} to retrain)")
+        return ckpt
+    cfg = train_config(args)
+    demo.run(
+        [str(BIN / "gendp-train"), "--dataset", str(store), "--config", str(cfg),
+         "--out", str(out), "--no-progress"],
+        f"train ({source})", timings, env,
+    )  # fmt: skip
+    return ckpt
+
+
+def eval_command(args: argparse.Namespace, kind: str, port: int, out: Path) -> list[str]:
+    endpoint = f"tcp/127.0.0.1:{port}"
+    if kind == "robot":
+        return [str(BIN / "gendp-rehearsal"), "--workdir", str(args.out / "rig-eval"),
+                *world_args(args), "--fps", str(args.fps), "--split", "train",
+                "evaluate", "--connect", endpoint, "--episodes", str(args.eval_episodes),
+                "--first-seed", "1000", "--duration", str(args.duration), "--out", str(out)]  # fmt: skip
+    steps = round(args.duration / 0.04)  # control steps of 40 ms
+    cmd = [str(BIN / "gendp-sim"), "eval", "--task", args.task, "--split", "train",
+           "--episodes", str(args.eval_episodes), "--seed-start", "1000",
+           "--connect", endpoint, "--robot-id", f"compare-{kind}", "--max-steps", str(steps),
+           "--no-early-end", "--gif-episodes", "2", "--out", str(out)]  # fmt: skip
+    if kind == "sim-async":
+        cmd += ["--mode", "async", "--real-time-factor", "1"]
+    return cmd
+
+
+def evaluate(
+    args: argparse.Namespace, source: str, ckpt: Path, kinds: list[str], timings: dict, env: dict
+) -> dict[str, Any]:
+    """Serve ``ckpt`` alone; each evaluation in turn (one robot at a time)."""
+    results = {}
+    todo = [k for k in kinds if not (args.out / f"eval-{source}-{k}" / "success.json").exists()]
+    if todo:
+        port = demo.free_port()
+        log_path = args.out / f"server-{source}.log"
+        with log_path.open("w") as fh:
+            server = subprocess.Popen(
+                [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
+                 "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json"],
+                cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
+            )  # fmt: skip
+        try:
+            demo.wait_ready(server, log_path, 300)
+            for kind in todo:
+                out = args.out / f"eval-{source}-{kind}"
+                demo.run(eval_command(args, kind, port, out), f"eval {source} {kind}", timings, env)
+        finally:
+            demo.stop_server(server)
+    for kind in kinds:
+        results[kind] = json.loads(
+            (args.out / f"eval-{source}-{kind}" / "success.json").read_text()
+        )
+    return results
+
+
+def cell(table: dict[str, Any]) -> dict[str, Any]:
+    row = {"strict": table["success"], "gendp": table["gendp_criterion"]}
+    if "executor" in table:
+        row["executor"] = table["executor"]
+        row["holds"] = table["holds"]
+        row["refusals"] = table["refusals"]
+        row["stops"] = table["stops"]
+        row["outside_workspace"] = table["outside_workspace_samples"]
+        row["sim_rtf"] = table["sim_rtf"]
+    if "async" in table:
+        a = table["async"]
+        row["async"] = {
+            k: a.get(k) for k in ("sustained_rtf_median", "latency_ms_median", "latency_ms_p90")
+        }
+    return row
+
+
+def pct(r: dict) -> str:
+    lo, hi = r["ci95"]
+    return f"{100 * r['rate']:.0f}% ({r['successes']}/{r['n']}, {100 * lo:.0f}-{100 * hi:.0f}%)"
+
+
+def overlap(a: dict, b: dict) -> bool:
+    """Is each rate inside the other's Wilson interval?"""
+    return a["ci95"][0] <= b["rate"] <= a["ci95"][1] and b["ci95"][0] <= a["rate"] <= b["ci95"][1]
+
+
+def plot(rows: dict, path: Path, task: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    labels, rates, los, his = [], [], [], []
+    for (source, kind), r in rows.items():
+        s = r["strict"]
+        labels.append(f"{source}\n{kind}")
+        rates.append(100 * s["rate"])
+        los.append(100 * (s["rate"] - s["ci95"][0]))
+        his.append(100 * (s["ci95"][1] - s["rate"]))
+    fig, ax = plt.subplots(figsize=(1.6 * len(labels) + 2, 3.6))
+    x = np.arange(len(labels))
+    ax.bar(x, rates, yerr=[los, his], capsize=4, color="tab:blue")
+    ax.set_xticks(x, labels, fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("strict success (%), Wilson 95%")
+    ax.set_title(f"{task}: training source x evaluation path")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
+    lines = [
+        f"# Dress rehearsal comparisons: {args.task}",
+        "",
+        f"Command: `.venv/bin/python scripts/rehearsal_compare.py --task {args.task} "
+        f"--episodes {args.episodes} --steps {args.steps} --eval-episodes {args.eval_episodes} "
+        f"--cameras {args.cameras} --width {args.width} --height {args.height} --fps {args.fps} "
+        f"--duration {args.duration}`",
+        "",
+        f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
+        f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
+        f"at 25 Hz; {args.steps} optimizer steps each, the demo's configuration "
+        f"(`{args.demo}/train_config.yaml`, every pixel back-projected).",
+        f"- Evaluation: seeds 1000..{999 + args.eval_episodes} of the train split, "
+        f"{args.duration} s per episode, the strict end-state check and GenDP's criterion, "
+        "Wilson 95% intervals.",
+        "",
+        "| trained on | evaluated by | strict | GenDP's criterion |",
+        "| --- | --- | --- | --- |",
+    ]
+    for (source, kind), r in rows.items():
+        lines.append(f"| {source} | {kind} | {pct(r['strict'])} | {pct(r['gendp'])} |")
+    lines += ["", "![strict success](compare.png)", ""]
+    lines += ["Sources: " + "; ".join(f"`{k}`: {v}" for k, v in SOURCE_NOTES.items()) + ".", ""]
+    lines += ["Evaluations: " + "; ".join(f"`{k}`: {v}" for k, v in EVAL_NOTES.items()) + ".", ""]
+    pairs = [
+        ("item 3 (training source, same evaluation)", ("rig", "sim-sync"), ("sim", "sim-sync")),
+        ("item 4 (bridge, same checkpoint, real time)", ("rig", "robot"), ("rig", "sim-async")),
+        ("item 4 (sim-trained checkpoint)", ("sim", "robot"), ("sim", "sim-async")),
+    ]
+    lines += ["| comparison | a | b | within each other's interval |", "| --- | --- | --- | --- |"]
+    for name, a, b in pairs:
+        if a in rows and b in rows:
+            ok = overlap(rows[a]["strict"], rows[b]["strict"])
+            lines.append(
+                f"| {name} | {'/'.join(a)} {pct(rows[a]['strict'])} | "
+                f"{'/'.join(b)} {pct(rows[b]['strict'])} | {'yes' if ok else 'no'} |"
+            )
+    lines += ["", "## The robot bridge's own figures", ""]
+    for (source, _kind), r in rows.items():
+        if "executor" not in r:
+            continue
+        ex = r["executor"]
+        lines.append(
+            f"- trained on `{source}`: executor median {ex['rate_hz'].get('median', 0):.2f} Hz, "
+            f"tick p99 median {ex['tick_p99_ms'].get('median', 0):.1f} ms (worst "
+            f"{ex['tick_p99_ms'].get('max', 0):.1f}), period error p99 median "
+            f"{ex['period_err_p99_ms'].get('median', 0):.1f} ms, {ex['overruns']} overruns "
+            f"in {ex['ticks']} ticks; holds {r['holds']}; refusals {r['refusals']}; "
+            f"stops {r['stops'] or 'none'}; end effector outside the box in "
+            f"{r['outside_workspace']} samples; simulated time {r['sim_rtf']}"
+        )
+    for (source, _kind), r in rows.items():
+        if r.get("async"):
+            a = r["async"]
+            lines.append(
+                f"- sim-async, trained on `{source}`: sustained real-time factor "
+                f"{a['sustained_rtf_median']:.2f}, frame -> chunk p50 {a['latency_ms_median']:.0f} "
+                f"ms, p90 {a['latency_ms_p90']:.0f} ms"
+            )
+    lines += ["", "## Time (s)", ""]
+    lines += [f"- {k}: {v:.0f}" for k, v in timings.items()]
+    (args.out / "REPORT.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="insert_pencil", choices=["insert_pencil", "hang_mug"])
+    ap.add_argument("--episodes", type=int, default=50, help="demonstrations per source")
+    ap.add_argument("--steps", type=int, default=1200, help="optimizer steps per policy")
+    ap.add_argument("--eval-episodes", type=int, default=20)
+    ap.add_argument("--duration", type=float, default=16.0, help="seconds per eval episode")
+    ap.add_argument("--cameras", type=int, default=2)
+    ap.add_argument("--width", type=int, default=160)
+    ap.add_argument("--height", type=int, default=120)
+    ap.add_argument("--fps", type=int, default=30, help="the rig's cameras")
+    ap.add_argument("--workers", type=int, default=1, help="gendp-sim collect")
+    ap.add_argument("--demo", type=Path, default=None, help="default reports/demo/TASK")
+    ap.add_argument("--out", type=Path, default=None, help="default reports/rehearsal/TASK")
+    ap.add_argument(
+        "--evals",
+        nargs="+",
+        default=["rig:sim-sync", "rig:sim-async", "rig:robot", "sim:sim-sync", "sim:robot"],
+        help="SOURCE:EVAL pairs to run (sources rig, sim; evals sim-sync, sim-async, robot)",
+    )
+    args = ap.parse_args()
+    args.demo = (args.demo or ROOT / "reports" / "demo" / args.task).resolve()
+    args.out = (args.out or ROOT / "reports" / "rehearsal" / args.task).resolve()
+    args.out.mkdir(parents=True, exist_ok=True)
+    if not (args.demo / "train_config.yaml").exists():
+        raise SystemExit(f"{args.demo}: no train_config.yaml (run `make demo` for the task first)")
+    env = dict(os.environ)
+    timings: dict[str, float] = {}
+    t0 = time.monotonic()
+    stores = {"rig": record(args, timings, env), "sim": collect(args, timings, env)}
+    wanted: dict[str, list[str]] = {}
+    for pair in args.evals:
+        source, kind = pair.split(":")
+        if source not in SOURCES or kind not in EVALS:
+            raise SystemExit(f"--evals {pair}: SOURCE in {SOURCES}, EVAL in {EVALS}")
+        wanted.setdefault(source, []).append(kind)
+    rows: dict[tuple[str, str], dict] = {}
+    for source, kinds in wanted.items():
+        ckpt = train(args, source, stores[source], timings, env)
+        for kind, table in evaluate(args, source, ckpt, kinds, timings, env).items():
+            rows[(source, kind)] = cell(table)
+    timings["total"] = time.monotonic() - t0
+    (args.out / "compare.json").write_text(
+        json.dumps({f"{s}:{k}": r for (s, k), r in rows.items()}, indent=2)
+    )
+    plot(rows, args.out / "compare.png", args.task)
+    write_report(args, rows, timings)
+    demo.log(f"report: {args.out / 'REPORT.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
