@@ -236,7 +236,7 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         f"Command: `.venv/bin/python scripts/rehearsal_compare.py --task {args.task} "
         f"--episodes {args.episodes} --steps {args.steps} --eval-episodes {args.eval_episodes} "
         f"--cameras {args.cameras} --width {args.width} --height {args.height} --fps {args.fps} "
-        f"--duration {args.duration}`",
+        f"--duration {args.duration} --evals {' '.join(args.evals)}`",
         "",
         f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
         f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
@@ -323,13 +323,15 @@ def main() -> int:
     env = dict(os.environ)
     timings: dict[str, float] = {}
     t0 = time.monotonic()
-    stores = {"rig": record(args, timings, env), "sim": collect(args, timings, env)}
     wanted: dict[str, list[str]] = {}
     for pair in args.evals:
         source, kind = pair.split(":")
         if source not in SOURCES or kind not in EVALS:
             raise SystemExit(f"--evals {pair}: SOURCE in {SOURCES}, EVAL in {EVALS}")
         wanted.setdefault(source, []).append(kind)
+    # only the demonstrations an evaluated policy is trained on
+    makers = {"rig": record, "sim": collect}
+    stores = {source: makers[source](args, timings, env) for source in wanted}
     rows: dict[tuple[str, str], dict] = {}
     for source, kinds in wanted.items():
         ckpt = train(args, source, stores[source], timings, env)

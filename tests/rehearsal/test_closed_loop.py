@@ -1,6 +1,6 @@
 """``gendp-robot run`` closed loop on the simulated ALOHA against a real server subprocess.
 
-The server serves a random-weight tiny checkpoint for the rig's 2 cameras at 64x48 whose
+The server serves a random-weight tiny checkpoint (dt 40 ms) for the rig's 2 cameras at 64x48 whose
 joint normalizer spans +-0.04 rad around ALOHA's start pose (where the simulated arm
 starts): its chunks pass the 0.1 m gate and are executed by the bridge's 50 Hz executor
 on the simulated joints. A random policy does not do the task: the strict end-state check
@@ -46,6 +46,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
         action_space="joint_pos",
         action_dim=7,
         action_limits=(CENTRE - SPAN_RAD, CENTRE + SPAN_RAD),
+        # at the rig's 25 Hz record rate, as a policy trained on its episodes: history
+        # frames 40 ms apart, closer than the bridge's default observation spacing (0.1 s),
+        # under which no request was ever sent
+        dt=0.04,
     )
     proc = ServerProcess(ckpt, free_port(), root / "server.log", server_id="rehearsal-server")
     proc.start()
@@ -130,6 +134,8 @@ def test_evaluate_judges_each_seed_through_gendp_robot_run(
         run = r["run"]
         assert run["chunks_admitted"] >= 1 and run["executed_ticks"] >= 20, run
         assert run["timing"]["ticks"] > 100 and run["timing"]["tick_p99_ms"] > 0
+        assert run["frame_uses"]["request"] >= 1
+        assert 0 < run["frame_age_ms"]["p50"] <= run["latency_ms"]["p50"]
         assert r["workspace_samples"] > 10 and r["outside_workspace"] == 0
     assert table["executor"]["ticks"] == sum(r["run"]["timing"]["ticks"] for r in rows)
     assert (tmp_path / "REPORT.md").read_text().startswith("# insert_pencil (train)")

@@ -170,6 +170,12 @@ def success_table(task: str, split: str, rows: list[dict], duration_s: float) ->
             "overruns": int(sum((r.get("timing") or {}).get("overruns", 0) for r in runs)),
             "ticks": int(sum((r.get("timing") or {}).get("ticks", 0) for r in runs)),
         },
+        "latency_ms": {
+            q: float(np.median(v))
+            if (v := [r["latency_ms"][q] for r in runs if r.get("latency_ms")])
+            else None
+            for q in ("p50", "p90")
+        },
         "observations": int(sum(r.get("observations", 0) for r in runs)),
         "chunks_received": int(sum(r.get("chunks_received", 0) for r in runs)),
         "chunks_admitted": int(sum(r.get("chunks_admitted", 0) for r in runs)),
@@ -213,6 +219,8 @@ def markdown(table: dict[str, Any]) -> str:
         f"{fig(ex['period_err_p99_ms'], 'max')} |",
         f"| tick p99 (ms) | {fig(ex['tick_p99_ms'])} | {fig(ex['tick_p99_ms'], 'max')} |",
         "",
+        f"- frame -> chunk (median over episodes): p50 {table['latency_ms']['p50']} ms, "
+        f"p90 {table['latency_ms']['p90']} ms",
         f"- ticks {ex['ticks']}, overruns {ex['overruns']}; observations "
         f"{table['observations']}, chunks {table['chunks_admitted']} admitted of "
         f"{table['chunks_received']}; observations not sent for a stale camera "

@@ -23,6 +23,7 @@ from gendp_robot.config import (
     ControlConfig,
     GripperMapping,
     RobotConfig,
+    SafetyConfig,
     ServoChain,
 )
 from gendp_robot.hardware import Hardware
@@ -31,6 +32,9 @@ from gendp_sim.scene import ARM_NAMES
 from gendp_rehearsal.cameras import SimRealSense
 from gendp_rehearsal.servos import sim_network_for
 from gendp_rehearsal.world import SimWorld
+
+WORKSPACE_FLOOR_M = 0.005
+"""The rig's workspace box floor (world z, the table top is 0)."""
 
 LEADER_GRIPPER_ERROR_RAD = (0.05, -0.03)
 """(open, closed): the rig's leader grippers against the preset's published limits."""
@@ -104,6 +108,12 @@ class SimRig:
             ],
             # episodes at the sim's control rate (25 Hz from the 50 Hz loop), as collect's
             control=ControlConfig(record_every=2),
+            # the box's floor 5 mm above the table: the pads' middle (the end effector) is
+            # 27 mm up when the expert grasps the 1 cm pencil, and the default clearance
+            # (20 mm, for a table whose height is known to a centimetre) refused the chunks
+            # of policies that reach a centimetre lower; here the table is where
+            # calibration.yaml says it is
+            safety=SafetyConfig(workspace_min_m=(-0.8, -1.0, WORKSPACE_FLOOR_M)),
         )
 
     def calibration(self) -> Calibration:

@@ -135,6 +135,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{summary.executed_ticks} executed ticks"
     )
     print(f"refusals/holds: {summary.refusals}")
+    if summary.latency_ms:
+        lat = summary.latency_ms
+        print(f"frame -> chunk: p50 {lat['p50']:.0f} ms, p90 {lat['p90']:.0f} ms")
+    if summary.frame_age_ms:
+        age = summary.frame_age_ms
+        print(f"frame age at publish: p50 {age['p50']:.0f} ms, p90 {age['p90']:.0f} ms")
     print(f"control loop: {summary.timing.line()}")
     if summary.stale_camera_skips:
         print(f"observations not sent (stale camera): {summary.stale_camera_skips}")

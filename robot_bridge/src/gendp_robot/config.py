@@ -218,7 +218,13 @@ class SafetyConfig(_Strict):
 class ControlConfig(_Strict):
     rate_hz: float = Field(50.0, gt=0)
     record_every: int = Field(5, ge=1, description="store one observation every N control steps")
-    obs_interval_s: float = Field(0.1, gt=0)
+    obs_interval_s: float = Field(
+        0.1,
+        gt=0,
+        description="seconds between observations for a policy without a history "
+        "(obs_horizon 1; at least the server's interval); a policy with a history gets its "
+        "frames at the server's obs_interval_s, which it was trained on",
+    )
     scheduler_mode: Literal["ensemble", "latest"] = "latest"
     requests: Literal["cadence", "every"] = Field(
         "cadence",

@@ -85,6 +85,12 @@ class RunSummary:
     frame_uses: dict[str, int] | None = None
     """Request cadence (``control.requests = cadence``): frames sent as requests, as
     history, and not sent."""
+    latency_ms: dict[str, float] | None = None
+    """Frame -> chunk (the observation's newest camera frame to its chunk's arrival):
+    ``p50``, ``p90``, ``max`` over the run's chunks."""
+    frame_age_ms: dict[str, float] | None = None
+    """How old the newest camera frame of each request was when it was published (the
+    cameras' share of ``latency_ms``): ``p50``, ``p90``, ``max``."""
 
     def to_json(self) -> dict:
         """JSON-able: the counts, the loop's timing, and which server and policy ran."""
@@ -118,12 +124,16 @@ class PolicyRunner:
         self.executor: SafeExecutor | None = None
         self.observations = 0
         self.chunks_received = 0
+        self.latency_ms: list[float] = []
+        self.frame_age_ms: list[float] = []
         self.requests: ChunkRequests | None = None
         self.server_errors = 0
         self.stale_camera_skips = 0
 
     def _on_chunk(self, chunk) -> None:
         self.chunks_received += 1
+        # frame -> chunk: from the newest camera frame of the observation to its answer
+        self.latency_ms.append((time.time_ns() - chunk.obs_capture_time_ns) / 1e6)
         if self.requests is not None:
             self.requests.answered(chunk.obs_capture_time_ns)
         self.executor.submit(chunk)
@@ -173,7 +183,7 @@ class PolicyRunner:
         self.client.on_chunk = self._on_chunk
         self.client.on_error = self._on_error
         self.executor.start()
-        interval = max(self.config.control.obs_interval_s, info.obs_interval_s)
+        interval = observation_interval_s(self.config.control.obs_interval_s, info)
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_t = time.monotonic()
         try:
@@ -210,6 +220,8 @@ class PolicyRunner:
                             self.T_world_base,
                         )
                         self.client.publish(obs, history_only=use == "history")
+                        if use == "request":  # how old its newest frame was when it left
+                            self.frame_age_ms.append((time.time_ns() - t_cap) / 1e6)
                         self.observations += 1
                 next_t += interval
                 time.sleep(max(next_t - time.monotonic(), 0.0))
@@ -232,7 +244,39 @@ class PolicyRunner:
             hardware_fault=self.executor.hardware_fault,
             stale_camera_skips=self.stale_camera_skips,
             frame_uses=None if self.requests is None else dict(self.requests.counts),
+            latency_ms=_percentiles(self.latency_ms),
+            frame_age_ms=_percentiles(self.frame_age_ms),
         )
+
+
+def _percentiles(values: list[float]) -> dict[str, float] | None:
+    if not values:
+        return None
+    v = np.asarray(values)
+    return {
+        "p50": float(np.percentile(v, 50)),
+        "p90": float(np.percentile(v, 90)),
+        "max": float(v.max()),
+    }
+
+
+def observation_interval_s(config_s: float, info: ServerInfo) -> float:
+    """Seconds between the frames the bridge assembles. A policy with a history
+    (``obs_horizon`` > 1) was trained on frames ``info.obs_interval_s`` apart, so the bridge
+    must capture them that far apart: the server pairs each request with the history frame
+    that long before it, and :class:`ChunkRequests` only sends a request once that frame
+    went out (at a longer interval none ever does, and no chunk is asked for). Without a
+    history the config's ``control.obs_interval_s`` may space them further."""
+    if info.obs_horizon > 1:
+        if abs(config_s - info.obs_interval_s) > 1e-6:
+            log.info(
+                "observations every %.3f s, the policy's history interval (control."
+                "obs_interval_s %.3f s applies to policies without a history)",
+                info.obs_interval_s,
+                config_s,
+            )
+        return info.obs_interval_s
+    return max(config_s, info.obs_interval_s)
 
 
 def wait_for(predicate, timeout_s: float, poll_s: float = 0.01) -> bool:
