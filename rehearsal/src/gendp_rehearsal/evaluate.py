@@ -26,6 +26,37 @@ from gendp_sim.evaluate import GENDP_CHECK, STRICT_CHECK, format_rate, rate_row
 
 from gendp_rehearsal.session import Rehearsal
 
+STOP_GRACE_S = 30.0
+"""Seconds past ``--duration`` (connect, the safe stop) before the operator presses stop."""
+
+
+class _OperatorAtTheStop:
+    """A run that a servo fault stopped can hang in its safe stop: a limp servo keeps the
+    arm from the sleep pose, so the bridge holds with torque on and asks for a second stop.
+    The person at the rig then presses stop again (``x``: the hard stop), here once the run
+    has outlived its duration by ``STOP_GRACE_S``, then every 5 s until it ends."""
+
+    def __init__(self, rehearsal: Rehearsal, duration_s: float) -> None:
+        self.r, self.limit_s = rehearsal, duration_s + STOP_GRACE_S
+        self.presses: list[float] = []  # seconds into the run
+        self._done = threading.Event()
+        self._t0 = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name="eval-operator", daemon=True)
+
+    def _run(self) -> None:
+        while not self._done.wait(self.limit_s if not self.presses else 5.0):
+            if self.r.operator is not None:
+                self.r.operator.keys.put("x")
+                self.presses.append(round(time.monotonic() - self._t0, 1))
+
+    def __enter__(self) -> _OperatorAtTheStop:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        self._thread.join(2.0)
+
 
 class _Watcher:
     """Samples milestones, GenDP's criterion and the workspace box while a run goes on."""
@@ -87,9 +118,11 @@ def evaluate(
         summary_json = out_dir / f"run_seed{seed}.json"
         t0 = time.monotonic()
         argv = ["run", "--duration", str(duration_s), "--connect-timeout", str(connect_timeout_s)]
-        with _Watcher(rehearsal) as watch:
+        with _Watcher(rehearsal) as watch, _OperatorAtTheStop(rehearsal, duration_s) as op:
             rc = rehearsal.robot([*argv, "--json", str(summary_json)])
-            judged = rehearsal.world.judge_end_state()
+        if op.presses:
+            log(f"seed {seed}: the run outlived its duration; the operator pressed x")
+        judged = rehearsal.world.judge_end_state()
         with rehearsal.world.lock:
             watch.reached |= set(rehearsal.world.task.reached())
         run = json.loads(summary_json.read_text()) if summary_json.exists() else None
@@ -106,6 +139,7 @@ def evaluate(
             "workspace_samples": watch.samples,
             "outside_workspace": watch.outside,
             "wall_s": round(time.monotonic() - t0, 2),
+            "operator_stop_presses_s": op.presses,
             "sim_rtf": round(rehearsal.world.achieved_rtf(), 3),
             "sim_slipped_s": round(rehearsal.world.slipped_s, 3),
             "run": run,
