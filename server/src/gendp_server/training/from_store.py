@@ -107,6 +107,7 @@ def load_store_data(
             "set policy.action_space in the config"
         )
     interval = _median_interval_s(store.capture_times(infos[0].index))
+    step_s = _episode_dt(dict(infos[0].meta), interval)
     dataset_hash = hashlib.sha256(
         json.dumps({"episodes": fingerprints, "fields": cache.key}).encode()
     ).hexdigest()[:16]
@@ -118,7 +119,8 @@ def load_store_data(
         fields=pipeline.config.model_dump(mode="json"),
         references=pipeline.references,
         dataset_hash=dataset_hash,
-        dt=_episode_dt(dict(infos[0].meta), interval),
-        obs_interval_s=interval,
+        dt=step_s,
+        # the history frames are consecutive stored steps: one step apart
+        obs_interval_s=step_s,
     )
     return data, stats
