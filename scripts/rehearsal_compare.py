@@ -278,7 +278,9 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
             f"{ex['tick_p99_ms'].get('max', 0):.1f}), period error p99 median "
             f"{ex['period_err_p99_ms'].get('median', 0):.1f} ms, {ex['overruns']} overruns "
             f"in {ex['ticks']} ticks; holds {r['holds']}; refusals {r['refusals']}; "
-            f"stops {r['stops'] or 'none'}; end effector outside the box in "
+            f"safety stops {len(r['stops'])} ("
+            f"{'; '.join(s['reason'].split('. ')[0] for s in r['stops']) or 'none'}); "
+            f"end effector outside the box in "
             f"{r['outside_workspace']} samples; simulated time {r['sim_rtf']}"
         )
     for (source, _kind), r in rows.items():

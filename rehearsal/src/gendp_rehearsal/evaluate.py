@@ -235,6 +235,13 @@ def markdown(table: dict[str, Any]) -> str:
     def fig(d: dict, key: str = "median") -> str:
         return f"{d[key]:.1f}" if d else "-"
 
+    def fig_ms(v: float | None) -> str:
+        return "-" if v is None else f"{v:.0f}"
+
+    # each stop's reason up to its first full stop (the servo and its error)
+    stops = "; ".join(
+        f"{'hard' if s['hard'] else 'safe'}: {s['reason'].split('. ')[0]}" for s in table["stops"]
+    )
     lines = [
         f"# {table['task']} ({table['split']}) through the robot bridge",
         "",
@@ -253,16 +260,16 @@ def markdown(table: dict[str, Any]) -> str:
         f"{fig(ex['period_err_p99_ms'], 'max')} |",
         f"| tick p99 (ms) | {fig(ex['tick_p99_ms'])} | {fig(ex['tick_p99_ms'], 'max')} |",
         "",
-        f"- frame -> chunk (median over episodes): p50 {table['latency_ms']['p50']} ms, "
-        f"p90 {table['latency_ms']['p90']} ms",
+        f"- frame -> chunk (median over episodes): p50 {fig_ms(table['latency_ms']['p50'])} "
+        f"ms, p90 {fig_ms(table['latency_ms']['p90'])} ms",
         f"- ticks {ex['ticks']}, overruns {ex['overruns']}; observations "
         f"{table['observations']}, chunks {table['chunks_admitted']} admitted of "
         f"{table['chunks_received']}; observations not sent for a stale camera "
         f"{table['stale_camera_skips']}",
         f"- holds: {table['holds']}",
         f"- refusals (limiter, gate, holds): {table['refusals']}",
-        f"- safety stops: {table['stops'] or 'none'}; hardware faults: "
-        f"{table['hardware_faults'] or 'none'}; runs that failed: {table['failed_runs'] or 'none'}",
+        f"- safety stops: {len(table['stops'])} ({stops or 'none'}); runs that failed: "
+        f"{table['failed_runs'] or 'none'}",
         f"- end effector outside the workspace box: {table['outside_workspace_samples']} of "
         f"{table['workspace_samples']} samples (every 0.1 s)",
         f"- simulated time per wall second: median {table['sim_rtf']['median']}, min "
