@@ -292,7 +292,11 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
                 f"ms, p90 {a['latency_ms_p90']:.0f} ms"
             )
     lines += ["", "## Time (s)", ""]
-    lines += [f"- {k}: {v:.0f}" for k, v in timings.items()]
+    ran = {k: v for k, v in timings.items() if k != "total"}
+    lines += [f"- {k}: {v:.0f}" for k, v in ran.items()] or [
+        "- every step was reused from an earlier run of this command (its times are in the "
+        "logs beside this report)"
+    ]
     (args.out / "REPORT.md").write_text("\n".join(lines) + "\n")
 
 
