@@ -34,7 +34,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -145,16 +144,7 @@ def evaluate(
     oracle: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Serve ``ckpt`` alone and run the seen and unseen evals at once against it."""
-    port = demo.free_port()
-    log_path = out / "server.log"
-    with log_path.open("w") as fh:
-        server = subprocess.Popen(
-            [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
-             "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json"],
-            cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
-        )  # fmt: skip
-    try:
-        demo.wait_ready(server, log_path, 300)
+    with demo.serving(ckpt, out / "server.log", env) as port:
         cmds = {
             split: [str(BIN / "gendp-sim"), "eval", "--task", task, "--split", split,
                     "--episodes", str(episodes), "--seed-start", "1000",
@@ -164,8 +154,6 @@ def evaluate(
             for split in ("seen", "unseen")
         }  # fmt: skip
         demo.run_concurrently(cmds, out, "eval", timings, env)
-    finally:
-        demo.stop_server(server)
     return {s: json.loads((out / f"eval-{s}" / "success.json").read_text()) for s in cmds}
 
 

@@ -27,6 +27,7 @@ training-free option; it tells parts apart little better than chance.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -36,6 +37,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +111,24 @@ def stop_server(server: subprocess.Popen, timeout_s: float = 30.0) -> None:
         server.wait(timeout_s)
     except subprocess.TimeoutExpired:
         server.kill()
+
+
+@contextlib.contextmanager
+def serving(ckpt: Path, log_path: Path, env: dict, timeout_s: float = 300.0) -> Iterator[int]:
+    """``gendp-server serve`` of ``ckpt`` alone on a free loopback port (zenoh only, JSON
+    log to ``log_path``), ready; yields the port and stops the server on the way out."""
+    port = free_port()
+    with log_path.open("w") as fh:
+        server = subprocess.Popen(
+            [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
+             "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json"],
+            cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
+        )  # fmt: skip
+    try:
+        wait_ready(server, log_path, timeout_s)
+        yield port
+    finally:
+        stop_server(server)
 
 
 def free_port() -> int:

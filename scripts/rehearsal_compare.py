@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -154,21 +153,10 @@ def evaluate(
     results = {}
     todo = [k for k in kinds if not (args.out / f"eval-{source}-{k}" / "success.json").exists()]
     if todo:
-        port = demo.free_port()
-        log_path = args.out / f"server-{source}.log"
-        with log_path.open("w") as fh:
-            server = subprocess.Popen(
-                [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
-                 "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json"],
-                cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
-            )  # fmt: skip
-        try:
-            demo.wait_ready(server, log_path, 300)
+        with demo.serving(ckpt, args.out / f"server-{source}.log", env) as port:
             for kind in todo:
                 out = args.out / f"eval-{source}-{kind}"
                 demo.run(eval_command(args, kind, port, out), f"eval {source} {kind}", timings, env)
-        finally:
-            demo.stop_server(server)
     for kind in kinds:
         results[kind] = json.loads(
             (args.out / f"eval-{source}-{kind}" / "success.json").read_text()
