@@ -75,3 +75,36 @@ def test_extrinsics_must_cover_every_camera() -> None:
     cfgs = [CameraConfig(name="a", serial="SN0"), CameraConfig(name="b", serial="SN1")]
     with pytest.raises(ValueError, match="b"):
         CameraRig(driver, cfgs, {"a": np.eye(4)})
+
+
+def test_frames_show_one_instant_across_free_running_cameras() -> None:
+    """Two 15 fps cameras a quarter period (17 ms) out of phase: the newest frame of each is
+    17 or 50 ms apart depending on which delivered last; the aligned set (each camera's
+    frame nearest the oldest newest) is always the 17 ms pair."""
+    cfgs = [CameraConfig(name=f"cam{i}", serial=f"SN{i}", width=64, height=48, fps=15)
+            for i in range(2)]  # fmt: skip
+    driver = FakeRealSense(["SN0", "SN1"], latency_ms=2.0, latency_tail_ms=0.5)
+    rig = CameraRig(driver, cfgs[:1])
+    rig.captures[0].start()
+    time.sleep(1.0 / 15 / 4)  # the second camera starts exposing a quarter period later
+    second = CameraRig(driver, cfgs[1:])
+    rig.captures += second.captures
+    rig.captures[1].start()
+    try:
+        for c in rig.captures:
+            c.wait_first(2.0)
+        time.sleep(0.3)
+        aligned, newest = [], []
+        for _ in range(40):
+            time.sleep(0.013)
+            a = [f.capture_time_ns for f in rig.frames()]
+            n = [f.capture_time_ns for f in rig.frames(align=False)]
+            aligned.append(abs(a[0] - a[1]) * 1e-6)
+            newest.append(abs(n[0] - n[1]) * 1e-6)
+        period_ms = 1e3 / 15
+        # aligned: the nearer phase, at most half a period (plus the stamps' jitter)
+        assert max(aligned) <= period_ms / 2, aligned
+        # newest-of-each: three quarters of a period whenever the later phase is behind
+        assert max(newest) > period_ms / 2 + 5.0, newest
+    finally:
+        rig.stop()

@@ -193,3 +193,44 @@ def test_autostart_finishes_with_unknown_success(fake_cfg, tmp_path: Path) -> No
     assert [s for _, s in summary.finished] == [None]
     (ep,) = EpisodeStore(tmp_path / "a.zarr", mode="r").episodes()
     assert ep.success is None and 4 <= ep.length <= 7
+
+
+def test_recorded_state_and_action_are_at_the_frames_capture_time(fake_cfg, tmp_path) -> None:
+    """6 fps cameras (a frame every 167 ms) under a 10 Hz recording of a fast leader swing:
+    the newest frame is up to a period older than the tick that records it, so the stored
+    leader (the action) and puppet must be the readings at the frame's capture time, or
+    the step pairs a picture with where the arm went later."""
+    for c in fake_cfg.cameras:
+        c.fps, c.max_frame_age_s = 6, 0.5
+    fake_cfg.control.record_every = 5
+    fake_cfg.control.teleop_start_pose = False
+    hw = fake_hardware(fake_cfg)
+    rig, cams = hw.arms(), hw.cameras()
+    rig.connect()
+    cams.start()
+    hz, amp = 0.7, 0.5
+    wall_minus_mono = time.time_ns() - time.monotonic_ns()
+    t0 = time.monotonic()
+    move_leaders_by_hand(hw, amplitude_rad=amp, hz=hz)
+    store = EpisodeStore(tmp_path / "episodes.zarr")
+    keys = KeyReader()
+    rec = TeleopRecorder(fake_cfg, rig, cams, store, keys, EStop(), BASES, task="swing")
+    press(keys, [(0.2, "s"), (3.2, "s"), (3.4, "q")])
+    try:
+        rec.run(duration_s=10.0)
+    finally:
+        cams.stop()
+        rig.close()
+    ep = store.episodes()[0]
+    t = (store.capture_times(ep.index) - wall_minus_mono) * 1e-9 - t0  # on the hand's clock
+    waist = store.actions(ep.index)[:, 0]
+    # the leader waist is c + b sin(2 pi hz t): fit c and b at the stored times
+    A = np.stack([np.ones_like(t), np.sin(2 * math.pi * hz * t)], axis=1)
+    coef, *_ = np.linalg.lstsq(A, waist, rcond=None)
+    residual = np.abs(waist - A @ coef)
+    assert abs(coef[1]) == pytest.approx(amp, rel=0.2)
+    # at the capture time: the bus read and the 20 ms tick grid (~0.03 rad at 2.2 rad/s);
+    # at the recording tick it would be the frame's age, 0-167 ms (~0.15 rad typical)
+    assert np.median(residual) < 0.05, residual
+    puppet = store.proprio(ep.index)[:, 0]
+    assert np.median(np.abs(puppet - waist)) < 0.15  # the puppet a tick or two behind

@@ -40,6 +40,7 @@ from gendp_sim.scene import CONTROL_DT
 from gendp_rehearsal.rig import SimRig
 
 GRIPPER = 6
+MAX_HAND_STEP_RAD = 0.5  # the most a hand turns a leader joint within one expert step
 
 
 def chain_ticks(chain: ServoChain, k: int, rad: float) -> float:
@@ -275,6 +276,10 @@ class ScriptedOperator:
             T, grip = pose_from_ee_action(np.asarray(action, np.float64))
             for i, arm in enumerate(self.world.arms):
                 q, ok = vx300s.inverse_kinematics(arm.T_base_world @ T[i], seeds[i])
+                if ok and np.abs(q - seeds[i]).max() > MAX_HAND_STEP_RAD:
+                    # the same pose on the other wrist branch (roll and rotate turned by
+                    # pi): no hand flips a leader's wrist within one step; stay put
+                    q, ok = seeds[i], False
                 self.take.ik_failures += int(not ok)
                 seeds[i] = q
                 self._move_leader(i, q, float(grip[i]), dt_wall)

@@ -9,9 +9,15 @@ episode is discarded). A dropped status packet is retried and the last command h
 only ``max_consecutive_bus_errors`` misses in a row stop the session. A recorded leader
 gripper outside [0, 1] by more than ``safety.gripper_range_margin`` discards the episode
 (the gripper mapping is wrong: run ``gendp-robot calibrate-grippers``).
-Every ``record_every`` control periods (by time) the newest camera frames, the puppet state and the
-leader command (the action, ALOHA convention) are appended; the writes run on a writer
-thread so a slow disk never stalls the control loop.
+Every ``record_every`` control periods (by time) one step is appended: the cameras' aligned
+frames (`CameraRig.frames`), and the puppet state and the leader reading (the action,
+ALOHA convention) *at the frames' capture time*, taken from the control loop's last
+second of readings. The newest frames are tens of milliseconds older than the tick that
+records them (exposure, USB, the frame period), and a step whose state and action are
+that much newer than its pictures teaches the policy an action that is already under
+way in the picture; the policy runner pairs its frames with the state at their capture
+time in the same way. The writes run on a writer thread so a slow disk never stalls the
+control loop.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import queue
 import threading
 import time
 import uuid
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,6 +120,10 @@ class TeleopRecorder:
         self._record_period_ns = round(1e9 * config.control.record_every / config.control.rate_hz)
         self._next_record_ns = 0
         self._command: np.ndarray | None = None
+        # (t_ns, puppet, leader) of the last second of following ticks
+        self._readings: deque[tuple[int, np.ndarray, np.ndarray]] = deque(
+            maxlen=max(1, round(config.control.rate_hz))
+        )
         c = config.control
         self.guard = BusGuard(
             estop, self.refusals, c.bus_read_retries, c.max_consecutive_bus_errors
@@ -250,6 +261,11 @@ class TeleopRecorder:
                 )
         return None
 
+    def readings_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(puppet, leader) of the following tick nearest ``t_ns`` (a frame's capture time)."""
+        _, puppet, leader = min(self._readings, key=lambda r: abs(r[0] - t_ns))
+        return puppet, leader
+
     def _tick(self, t_ns: int, k: int) -> bool:
         if self._writer_thread.error is not None:
             raise RuntimeError("episode writer failed") from self._writer_thread.error
@@ -280,22 +296,24 @@ class TeleopRecorder:
                 self.phase = "follow"
                 log.info("teleop: leader grippers closed, the puppets follow")
             return True
+        self._readings.append((t_ns, puppet, leader))
         result = self.limiter.limit(leader, self._command)
         for reason in result.clamped:
             self.refusals.clamp(reason, f"teleop tick {k}")
         self._command = result.command
         self.stopper.write(self._command)
         if self._episode is not None and t_ns >= self._next_record_ns:
+            try:
+                frames = self.cameras.frames()
+            except StaleCameraError as e:
+                self.refusals.clamp("camera_stale", f"not recording this step: {e}")
+                return True
+            puppet, leader = self.readings_at(max(f.capture_time_ns for f in frames))
             problem = self._check_grippers(leader)
             if problem is not None:
                 log.error("episode %s refused: %s", self._episode_id, problem)
                 self.summary.out_of_range.append(problem)
                 self.discard_episode()
-                return True
-            try:
-                frames = self.cameras.frames()
-            except StaleCameraError as e:
-                self.refusals.clamp("camera_stale", f"not recording this step: {e}")
                 return True
             # On time, not on tick count: a skipped (overrun) tick must not drop a frame.
             self._next_record_ns += self._record_period_ns

@@ -5,6 +5,14 @@ the device (stop, start, settings again), retried every ``reconnect_backoff_s`` 
 comes back. ``CameraRig.frames()`` refuses a frame older than the camera's
 ``max_frame_age_s`` (:class:`StaleCameraError` naming the camera and serial): an unplugged
 camera does not keep feeding its last image into observations.
+
+One instant per observation: cameras that are not hardware-synchronized expose on their
+own phase, so the newest frames of two 30 fps cameras can be a whole frame (33 ms) apart,
+and a moving gripper lands twice in the fused point cloud while the arm state matches
+neither. Each capture keeps its last few frames, and ``CameraRig.frames()`` gives, for
+each camera, the frame nearest the *oldest* camera's newest capture time (what Diffusion
+Policy's real-robot loop does with its per-camera ring buffers): the set spans at most
+about half a frame period, at the cost of at most one frame of age.
 """
 
 from __future__ import annotations
@@ -23,6 +31,8 @@ from gendp_robot.cameras.driver import CameraDevice, CameraDriver, Intrinsics
 from gendp_robot.config import CameraConfig
 
 log = logging.getLogger(__name__)
+
+RECENT_FRAMES = 4  # frames each capture keeps for aligning the cameras' capture times
 
 
 class StaleCameraError(RuntimeError):
@@ -76,6 +86,7 @@ class CameraCapture:
         self._dropped = 0
         self._last_number: int | None = None
         self._times: deque[int] = deque(maxlen=120)
+        self._recent: deque[CameraFrame] = deque(maxlen=RECENT_FRAMES)
         self._latency: deque[int] = deque(maxlen=120)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -111,6 +122,8 @@ class CameraCapture:
             self.reconnects += 1
             self._clock = ClockOffsetEstimator()  # a restarted device may reset its clock
             self._last_number = None
+            with self._lock:
+                self._recent.clear()
             log.warning("camera %s (serial %s): reconnected", self.name, self.config.serial)
             return
 
@@ -148,6 +161,7 @@ class CameraCapture:
                     self._dropped += raw.frame_number - self._last_number - 1
                 self._last_number = raw.frame_number
                 self._latest = frame
+                self._recent.append(frame)
                 self._count += 1
                 self._times.append(t_ns)
                 self._latency.append(raw.host_receive_ns - t_ns)
@@ -156,6 +170,13 @@ class CameraCapture:
     def latest(self) -> CameraFrame | None:
         with self._lock:
             return self._latest
+
+    def nearest(self, t_ns: int) -> CameraFrame | None:
+        """Of the last ``RECENT_FRAMES`` frames, the one captured nearest ``t_ns``."""
+        with self._lock:
+            if not self._recent:
+                return None
+            return min(self._recent, key=lambda f: abs(f.capture_time_ns - t_ns))
 
     def frame_age_s(self, now_ns: int | None = None) -> float:
         with self._lock:
@@ -197,7 +218,7 @@ class CameraCapture:
 
 
 class CameraRig:
-    """All configured cameras; ``frames()`` gives the newest frame of each, in config order."""
+    """All configured cameras; ``frames()`` gives one aligned frame of each, in config order."""
 
     def __init__(
         self,
@@ -219,9 +240,11 @@ class CameraRig:
         for c in self.captures:
             c.wait_first(timeout_s)
 
-    def frames(self, check_age: bool = True) -> list[CameraFrame]:
-        """The newest frame of each camera; raises :class:`StaleCameraError` if one is older
-        than its ``max_frame_age_s`` (or missing)."""
+    def frames(self, check_age: bool = True, align: bool = True) -> list[CameraFrame]:
+        """One frame of each camera; raises :class:`StaleCameraError` if a camera's newest
+        is older than its ``max_frame_age_s`` (or missing). ``align``: each camera's frame
+        nearest the oldest newest capture time (the set shows one instant, see the module
+        docstring); otherwise each camera's newest."""
         out = [c.latest() for c in self.captures]
         if check_age:
             now = time.time_ns()
@@ -235,6 +258,9 @@ class CameraRig:
         missing = [c.name for c, f in zip(self.captures, out) if f is None]
         if missing:
             raise RuntimeError(f"no frame yet from cameras {missing}")
+        if align and len(out) > 1:
+            t_ref = min(f.capture_time_ns for f in out)
+            out = [c.nearest(t_ref) or f for c, f in zip(self.captures, out)]
         return out
 
     def stop(self) -> None:
