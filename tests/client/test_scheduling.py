@@ -156,13 +156,44 @@ def test_refuses_other_action_space_or_dimension() -> None:
 
 def test_for_server_fixes_space_dim_and_horizon() -> None:
     info = ServerInfo(server_id="s", state="ready", action_space="ee_pose", action_dim=20)
-    sched = ActionScheduler.for_server(info, mode="latest", expiry_s=None)
+    sched = ActionScheduler.for_server(info, mode="latest", expiry_s=None, tail=0)
     assert (sched.action_space, sched.action_dim, sched.horizon) == ("ee_pose", 20, 8)
     sched.add(chunk(np.arange(16.0), start_s=0.0, dim=20, space="ee_pose"))
     assert sched.action_at(at(0.7))[0] == pytest.approx(7.0)
     assert sched.action_at(at(0.75)) is None  # only the first 8 actions are executed
     with pytest.raises(IncompatibleChunk):
         sched.add(chunk([0.0], start_s=0.0, dim=14))
+    # by default the rest of the server's chunk (16 - 8) is the tail
+    assert ActionScheduler.for_server(info).tail == info.chunk_horizon - info.action_horizon
+
+
+def test_tail_goes_on_along_the_plan_while_the_next_chunk_is_late() -> None:
+    sched = ActionScheduler(mode="latest", expiry_s=None, horizon=4, tail=3)
+    sched.add(chunk(np.arange(10.0), start_s=0.0))  # 0..3 executed, 4..6 the tail
+    assert sched.action_at(at(0.3))[0] == pytest.approx(3.0)
+    assert sched.planned_until_ns() == at(0.3)  # the cadence sees the executed part only
+    assert sched.action_at(at(0.45))[0] == pytest.approx(4.5)  # late: the tail
+    assert sched.counters["tail_actions"] == 1
+    # a new chunk covering the time takes over from the tail at once
+    sched.add(chunk([20.0] * 8, start_s=0.4, capture_s=0.35))
+    assert sched.action_at(at(0.5))[0] == pytest.approx(20.0)
+    # past its executed part the newest chunk's tail, never the older one's
+    assert sched.action_at(at(0.75))[0] == pytest.approx(20.0)
+    assert sched.counters["tail_actions"] == 2
+    assert sched.action_at(at(1.2)) is None  # past every tail: hold
+    assert sched.hold_counts() == {"exhausted": 1}
+
+
+def test_tail_never_blends_into_an_executed_part() -> None:
+    sched = ActionScheduler(mode="ensemble", ensemble_k=0.0, expiry_s=None, horizon=4, tail=4)
+    sched.add(chunk([0.0] * 8, start_s=0.0, capture_s=-0.1))
+    sched.add(chunk([10.0] * 8, start_s=0.2, capture_s=0.1))
+    # at 0.45 the first chunk is in its tail, the second executes: the second alone
+    assert sched.action_at(at(0.45))[0] == pytest.approx(10.0)
+    # at 0.25 both execute: the ensemble of the two
+    assert sched.action_at(at(0.25))[0] == pytest.approx(5.0)
+    with pytest.raises(ValueError, match="tail"):
+        ActionScheduler(tail=2)  # a tail needs a horizon
 
 
 def test_reset_forgets_chunks() -> None:

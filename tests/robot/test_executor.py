@@ -223,3 +223,28 @@ def test_overload_stops_the_run_naming_the_motor(executor, fake_hw) -> None:
     assert "right puppet id 4 (elbow): overload" in executor.hardware_fault
     assert "power-cycle" in executor.hardware_fault
     assert executor.estop.triggered and "overload" in executor.estop.reason
+
+
+@pytest.mark.parametrize("execute_tail", [True, False])
+def test_a_late_next_chunk_runs_on_the_tail_not_a_hold(fake_cfg, rig, execute_tail) -> None:
+    """A 12-step chunk of which 4 are the executed horizon: with no newer chunk the arm goes
+    on along steps 4..11 (the tail) instead of stopping at step 3."""
+    fake_cfg.control.execute_tail = execute_tail
+    ex = build_executor(fake_cfg, rig, BASES, EStop(), horizon=4, tail=8)
+    ex.start()
+    try:
+        q0 = ex.present_state()
+        deltas = np.linspace(0.01, 0.12, 12)
+        assert ex.admit_now(make_chunk(q0, deltas, dt=0.05))
+        time.sleep(0.05 + 0.05 * 12 + 0.2)
+        reached = ex.present_state()[0] - q0[0]
+        tail = ex.scheduler.counters["tail_actions"]
+        holds = ex.scheduler.hold_counts().get("exhausted", 0)
+    finally:
+        ex.stop()
+    if execute_tail:
+        assert reached == pytest.approx(0.12, abs=0.015)  # to the chunk's last step
+        assert tail >= 15  # 7 steps x 2.5 ticks
+    else:
+        assert reached == pytest.approx(0.04, abs=0.015)  # held at the horizon's end
+        assert tail == 0 and holds > 0

@@ -14,6 +14,15 @@ in the past are dropped. Overlapping chunks are blended:
 ``t``, when the newest chunk answers an observation older than ``expiry_s``, or when a
 chunk would be started after its ``expires_time_ns``. ``counters`` say why it held.
 
+The tail: a policy predicts more steps than it executes (Diffusion Policy: 15 of a 16-step
+horizon come to the robot, 8 are executed before the next chunk takes over). With
+``tail`` > 0 the steps after the ``horizon`` are kept, and when the next chunk is late and
+no chunk covers ``t`` within its executed part, the newest chunk's tail is executed
+instead of holding still (``counters["tail_actions"]``): the robot goes on along the
+plan it has rather than stopping mid-motion and then jumping to catch up with the late
+chunk. The tail never blends with nor overrides an executed part, and
+:meth:`planned_until_ns` (the request cadence) ends where the executed parts end.
+
 Real-time chunking (protocol 1.2): :meth:`ActionScheduler.commit_prefix` returns the
 actions the robot will execute between now and now + the delay estimate (a
 :class:`~gendp_protocols.messages.CommittedPrefix` to send with the observation) and commits
@@ -52,19 +61,24 @@ class IncompatibleChunk(ValueError):
 @dataclass
 class _Scheduled:
     chunk: ActionChunk
-    actions: np.ndarray  # (H, D) float64, possibly cut to the scheduler's horizon
+    actions: np.ndarray  # (H, D) float64, possibly cut to the scheduler's horizon + tail
     start_ns: int
     step_ns: float
-    end_ns: int  # time of the last action
+    end_ns: int  # time of the last executed action (the horizon's)
     order: int  # arrival order, breaks ties between equal capture times
     started: bool = False
+    tail_end_ns: int | None = None  # time of the last tail action (None: no tail)
+
+    @property
+    def kept_until_ns(self) -> int:
+        return self.end_ns if self.tail_end_ns is None else self.tail_end_ns
 
     @property
     def age_key(self) -> tuple[int, int]:
         return self.chunk.obs_capture_time_ns, self.order
 
     def interpolate(self, t_ns: int) -> np.ndarray:
-        """(D,) action at ``t_ns``, which must lie in [start_ns, end_ns]."""
+        """(D,) action at ``t_ns``, which must lie in [start_ns, kept_until_ns]."""
         u = (t_ns - self.start_ns) / self.step_ns
         i0 = min(int(math.floor(u)), len(self.actions) - 1)
         frac = u - i0
@@ -121,6 +135,9 @@ class ActionScheduler:
         action_space, action_dim: what this robot executes; None takes them from the
             first chunk. Chunks that differ are refused with :class:`IncompatibleChunk`.
         horizon: execute only the first ``horizon`` actions of each chunk (None: all).
+        tail: keep up to this many actions after the ``horizon`` and execute them only
+            while no chunk covers the time within its horizon (a late chunk; see the
+            module docstring). 0: hold instead.
         max_chunks: most chunks kept at once (the oldest is dropped first).
     """
 
@@ -133,6 +150,7 @@ class ActionScheduler:
         action_dim: int | None = None,
         horizon: int | None = None,
         max_chunks: int = 16,
+        tail: int = 0,
     ) -> None:
         if mode not in ("ensemble", "latest"):
             raise ValueError(f"mode: {mode!r} is not 'ensemble' or 'latest'")
@@ -146,6 +164,8 @@ class ActionScheduler:
             raise ValueError(f"horizon: {horizon} must be at least 1")
         if max_chunks < 1:
             raise ValueError(f"max_chunks: {max_chunks} must be at least 1")
+        if tail < 0 or (tail and horizon is None):
+            raise ValueError(f"tail: {tail} must be >= 0, and needs a horizon")
         self.mode: SchedulerMode = mode
         self.expiry_s = expiry_s
         self.ensemble_k = float(ensemble_k)
@@ -153,6 +173,7 @@ class ActionScheduler:
         self.action_dim = action_dim
         self.horizon = horizon
         self.max_chunks = max_chunks
+        self.tail = int(tail)
         self.counters: Counter[str] = Counter()
         self.last_hold_reason: HoldReason | None = None
         self._lock = threading.Lock()
@@ -164,8 +185,10 @@ class ActionScheduler:
 
     @classmethod
     def for_server(cls, info: ServerInfo, **kwargs: object) -> ActionScheduler:
-        """A scheduler for the action space, dimension and execution horizon of a server."""
+        """A scheduler for the action space, dimension and execution horizon of a server,
+        with the rest of its chunks as the tail (``tail=0`` to hold at the horizon)."""
         kwargs.setdefault("horizon", info.action_horizon)
+        kwargs.setdefault("tail", max(0, info.chunk_horizon - info.action_horizon))
         return cls(action_space=info.action_space, action_dim=info.action_dim, **kwargs)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ input
@@ -188,20 +211,30 @@ class ActionScheduler:
                 raise IncompatibleChunk(
                     "actions", f"chunk has dimension {d}, this scheduler executes {self.action_dim}"
                 )
-            actions = chunk.actions if self.horizon is None else chunk.actions[: self.horizon]
+            if self.horizon is None:
+                actions, executed = chunk.actions, len(chunk.actions)
+            else:
+                actions = chunk.actions[: self.horizon + self.tail]
+                executed = min(self.horizon, len(actions))
             if len(actions) == 0:
                 self.counters["refused"] += 1
                 raise IncompatibleChunk("actions", "chunk has no actions")
             step_ns = chunk.dt * 1e9
             self._order += 1
+            t0 = chunk.start_time_ns
             self._chunks.append(
                 _Scheduled(
                     chunk=chunk,
                     actions=np.asarray(actions, dtype=np.float64),
-                    start_ns=chunk.start_time_ns,
+                    start_ns=t0,
                     step_ns=step_ns,
-                    end_ns=chunk.start_time_ns + round((len(actions) - 1) * step_ns),
+                    end_ns=t0 + round((executed - 1) * step_ns),
                     order=self._order,
+                    tail_end_ns=(
+                        t0 + round((len(actions) - 1) * step_ns)
+                        if len(actions) > executed
+                        else None
+                    ),
                 )
             )
             if len(self._chunks) > self.max_chunks:
@@ -238,7 +271,7 @@ class ActionScheduler:
             if self.expiry_s is not None and t_ns - self._newest_capture_ns > self.expiry_s * 1e9:
                 return self._hold("stale")
             active = sorted(
-                (s for s in self._chunks if s.start_ns <= t_ns), key=lambda s: s.age_key
+                (s for s in self._chunks if s.start_ns <= t_ns <= s.end_ns), key=lambda s: s.age_key
             )
             committed = self._committed
             if committed is not None and committed.start_ns <= t_ns <= committed.end_ns:
@@ -249,7 +282,16 @@ class ActionScheduler:
             if committed is not None and t_ns > committed.end_ns:
                 self._committed = None
             if not active:
-                return self._hold("not_started")
+                tails = [s for s in self._chunks if s.start_ns <= t_ns]
+                if not tails:
+                    return self._hold("not_started")
+                # past every executed part: the newest chunk's tail (see the module docstring)
+                s = max(tails, key=lambda s: s.age_key)
+                s.started = True
+                self.counters["actions"] += 1
+                self.counters["tail_actions"] += 1
+                self.last_hold_reason = None
+                return s.interpolate(t_ns).astype(np.float32)
             for s in active:
                 s.started = True
             action = self._blend(active, t_ns)
@@ -342,7 +384,7 @@ class ActionScheduler:
     def _drop_past(self, t_ns: int) -> None:
         kept: list[_Scheduled] = []
         for s in self._chunks:
-            if t_ns > s.end_ns:
+            if t_ns > s.kept_until_ns:
                 self.counters["dropped_exhausted"] += 1
                 self._last_drop = "exhausted"
             elif (

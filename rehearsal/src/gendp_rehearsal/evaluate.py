@@ -215,6 +215,7 @@ def success_table(task: str, split: str, rows: list[dict], duration_s: float) ->
         "chunks_admitted": int(sum(r.get("chunks_admitted", 0) for r in runs)),
         "refusals": _sum_counts(rows, "refusals"),
         "holds": _sum_counts(rows, "holds"),
+        "tail_ticks": int(sum(r.get("tail_ticks", 0) for r in runs)),
         "stale_camera_skips": int(sum(r.get("stale_camera_skips", 0) for r in runs)),
         "hardware_faults": [r["hardware_fault"] for r in runs if r.get("hardware_fault")],
         "stops": [r["stop"] for r in runs if r.get("stop")],
@@ -266,7 +267,8 @@ def markdown(table: dict[str, Any]) -> str:
         f"{table['observations']}, chunks {table['chunks_admitted']} admitted of "
         f"{table['chunks_received']}; observations not sent for a stale camera "
         f"{table['stale_camera_skips']}",
-        f"- holds: {table['holds']}",
+        f"- holds: {table['holds']}; ticks on a chunk's tail while the next was late: "
+        f"{table['tail_ticks']}",
         f"- refusals (limiter, gate, holds): {table['refusals']}",
         f"- safety stops: {len(table['stops'])} ({stops or 'none'}); runs that failed: "
         f"{table['failed_runs'] or 'none'}",

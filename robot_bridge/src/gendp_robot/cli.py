@@ -135,6 +135,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{summary.executed_ticks} executed ticks"
     )
     print(f"refusals/holds: {summary.refusals}")
+    if summary.tail_ticks:
+        print(f"ticks on a chunk's tail (the next chunk late): {summary.tail_ticks}")
     if summary.latency_ms:
         lat = summary.latency_ms
         print(f"frame -> chunk: p50 {lat['p50']:.0f} ms, p90 {lat['p90']:.0f} ms")

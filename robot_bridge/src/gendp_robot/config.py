@@ -226,6 +226,12 @@ class ControlConfig(_Strict):
         "frames at the server's obs_interval_s, which it was trained on",
     )
     scheduler_mode: Literal["ensemble", "latest"] = "latest"
+    execute_tail: bool = Field(
+        True,
+        description="when the next chunk is late, go on along the newest chunk's actions "
+        "after the executed horizon (the rest of what the server sent) instead of holding "
+        "still (gendp_client.ActionScheduler's tail); false: hold at the horizon",
+    )
     requests: Literal["cadence", "every"] = Field(
         "cadence",
         description="when an observation asks for a chunk: cadence (gendp_client.ChunkRequests: "

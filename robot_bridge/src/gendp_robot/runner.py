@@ -41,18 +41,24 @@ def build_executor(
     horizon: int | None = None,
     refusals: RefusalLog | None = None,
     expiry_s: float | None | str = "config",
+    tail: int = 0,
 ) -> SafeExecutor:
     """A SafeExecutor with the configured safety limits and scheduler (joint chunks).
 
+    ``horizon``: the actions of each chunk executed; ``tail``: up to this many more kept
+    for a late next chunk (``control.execute_tail``; gendp_client.ActionScheduler).
     ``expiry_s``: "config" takes ``safety.chunk_expiry_s``; None disables the staleness
     check (for trusted local trajectories such as a replay).
     """
     refusals = refusals or RefusalLog()
+    tail = tail if config.control.execute_tail and horizon is not None else 0
     scheduler = ActionScheduler(
         mode=config.control.scheduler_mode,
         expiry_s=config.safety.chunk_expiry_s if expiry_s == "config" else expiry_s,
         action_space="joint_pos",
         action_dim=rig.dim,
+        horizon=horizon,
+        tail=tail,
     )
     return SafeExecutor(
         rig,
@@ -63,7 +69,7 @@ def build_executor(
         estop,
         rate_hz=config.control.rate_hz,
         server_alive=server_alive,
-        horizon=horizon,
+        horizon=None if horizon is None else horizon + tail,
         control=config.control,
         safety=config.safety,
     )
@@ -91,6 +97,9 @@ class RunSummary:
     frame_age_ms: dict[str, float] | None = None
     """How old the newest camera frame of each request was when it was published (the
     cameras' share of ``latency_ms``): ``p50``, ``p90``, ``max``."""
+    tail_ticks: int = 0
+    """Ticks that executed a chunk's tail while the next chunk was late (instead of
+    holding; ``control.execute_tail``)."""
 
     def to_json(self) -> dict:
         """JSON-able: the counts, the loop's timing, and which server and policy ran."""
@@ -176,6 +185,7 @@ class PolicyRunner:
             self.estop,
             server_alive=lambda: self.client.server_alive,
             horizon=info.action_horizon,
+            tail=max(0, info.chunk_horizon - info.action_horizon),
         )
         self.requests = (
             ChunkRequests.for_server(info) if self.config.control.requests == "cadence" else None
@@ -239,6 +249,7 @@ class PolicyRunner:
             executed_ticks=self.executor.executed_ticks,
             refusals=self.executor.refusals.snapshot(),
             holds=self.executor.scheduler.hold_counts(),
+            tail_ticks=int(self.executor.scheduler.counters["tail_actions"]),
             timing=self.executor.loop.timing(),
             torque_disabled=self.executor.torque_disabled,
             hardware_fault=self.executor.hardware_fault,

@@ -120,6 +120,7 @@ def async_summary(stats: list) -> dict[str, Any]:
         "chunks": len(lat),
         "observations": int(sum(s.observations for s in stats)),
         "late_steps": int(sum(s.late_steps for s in stats)),
+        "tail_steps": int(sum(s.tail_steps for s in stats)),
         "prefixes_sent": int(sum(len(s.committed_steps) for s in stats)),
         "delay_estimate_ms_median": pct(est, 50),
         "delay_estimate_ms_p90": pct(est, 90),

@@ -182,7 +182,7 @@ def run_policy_rollout(
             f"{env.task.n_arms} arm(s) of task {env.task.name} ({per_arm * env.task.n_arms})"
         )
     env.reset(seed, split)
-    scheduler = ActionScheduler.for_server(info, mode=scheduler_mode, expiry_s=None)
+    scheduler = ActionScheduler.for_server(info, mode=scheduler_mode, expiry_s=None, tail=0)
     # a chunk's actions span (n - 1) dt from the observation; the next observation is
     # taken at the last control step inside that span, so no step holds between chunks
     span = max(1, int(max(info.action_horizon - 1, 1) * info.dt / CONTROL_DT + 1e-6))
@@ -353,6 +353,9 @@ class AsyncStats:
     """``cadence`` (:class:`~gendp_client.scheduling.ChunkRequests`) or ``every`` frame."""
     frame_uses: dict[str, int] = field(default_factory=dict)
     """How many due frames were requests, history frames, and skipped (not rendered)."""
+    tail_steps: int = 0
+    """Control steps that executed a chunk's tail while the next chunk was late (the
+    scheduler's tail; held otherwise)."""
 
     def summary(self) -> dict:
         """This episode's figures for its log line: mode, latency p50/p90, delay estimate,
@@ -372,6 +375,7 @@ class AsyncStats:
             "late_steps": self.late_steps,
             "requests": self.requests,
             "frame_uses": dict(self.frame_uses),
+            "tail_steps": self.tail_steps,
         }
 
 
@@ -508,6 +512,7 @@ def run_async_policy_rollout(
     stats.sustained_rtf = steps * CONTROL_DT / max(time.monotonic() - t0, 1e-9)
     if cadence is not None:
         stats.frame_uses = dict(cadence.counts)
+    stats.tail_steps = int(scheduler.counters["tail_actions"])
     result = RolloutResult(
         seed, env.split, env.instance_index, False, steps, frames, holds, chunks[0],
         ended_early=ended_early,
