@@ -195,11 +195,12 @@ def test_autostart_finishes_with_unknown_success(fake_cfg, tmp_path: Path) -> No
     assert ep.success is None and 4 <= ep.length <= 7
 
 
-def test_recorded_state_and_action_are_at_the_frames_capture_time(fake_cfg, tmp_path) -> None:
+def test_recorded_steps_show_one_instant_on_a_regular_grid(fake_cfg, tmp_path) -> None:
     """6 fps cameras (a frame every 167 ms) under a 10 Hz recording of a fast leader swing:
-    the newest frame is up to a period older than the tick that records it, so the stored
-    leader (the action) and puppet must be the readings at the frame's capture time, or
-    the step pairs a picture with where the arm went later."""
+    the newest frame is up to a period older than the tick that records it. Each step is
+    an instant on the 100 ms grid: the leader (the action) and puppet read then, each
+    camera's frame nearest it. Stored at the recording tick, a step paired a picture with
+    where the arm went later."""
     for c in fake_cfg.cameras:
         c.fps, c.max_frame_age_s = 6, 0.5
     fake_cfg.control.record_every = 5
@@ -215,22 +216,35 @@ def test_recorded_state_and_action_are_at_the_frames_capture_time(fake_cfg, tmp_
     store = EpisodeStore(tmp_path / "episodes.zarr")
     keys = KeyReader()
     rec = TeleopRecorder(fake_cfg, rig, cams, store, keys, EStop(), BASES, task="swing")
-    press(keys, [(0.2, "s"), (3.2, "s"), (3.4, "q")])
+    press(keys, [(0.6, "s"), (3.6, "s"), (3.8, "q")])  # the cameras streaming for a while
     try:
         rec.run(duration_s=10.0)
     finally:
         cams.stop()
         rig.close()
     ep = store.episodes()[0]
-    t = (store.capture_times(ep.index) - wall_minus_mono) * 1e-9 - t0  # on the hand's clock
+    times = store.capture_times(ep.index)
+    steps = np.diff(times) * 1e-9
+    assert np.median(steps) == pytest.approx(0.1, abs=1e-6)  # the grid, not frame times
+    assert np.mean(np.abs(steps - 0.1) < 1e-6) > 0.9  # (a late tick may restart it)
+    for cam in ("cam0", "cam1"):
+        frame_t = np.array(
+            [
+                store.read_observation(ep.index, k).camera(cam).capture_time_ns
+                for k in range(ep.length)
+            ]
+        )
+        # the frame nearest the instant: within half a period (83 ms) and the stamp's error
+        assert np.abs(frame_t - times).max() * 1e-9 < 0.5 / 6 + 0.015
+    t = (times - wall_minus_mono) * 1e-9 - t0  # on the hand's clock
     waist = store.actions(ep.index)[:, 0]
     # the leader waist is c + b sin(2 pi hz t): fit c and b at the stored times
     A = np.stack([np.ones_like(t), np.sin(2 * math.pi * hz * t)], axis=1)
     coef, *_ = np.linalg.lstsq(A, waist, rcond=None)
     residual = np.abs(waist - A @ coef)
     assert abs(coef[1]) == pytest.approx(amp, rel=0.2)
-    # at the capture time: the bus read and the 20 ms tick grid (~0.03 rad at 2.2 rad/s);
-    # at the recording tick it would be the frame's age, 0-167 ms (~0.15 rad typical)
+    # at the step's instant: the bus read and the 20 ms tick grid (~0.03 rad at 2.2 rad/s);
+    # beside the newest frame's time it would be that frame's age, 0-167 ms (~0.15 rad)
     assert np.median(residual) < 0.05, residual
     puppet = store.proprio(ep.index)[:, 0]
     assert np.median(np.abs(puppet - waist)) < 0.15  # the puppet a tick or two behind

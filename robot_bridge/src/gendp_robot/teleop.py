@@ -9,15 +9,17 @@ episode is discarded). A dropped status packet is retried and the last command h
 only ``max_consecutive_bus_errors`` misses in a row stop the session. A recorded leader
 gripper outside [0, 1] by more than ``safety.gripper_range_margin`` discards the episode
 (the gripper mapping is wrong: run ``gendp-robot calibrate-grippers``).
-Every ``record_every`` control periods (by time) one step is appended: the cameras' aligned
-frames (`CameraRig.frames`), and the puppet state and the leader reading (the action,
-ALOHA convention) *at the frames' capture time*, taken from the control loop's last
-second of readings. The newest frames are tens of milliseconds older than the tick that
-records them (exposure, USB, the frame period), and a step whose state and action are
-that much newer than its pictures teaches the policy an action that is already under
-way in the picture; the policy runner pairs its frames with the state at their capture
-time in the same way. The writes run on a writer thread so a slow disk never stalls the
-control loop.
+Every ``record_every`` control periods (by time) one step is appended, for the instant
+``record_delay`` (two frame periods of the slowest camera) before the tick: each camera's
+frame nearest that instant (`CameraRig.frames(at_ns=...)`), and the puppet state and the
+leader reading (the action, ALOHA convention) of the control tick nearest it, from the
+loop's last second of readings. The steps lie on a regular grid (the policy's ``dt``
+apart) and each step's pictures, state and action show one instant, as Diffusion Policy's
+real-robot recorder aligns its streams. The newest frames are tens of milliseconds older
+than the tick that would record them (exposure, USB, the frame period); stored beside
+the tick's leader, each step taught the policy an action already under way in its
+picture (what the dress rehearsal found). The writes run on a writer thread so a slow
+disk never stalls the control loop.
 """
 
 from __future__ import annotations
@@ -124,6 +126,8 @@ class TeleopRecorder:
         self._readings: deque[tuple[int, np.ndarray, np.ndarray]] = deque(
             maxlen=max(1, round(config.control.rate_hz))
         )
+        slowest = min((c.fps for c in config.cameras), default=30)
+        self.record_delay_ns = round(2e9 / slowest)
         c = config.control
         self.guard = BusGuard(
             estop, self.refusals, c.bus_read_retries, c.max_consecutive_bus_errors
@@ -262,7 +266,7 @@ class TeleopRecorder:
         return None
 
     def readings_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """(puppet, leader) of the following tick nearest ``t_ns`` (a frame's capture time)."""
+        """(puppet, leader) of the following tick nearest ``t_ns`` (the step's instant)."""
         _, puppet, leader = min(self._readings, key=lambda r: abs(r[0] - t_ns))
         return puppet, leader
 
@@ -303,12 +307,14 @@ class TeleopRecorder:
         self._command = result.command
         self.stopper.write(self._command)
         if self._episode is not None and t_ns >= self._next_record_ns:
+            # the step's instant: its slot on the recording grid, two frames back
+            at_ns = (self._next_record_ns or t_ns) - self.record_delay_ns
             try:
-                frames = self.cameras.frames()
+                frames = self.cameras.frames(at_ns=at_ns)
             except StaleCameraError as e:
                 self.refusals.clamp("camera_stale", f"not recording this step: {e}")
                 return True
-            puppet, leader = self.readings_at(max(f.capture_time_ns for f in frames))
+            puppet, leader = self.readings_at(at_ns)
             problem = self._check_grippers(leader)
             if problem is not None:
                 log.error("episode %s refused: %s", self._episode_id, problem)
@@ -331,7 +337,7 @@ class TeleopRecorder:
                 puppet,
                 self.T_world_base,
                 demo_action=action,
-            )
+            ).model_copy(update={"capture_time_ns": at_ns})  # the step's instant
             self._writer_thread.submit(self._episode.append, obs, action.astype(np.float32))
             self._seq += 1
             self.summary.steps += 1

@@ -9,15 +9,18 @@ camera does not keep feeding its last image into observations.
 One instant per observation: cameras that are not hardware-synchronized expose on their
 own phase, so the newest frames of two 30 fps cameras can be a whole frame (33 ms) apart,
 and a moving gripper lands twice in the fused point cloud while the arm state matches
-neither. Each capture keeps its last few frames, and ``CameraRig.frames()`` gives, for
-each camera, the frame nearest the *oldest* camera's newest capture time (what Diffusion
-Policy's real-robot loop does with its per-camera ring buffers): the set spans at most
-about half a frame period, at the cost of at most one frame of age.
+neither. Each capture keeps its last ``RECENT_S`` of frames, and ``CameraRig.frames()``
+gives, for each camera, the frame nearest the *oldest* camera's newest capture time (what
+Diffusion Policy's real-robot loop does with its per-camera ring buffers): the set spans
+at most about half a frame period, at the cost of at most one frame of age.
+``frames(at_ns=t)`` gives each camera's frame nearest ``t`` instead (the recorder's steps
+on a regular grid).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -32,7 +35,7 @@ from gendp_robot.config import CameraConfig
 
 log = logging.getLogger(__name__)
 
-RECENT_FRAMES = 4  # frames each capture keeps for aligning the cameras' capture times
+RECENT_S = 0.3  # seconds of frames each capture keeps for aligning capture times
 
 
 class StaleCameraError(RuntimeError):
@@ -86,7 +89,7 @@ class CameraCapture:
         self._dropped = 0
         self._last_number: int | None = None
         self._times: deque[int] = deque(maxlen=120)
-        self._recent: deque[CameraFrame] = deque(maxlen=RECENT_FRAMES)
+        self._recent: deque[CameraFrame] = deque(maxlen=max(4, math.ceil(RECENT_S * config.fps)))
         self._latency: deque[int] = deque(maxlen=120)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -172,7 +175,7 @@ class CameraCapture:
             return self._latest
 
     def nearest(self, t_ns: int) -> CameraFrame | None:
-        """Of the last ``RECENT_FRAMES`` frames, the one captured nearest ``t_ns``."""
+        """Of the frames of the last ``RECENT_S``, the one captured nearest ``t_ns``."""
         with self._lock:
             if not self._recent:
                 return None
@@ -240,11 +243,14 @@ class CameraRig:
         for c in self.captures:
             c.wait_first(timeout_s)
 
-    def frames(self, check_age: bool = True, align: bool = True) -> list[CameraFrame]:
+    def frames(
+        self, check_age: bool = True, align: bool = True, at_ns: int | None = None
+    ) -> list[CameraFrame]:
         """One frame of each camera; raises :class:`StaleCameraError` if a camera's newest
         is older than its ``max_frame_age_s`` (or missing). ``align``: each camera's frame
         nearest the oldest newest capture time (the set shows one instant, see the module
-        docstring); otherwise each camera's newest."""
+        docstring); otherwise each camera's newest. ``at_ns``: each camera's frame nearest
+        that time (host clock, within the last ``RECENT_S``)."""
         out = [c.latest() for c in self.captures]
         if check_age:
             now = time.time_ns()
@@ -258,8 +264,8 @@ class CameraRig:
         missing = [c.name for c, f in zip(self.captures, out) if f is None]
         if missing:
             raise RuntimeError(f"no frame yet from cameras {missing}")
-        if align and len(out) > 1:
-            t_ref = min(f.capture_time_ns for f in out)
+        if at_ns is not None or (align and len(out) > 1):
+            t_ref = min(f.capture_time_ns for f in out) if at_ns is None else at_ns
             out = [c.nearest(t_ref) or f for c, f in zip(self.captures, out)]
         return out
 
