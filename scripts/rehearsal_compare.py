@@ -80,7 +80,7 @@ def record(args: argparse.Namespace, timings: dict, env: dict) -> Path:
     demo.run(
         [str(BIN / "gendp-rehearsal"), "--workdir", str(workdir), *world_args(args),
          "--fps", str(args.fps), "record-episodes", "--episodes", str(args.episodes),
-         "--first-seed", "0"],
+         "--first-seed", "0", "--pace", str(args.pace)],
         "record (rig)", timings, env,
     )  # fmt: skip
     return store
@@ -224,12 +224,13 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         f"Command: `.venv/bin/python scripts/rehearsal_compare.py --task {args.task} "
         f"--episodes {args.episodes} --steps {args.steps} --eval-episodes {args.eval_episodes} "
         f"--cameras {args.cameras} --width {args.width} --height {args.height} --fps {args.fps} "
-        f"--duration {args.duration} --evals {' '.join(args.evals)}`",
+        f"--duration {args.duration} --pace {args.pace} --evals {' '.join(args.evals)}`",
         "",
         f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
         f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
         f"at 25 Hz; {args.steps} optimizer steps each, the demo's configuration "
-        f"(`{args.demo}/train_config.yaml`, every pixel back-projected).",
+        f"(`{args.demo}/train_config.yaml`, every pixel back-projected); the operator "
+        f"played the expert {args.pace}x slower than `gendp-sim collect` does.",
         f"- Evaluation: seeds 1000..{999 + args.eval_episodes} of the train split, "
         f"{args.duration} s per episode, the strict end-state check and GenDP's criterion, "
         "Wilson 95% intervals.",
@@ -300,6 +301,9 @@ def main() -> int:
     ap.add_argument("--height", type=int, default=120)
     ap.add_argument("--fps", type=int, default=30, help="the rig's cameras")
     ap.add_argument("--workers", type=int, default=1, help="gendp-sim collect")
+    ap.add_argument(
+        "--pace", type=float, default=1.5, help="record: the operator's pace (gendp-rehearsal)"
+    )
     ap.add_argument("--demo", type=Path, default=None, help="default reports/demo/TASK")
     ap.add_argument("--out", type=Path, default=None, help="default reports/rehearsal/TASK")
     ap.add_argument(

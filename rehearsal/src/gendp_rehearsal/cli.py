@@ -130,6 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("record-episodes", help="N teleop episodes (one record session each)")
     e.add_argument("--episodes", type=int, default=1)
     e.add_argument("--first-seed", type=int, help="default: --seed")
+    e.add_argument(
+        "--pace",
+        type=float,
+        default=1.5,
+        help="the operator plays the expert this many times slower than its 25 Hz script "
+        "(1.5: a person's pace, inside the bridge's 2.5 rad/s step limit; 1: the expert's)",
+    )
     v = sub.add_parser(
         "evaluate", help="closed loop: one `gendp-robot run` per seed, judged by the task"
     )
@@ -163,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             first = args.seed if args.first_seed is None else args.first_seed
             seeds = list(range(first, first + args.episodes))
             t0 = time.monotonic()
-            rows = rehearsal.record_episodes(args.task, seeds, args.split)
+            rows = rehearsal.record_episodes(args.task, seeds, args.split, pace=args.pace)
             ok = sum(bool(r["success"]) for r in rows)
             for r in rows:
                 print(

@@ -100,10 +100,16 @@ class Rehearsal:
             return robot_cli.main(["--config", str(self.config_path), *argv], prompt=prompt)
 
     def record_episodes(
-        self, task: str, seeds: list[int], split: str | None = None, duration_s: float = 120.0
+        self,
+        task: str,
+        seeds: list[int],
+        split: str | None = None,
+        duration_s: float = 120.0,
+        pace: float = 1.5,
     ) -> list[dict]:
         """One ``gendp-robot record`` session per seed: the world reset to that episode, the
         operator's ceremony, the expert recorded, ``s`` / ``f`` by the end state, ``q``.
+        ``pace``: the operator plays the expert that many times slower than its script.
 
         The episodes go to the config's episode store (``source: teleop``); which sim
         episode each one was is appended to ``sim_episodes.jsonl`` beside robot.yaml
@@ -117,7 +123,7 @@ class Rehearsal:
             self.world.reset(seed, split)
             before = {e.meta.get("episode_id") for e in EpisodeStore(store_path).episodes()}
             argv = ["record", "--task", task, "--duration", str(duration_s)]
-            rc = self.robot(argv, before_run=lambda op: op.teleop(after="q"))
+            rc = self.robot(argv, before_run=lambda op: op.teleop(after="q", pace=pace))
             take = self.operator.take
             new = [e for e in EpisodeStore(store_path, mode="r").episodes()]
             new = [e for e in new if e.meta.get("episode_id") not in before]
