@@ -217,6 +217,14 @@ def plot(rows: dict, path: Path, task: str) -> None:
     plt.close(fig)
 
 
+def rel(path: Path) -> str:
+    """``path`` from the repository root where it lies inside it (reports name no machine)."""
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
     lines = [
         f"# Dress rehearsal comparisons: {args.task}",
@@ -229,7 +237,7 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
         f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
         f"at 25 Hz; {args.steps} optimizer steps each, the demo's configuration "
-        f"(`{args.demo}/train_config.yaml`, every pixel back-projected); the operator "
+        f"(`{rel(args.demo)}/train_config.yaml`, every pixel back-projected); the operator "
         f"played the expert {args.pace}x slower than `gendp-sim collect` does.",
         f"- Evaluation: seeds 1000..{999 + args.eval_episodes} of the train split, "
         f"{args.duration} s per episode, the strict end-state check and GenDP's criterion, "
