@@ -10,10 +10,10 @@ only ``max_consecutive_bus_errors`` misses in a row stop the session. A recorded
 gripper outside [0, 1] by more than ``safety.gripper_range_margin`` discards the episode
 (the gripper mapping is wrong: run ``gendp-robot calibrate-grippers``).
 Every ``record_every`` control periods (by time) one step is appended, for the instant
-``record_delay`` (two frame periods of the slowest camera) before the tick: each camera's
+``record_delay_ns`` (two frame periods of the slowest camera) before the tick: each camera's
 frame nearest that instant (`CameraRig.frames(at_ns=...)`), and the puppet state and the
 leader reading (the action, ALOHA convention) of the control tick nearest it, from the
-loop's last second of readings. The steps lie on a regular grid (the policy's ``dt``
+loop's recent readings. The steps lie on a regular grid (the policy's ``dt``
 apart) and each step's pictures, state and action show one instant, as Diffusion Policy's
 real-robot recorder aligns its streams. The newest frames are tens of milliseconds older
 than the tick that would record them (exposure, USB, the frame period); stored beside
@@ -122,12 +122,12 @@ class TeleopRecorder:
         self._record_period_ns = round(1e9 * config.control.record_every / config.control.rate_hz)
         self._next_record_ns = 0
         self._command: np.ndarray | None = None
-        # (t_ns, puppet, leader) of the last second of following ticks
-        self._readings: deque[tuple[int, np.ndarray, np.ndarray]] = deque(
-            maxlen=max(1, round(config.control.rate_hz))
-        )
         slowest = min((c.fps for c in config.cameras), default=30)
         self.record_delay_ns = round(2e9 / slowest)
+        # (t_ns, puppet, leader) of the following ticks: a second beyond the record delay
+        self._readings: deque[tuple[int, np.ndarray, np.ndarray]] = deque(
+            maxlen=max(1, round(config.control.rate_hz * (1.0 + self.record_delay_ns * 1e-9)))
+        )
         c = config.control
         self.guard = BusGuard(
             estop, self.refusals, c.bus_read_retries, c.max_consecutive_bus_errors
