@@ -91,6 +91,8 @@ def eval_command(
     else:
         cmd += ["--mode", "async", "--execution", mode]
         cmd += ["--real-time-factor", str(args.real_time_factor)]
+        if not args.tail:
+            cmd += ["--no-tail"]
     if args.max_steps:
         cmd += ["--max-steps", str(args.max_steps)]
     return cmd
@@ -275,6 +277,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed-start", type=int, default=1000)
     ap.add_argument("--real-time-factor", type=float, default=1.0)
     ap.add_argument("--max-steps", type=int, default=None, help="cut episodes (checks only)")
+    ap.add_argument(
+        "--no-tail", dest="tail", action="store_false",
+        help="async cells hold at the horizon (gendp-sim eval --no-tail; the committed report)",
+    )  # fmt: skip
     ap.add_argument("--cells", nargs="+", default=None, metavar="MODE:DELAY_MS",
                     help="run only these cells (default: the whole grid)")  # fmt: skip
     ap.add_argument("--server-arg", action="append", default=[],

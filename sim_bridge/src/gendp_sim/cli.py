@@ -70,6 +70,13 @@ def _server_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes (default: task's)")
     p.add_argument(
+        "--no-tail",
+        dest="tail",
+        action="store_false",
+        help="async: hold when the next chunk is late instead of going on along the newest "
+        "chunk's actions past the executed horizon (the scheduler before its tail)",
+    )
+    p.add_argument(
         "--no-early-end",
         dest="early_end",
         action="store_false",
@@ -253,6 +260,7 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
                     r, stats = run_async_policy_rollout(
                         env, client, s, args.split, args.real_time_factor, args.execution,
                         args.expiry, every, args.max_steps, args.requests, args.early_end,
+                        getattr(args, "tail", True),
                     )  # fmt: skip
                     args.async_stats.append(stats)
                     line = {**_episode_line(r), "mode": "async", **stats.summary()}

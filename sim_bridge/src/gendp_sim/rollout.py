@@ -391,6 +391,7 @@ def run_async_policy_rollout(
     max_steps: int | None = None,
     requests: str = "cadence",
     early_end: bool = True,
+    tail: bool = True,
 ) -> tuple[RolloutResult, AsyncStats]:
     """One episode where the world does not wait for the server.
 
@@ -408,6 +409,9 @@ def run_async_policy_rollout(
     that takes L wall seconds costs ``L * real_time_factor`` simulated seconds, the
     delay a robot running at that speed would see. Frames carry their wall capture time
     (the server's freshness check applies as on a robot).
+
+    ``tail``: execute the newest chunk's actions past its horizon while the next chunk is
+    late (`ActionScheduler`'s tail); False holds instead (as before the tail existed).
 
     ``execution`` (:data:`EXECUTION_MODES`): ``rtc`` and ``inpaint`` send each frame with
     the committed prefix (``client.with_prefix`` on the simulated clock, the measured
@@ -427,7 +431,7 @@ def run_async_policy_rollout(
     with_prefix = execution in PREFIX_MODES
     env.reset(seed, split)
     scheduler = ActionScheduler.for_server(
-        info, mode=scheduler_mode_of(execution), expiry_s=expiry_s
+        info, mode=scheduler_mode_of(execution), expiry_s=expiry_s, **({} if tail else {"tail": 0})
     )
     cadence = ChunkRequests.for_server(info) if requests == "cadence" else None
     obs_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
