@@ -129,16 +129,20 @@ def train(args: argparse.Namespace, source: str, store: Path, timings: dict, env
     return ckpt
 
 
-def eval_command(args: argparse.Namespace, kind: str, port: int, out: Path) -> list[str]:
+def eval_command(
+    args: argparse.Namespace, kind: str, port: int, out: Path, first_seed: int = 1000
+) -> list[str]:
+    """The evaluation ``kind`` of ``args.eval_episodes`` seeds from ``first_seed`` (train
+    split) against the server on ``port``."""
     endpoint = f"tcp/127.0.0.1:{port}"
     if kind == "robot":
         return [str(BIN / "gendp-rehearsal"), "--workdir", str(args.out / "rig-eval"),
                 *world_args(args), "--fps", str(args.fps), "--split", "train",
                 "evaluate", "--connect", endpoint, "--episodes", str(args.eval_episodes),
-                "--first-seed", "1000", "--duration", str(args.duration), "--out", str(out)]  # fmt: skip
+                "--first-seed", str(first_seed), "--duration", str(args.duration), "--out", str(out)]  # fmt: skip
     steps = round(args.duration / 0.04)  # control steps of 40 ms
     cmd = [str(BIN / "gendp-sim"), "eval", "--task", args.task, "--split", "train",
-           "--episodes", str(args.eval_episodes), "--seed-start", "1000",
+           "--episodes", str(args.eval_episodes), "--seed-start", str(first_seed),
            "--connect", endpoint, "--robot-id", f"compare-{kind}", "--max-steps", str(steps),
            "--no-early-end", "--gif-episodes", "2", "--out", str(out)]  # fmt: skip
     if kind == "sim-async":
