@@ -25,7 +25,7 @@ from gendp_robot.hardware import FAKE_START_RAD, fake_hardware
 from gendp_robot.runner import PolicyRunner, wait_for
 
 from tests.conftest import free_port
-from tests.e2e.server_fixture import ServerProcess, make_checkpoint
+from tests.e2e.server_fixture import ServerProcess, make_checkpoint, server_factory  # noqa: F401
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -142,6 +142,56 @@ def test_stalled_camera_holds_the_arms_until_it_is_back(server: ServerProcess) -
         rig.close()
         if session is not None:
             session.close()
+
+
+def test_real_time_chunking_through_the_robot_bridge(
+    tmp_path: Path,
+    server_factory,  # noqa: F811
+) -> None:
+    """``control.scheduler_mode: inpaint``: every request carries the committed prefix (the
+    actions the arms run until its chunk can arrive), the server freezes its chunks' first
+    steps to it, and the arms execute them at 50 Hz; a mode the server does not serve is
+    refused before anything moves."""
+    cfg = bridge_config()
+    cfg.robot_id = "aloha-rtc"
+    centre = np.tile(np.append(FAKE_START_RAD, 0.5), 2)
+    ckpt = make_checkpoint(
+        tmp_path / "ckpt",
+        image_size=IMAGE,
+        cameras=tuple(c.name for c in cfg.cameras),
+        action_limits=(centre - 0.03, centre + 0.03),
+    )
+    flags = ["--prefix-mode", "inpaint", "--max-obs-age-s", "30"]
+    server = server_factory(ckpt, free_port(), server_id="robot-rtc", extra_args=flags)
+    session = None
+    hw = fake_hardware(cfg, calibration=calibration(cfg))
+    rig, cams = hw.arms(), hw.cameras()
+    rig.connect(leaders=False)
+    cams.start()
+    try:
+        session = open_session(loopback(server.port))
+        client = PolicyClient(session, cfg.robot_id, accept_action_spaces=["joint_pos"])
+        q_start = rig.read_puppets()
+        cfg.control.scheduler_mode = "rtc"  # not what this server serves
+        with pytest.raises(ValueError, match="--prefix-mode rtc"):
+            PolicyRunner(cfg, rig, cams, client, hw.T_world_base(), EStop()).run(5.0, 60.0)
+        assert np.abs(rig.read_puppets() - q_start).max() < 0.002  # nothing moved
+        cfg.control.scheduler_mode = "inpaint"
+        runner = PolicyRunner(cfg, rig, cams, client, hw.T_world_base(), EStop())
+        summary = runner.run(12.0, 60.0)
+        client.close()
+    finally:
+        cams.stop()
+        rig.close()
+        if session is not None:
+            session.close()
+    pre = summary.prefixes
+    assert summary.execution == "inpaint" and pre is not None, server.log_tail()
+    # the first request has nothing to commit to; every later one carries a prefix
+    assert pre["sent"] >= 2 and pre["committed_steps"] >= 1, (pre, summary.frame_uses)
+    assert pre["chunks_with_prefix"] >= 1 and pre["prefix_steps"] >= 1, pre
+    assert summary.chunks_admitted >= 3 and summary.executed_ticks > 50
+    assert not summary.torque_disabled and summary.hardware_fault is None
 
 
 def test_run_against_server_then_server_lost_holds(server: ServerProcess) -> None:

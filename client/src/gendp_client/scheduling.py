@@ -536,6 +536,44 @@ class ChunkRequests:
                 self._in_flight_ns = None
 
 
+ExecutionMode = Literal["latest", "ensemble", "rtc", "inpaint"]
+EXECUTION_MODES: tuple[str, ...] = ("latest", "ensemble", "rtc", "inpaint")
+"""How a bridge executes chunks (``gendp-sim eval --execution``, ``gendp-robot run
+--execution`` / ``control.scheduler_mode``). ``latest``: the newest chunk from its first
+step not yet past; ``ensemble``: overlapping chunks averaged (the scheduler's modes);
+``rtc`` / ``inpaint``: real-time chunking: every request carries the committed prefix
+(:func:`prefixed_observation`: the actions the robot executes until the chunk can arrive,
+from the p90 of measured round trips), the robot executes it, then the new chunk from the
+first step after it (``latest``). Which of the two the chunks honour is the server's
+setting (``--prefix-mode``): a bridge only checks that the server's info says the mode
+asked for (:func:`check_prefix_mode`), so a table never names a mode the server did not
+run."""
+
+PREFIX_MODES: tuple[str, ...] = ("rtc", "inpaint")
+"""The execution modes that send the committed prefix."""
+
+
+def scheduler_mode_of(execution: str) -> SchedulerMode:
+    """The :class:`ActionScheduler` mode of an execution mode (:data:`EXECUTION_MODES`)."""
+    if execution not in EXECUTION_MODES:
+        raise ValueError(f"execution mode {execution!r}: expected one of {EXECUTION_MODES}")
+    return "ensemble" if execution == "ensemble" else "latest"
+
+
+def check_prefix_mode(info: ServerInfo, execution: str) -> None:
+    """Raise ValueError unless a server with ``info`` runs ``execution``'s prefix conditioning
+    (nothing to check for ``latest`` / ``ensemble``: they send no prefix)."""
+    if execution not in PREFIX_MODES:
+        return
+    served = getattr(info, "prefix_mode", "")
+    if served != execution:
+        said = f"serves prefix mode {served!r}" if served else "does not say its prefix mode"
+        raise ValueError(
+            f"execution mode {execution!r}: server {info.server_id} {said}; start it with "
+            f"--prefix-mode {execution} (protocol 1.2)"
+        )
+
+
 def prefixed_observation(
     obs: Observation,
     scheduler: ActionScheduler,

@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from gendp_client.scheduling import EXECUTION_MODES
+
 
 def _world(args: argparse.Namespace):
     from gendp_sim.cameras import default_rig
@@ -102,7 +104,14 @@ def _evaluate(rehearsal, args: argparse.Namespace) -> int:
     seeds = list(range(first, first + args.episodes))
     t0 = time.monotonic()
     table = evaluate(
-        rehearsal, args.task, seeds, args.split, args.duration, args.out, args.connect_timeout
+        rehearsal,
+        args.task,
+        seeds,
+        args.split,
+        args.duration,
+        args.out,
+        args.connect_timeout,
+        execution=args.execution,
     )
     s, g = table["success"], table["gendp_criterion"]
     print(
@@ -146,6 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--duration", type=float, default=16.0, help="seconds per episode")
     v.add_argument("--connect-timeout", type=float, default=60.0)
     v.add_argument("--out", type=Path, required=True, help="report directory")
+    v.add_argument(
+        "--execution",
+        choices=EXECUTION_MODES,
+        help="gendp-robot run --execution (rtc / inpaint: real-time chunking; the server "
+        "must serve that --prefix-mode); default: the rig config's control.scheduler_mode",
+    )
     r = sub.add_parser("robot", help="one gendp-robot command on the simulated rig")
     r.add_argument("robot_args", nargs=argparse.REMAINDER)
     args = p.parse_args(argv)

@@ -104,10 +104,13 @@ def evaluate(
     out_dir: Path,
     connect_timeout_s: float = 60.0,
     log=print,
+    execution: str | None = None,
 ) -> dict[str, Any]:
     """One ``gendp-robot run`` session per seed; writes ``episodes.jsonl`` (a line per
     episode, as it ends), ``success.json`` and ``REPORT.md`` in ``out_dir``; returns the
-    table. The rig's robot.yaml must name the server (its ``zenoh`` section)."""
+    table. The rig's robot.yaml must name the server (its ``zenoh`` section).
+    ``execution``: ``gendp-robot run --execution`` (default: the config's
+    ``control.scheduler_mode``)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
@@ -118,6 +121,8 @@ def evaluate(
         summary_json = out_dir / f"run_seed{seed}.json"
         t0 = time.monotonic()
         argv = ["run", "--duration", str(duration_s), "--connect-timeout", str(connect_timeout_s)]
+        if execution is not None:
+            argv += ["--execution", execution]
         with _Watcher(rehearsal) as watch, _OperatorAtTheStop(rehearsal, duration_s) as op:
             rc = rehearsal.robot([*argv, "--json", str(summary_json)])
         if op.presses:
@@ -155,6 +160,7 @@ def evaluate(
             f"/{(run or {}).get('chunks_received')} admitted; sim rtf {row['sim_rtf']}"
         )
     table = success_table(task, split, rows, duration_s)
+    table["execution"] = execution or rehearsal.config().control.scheduler_mode
     (out_dir / "success.json").write_text(json.dumps(table, indent=2, default=str))
     (out_dir / "REPORT.md").write_text(markdown(table))
     return table
@@ -216,6 +222,10 @@ def success_table(task: str, split: str, rows: list[dict], duration_s: float) ->
         "refusals": _sum_counts(rows, "refusals"),
         "holds": _sum_counts(rows, "holds"),
         "tail_ticks": int(sum(r.get("tail_ticks", 0) for r in runs)),
+        "prefixes_sent": int(sum((r.get("prefixes") or {}).get("sent", 0) for r in runs)),
+        "chunks_with_prefix": int(
+            sum((r.get("prefixes") or {}).get("chunks_with_prefix", 0) for r in runs)
+        ),
         "stale_camera_skips": int(sum(r.get("stale_camera_skips", 0) for r in runs)),
         "hardware_faults": [r["hardware_fault"] for r in runs if r.get("hardware_fault")],
         "stops": [r["stop"] for r in runs if r.get("stop")],
@@ -246,7 +256,8 @@ def markdown(table: dict[str, Any]) -> str:
     lines = [
         f"# {table['task']} ({table['split']}) through the robot bridge",
         "",
-        f"{table['bridge']}; {table['episodes']} episodes of {table['duration_s']} s each.",
+        f"{table['bridge']}; {table['episodes']} episodes of {table['duration_s']} s each; "
+        f"execution `{table.get('execution', 'latest')}`.",
         "",
         "| check | n | successes | rate | 95% interval |",
         "| --- | --- | --- | --- | --- |",
@@ -269,6 +280,8 @@ def markdown(table: dict[str, Any]) -> str:
         f"{table['stale_camera_skips']}",
         f"- holds: {table['holds']}; ticks on a chunk's tail while the next was late: "
         f"{table['tail_ticks']}",
+        f"- requests with a committed prefix (rtc / inpaint): {table['prefixes_sent']}; chunks "
+        f"the server conditioned on one: {table['chunks_with_prefix']}",
         f"- refusals (limiter, gate, holds): {table['refusals']}",
         f"- safety stops: {len(table['stops'])} ({stops or 'none'}); runs that failed: "
         f"{table['failed_runs'] or 'none'}",

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from gendp_client.scheduling import EXECUTION_MODES
 
 from gendp_robot.config import RobotConfig, fake_config
 
@@ -94,6 +95,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from gendp_robot.runner import PolicyRunner
 
     cfg = _config(args)
+    if args.execution is not None:
+        cfg.control.scheduler_mode = args.execution
     if args.replay is not None:
         _check_replay_store(cfg, args.replay)
     hw = _hardware(args, cfg)
@@ -143,6 +146,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     if summary.frame_age_ms:
         age = summary.frame_age_ms
         print(f"frame age at publish: p50 {age['p50']:.0f} ms, p90 {age['p90']:.0f} ms")
+    if summary.prefixes is not None:
+        pre = summary.prefixes
+        print(
+            f"{summary.execution}: {pre['sent']} requests with a committed prefix (mean "
+            f"{pre['committed_steps']:.1f} actions, delay estimate {pre['delay_estimate_ms']:.0f}"
+            f" ms); {pre['chunks_with_prefix']} chunks conditioned on one"
+        )
     print(f"control loop: {summary.timing.line()}")
     if summary.stale_camera_skips:
         print(f"observations not sent (stale camera): {summary.stale_camera_skips}")
@@ -355,6 +365,13 @@ def main(argv: list[str] | None = None, prompt=None) -> int:
     x.add_argument("--connect-timeout", type=float, default=30.0)
     x.add_argument("--replay", type=Path, help="with --fake: cameras replay this episode store")
     x.add_argument("--json", type=Path, help="also write the run's summary as JSON")
+    x.add_argument(
+        "--execution",
+        choices=EXECUTION_MODES,
+        help="how chunks are executed (default: the config's control.scheduler_mode); rtc / "
+        "inpaint send the committed prefix with each request (real-time chunking) and need a "
+        "server started with that --prefix-mode",
+    )
     x.set_defaults(fn=cmd_run)
 
     y = sub.add_parser("replay", help="replay a recorded episode's actions on the puppets")

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
+from gendp_client.scheduling import ExecutionMode
 from gendp_client.session import SessionConfig
 from gendp_protocols.messages import ACTION_SPACES
 from gendp_protocols.robot.vx300s import GRIPPER_CLOSED_RAD, GRIPPER_OPEN_RAD
@@ -225,7 +226,14 @@ class ControlConfig(_Strict):
         "(obs_horizon 1; at least the server's interval); a policy with a history gets its "
         "frames at the server's obs_interval_s, which it was trained on",
     )
-    scheduler_mode: Literal["ensemble", "latest"] = "latest"
+    scheduler_mode: ExecutionMode = Field(
+        "latest",
+        description="how chunks are executed (gendp_client.scheduling.EXECUTION_MODES): latest "
+        "(the newest chunk from its first step not yet past), ensemble (overlapping chunks "
+        "averaged), rtc / inpaint (real-time chunking: every request carries the committed "
+        "prefix, the actions the arms run until its chunk can arrive, and the server must "
+        "serve that --prefix-mode; `gendp-robot run --execution` overrides it)",
+    )
     execute_tail: bool = Field(
         True,
         description="when the next chunk is late, go on along the newest chunk's actions "

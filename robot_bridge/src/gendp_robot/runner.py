@@ -16,7 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from gendp_client.policy_client import PolicyClient
-from gendp_client.scheduling import ActionScheduler, ChunkRequests
+from gendp_client.scheduling import (
+    PREFIX_MODES,
+    ActionScheduler,
+    ChunkRequests,
+    check_prefix_mode,
+    scheduler_mode_of,
+)
 from gendp_protocols.messages import ACTION_SPACES, ServerInfo
 
 from gendp_robot.arms.rig import ArmRig
@@ -53,7 +59,7 @@ def build_executor(
     refusals = refusals or RefusalLog()
     tail = tail if config.control.execute_tail and horizon is not None else 0
     scheduler = ActionScheduler(
-        mode=config.control.scheduler_mode,
+        mode=scheduler_mode_of(config.control.scheduler_mode),
         expiry_s=config.safety.chunk_expiry_s if expiry_s == "config" else expiry_s,
         action_space="joint_pos",
         action_dim=rig.dim,
@@ -100,6 +106,14 @@ class RunSummary:
     tail_ticks: int = 0
     """Ticks that executed a chunk's tail while the next chunk was late (instead of
     holding; ``control.execute_tail``)."""
+    execution: str = "latest"
+    """``control.scheduler_mode``: how chunks were executed (rtc / inpaint: real-time
+    chunking)."""
+    prefixes: dict[str, float] | None = None
+    """rtc / inpaint: ``sent`` (requests carrying a committed prefix), ``committed_steps``
+    (mean actions per prefix), ``delay_estimate_ms`` (mean delay the prefixes were cut to),
+    ``chunks_with_prefix`` (chunks the server conditioned on one) and ``prefix_steps``
+    (mean steps it froze to the prefix in those)."""
 
     def to_json(self) -> dict:
         """JSON-able: the counts, the loop's timing, and which server and policy ran."""
@@ -138,6 +152,9 @@ class PolicyRunner:
         self.requests: ChunkRequests | None = None
         self.server_errors = 0
         self.stale_camera_skips = 0
+        self.prefix_committed: list[int] = []
+        self.prefix_delay_ms: list[float] = []
+        self.chunk_prefix_steps: list[int] = []
 
     def _on_chunk(self, chunk) -> None:
         self.chunks_received += 1
@@ -145,6 +162,8 @@ class PolicyRunner:
         self.latency_ms.append((time.time_ns() - chunk.obs_capture_time_ns) / 1e6)
         if self.requests is not None:
             self.requests.answered(chunk.obs_capture_time_ns)
+        if self.config.control.scheduler_mode in PREFIX_MODES:
+            self.chunk_prefix_steps.append(int(chunk.prefix_steps or 0))
         self.executor.submit(chunk)
 
     def _on_error(self, err) -> None:
@@ -167,6 +186,9 @@ class PolicyRunner:
                 f"server action_dim {info.action_dim} ({info.action_space}) does not fit "
                 f"{len(self.config.arms)} arms"
             )
+        # rtc / inpaint: a server that does not condition on the prefix would send chunks
+        # that ignore what the arms are committed to; refuse before moving anything
+        check_prefix_mode(info, self.config.control.scheduler_mode)
 
     def run(self, duration_s: float | None = None, connect_timeout_s: float = 10.0) -> RunSummary:
         info = self.client.connect(connect_timeout_s)
@@ -194,6 +216,7 @@ class PolicyRunner:
         self.client.on_error = self._on_error
         self.executor.start()
         interval = observation_interval_s(self.config.control.obs_interval_s, info)
+        with_prefix = self.config.control.scheduler_mode in PREFIX_MODES
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_t = time.monotonic()
         try:
@@ -229,6 +252,8 @@ class PolicyRunner:
                             self.executor.state_at(t_cap),
                             self.T_world_base,
                         )
+                        if use == "request" and with_prefix:
+                            obs = self._with_prefix(obs)
                         self.client.publish(obs, history_only=use == "history")
                         if use == "request":  # how old its newest frame was when it left
                             self.frame_age_ms.append((time.time_ns() - t_cap) / 1e6)
@@ -257,7 +282,35 @@ class PolicyRunner:
             frame_uses=None if self.requests is None else dict(self.requests.counts),
             latency_ms=_percentiles(self.latency_ms),
             frame_age_ms=_percentiles(self.frame_age_ms),
+            execution=self.config.control.scheduler_mode,
+            prefixes=self._prefix_summary(),
         )
+
+    def _with_prefix(self, obs):
+        """``obs`` with the committed prefix (real-time chunking): the scheduler runs on the
+        cameras' capture clock, so the prefix starts at the observation's capture."""
+        estimate_ms = self.client.delay.estimate_s() * 1e3
+        obs = self.client.with_prefix(obs, self.executor.scheduler)
+        if obs.committed_prefix is not None:
+            self.prefix_committed.append(obs.committed_prefix.n_committed)
+            self.prefix_delay_ms.append(estimate_ms)
+        return obs
+
+    def _prefix_summary(self) -> dict[str, float] | None:
+        if self.config.control.scheduler_mode not in PREFIX_MODES:
+            return None
+        with_steps = [k for k in self.chunk_prefix_steps if k > 0]
+        return {
+            "sent": len(self.prefix_committed),
+            "committed_steps": float(np.mean(self.prefix_committed))
+            if self.prefix_committed
+            else 0.0,
+            "delay_estimate_ms": float(np.mean(self.prefix_delay_ms))
+            if self.prefix_delay_ms
+            else 0.0,
+            "chunks_with_prefix": len(with_steps),
+            "prefix_steps": float(np.mean(with_steps)) if with_steps else 0.0,
+        }
 
 
 def _percentiles(values: list[float]) -> dict[str, float] | None:

@@ -13,6 +13,8 @@ import json
 import sys
 from pathlib import Path
 
+from gendp_client.scheduling import EXECUTION_MODES
+
 from gendp_sim.cameras import camera_specs
 from gendp_sim.tasks import TASKS
 
@@ -48,7 +50,7 @@ def _server_args(p: argparse.ArgumentParser) -> None:
         "--scheduler",
         dest="execution",
         default="latest",
-        choices=["latest", "ensemble", "rtc", "inpaint"],
+        choices=EXECUTION_MODES,
         help="how chunks are executed: latest, ensemble (sync and async); rtc, inpaint "
         "(async: real-time chunking, each frame carries the committed prefix; the server "
         "must serve that --prefix-mode, checked against its info)",
@@ -240,7 +242,7 @@ def _rollouts(args: argparse.Namespace, policy: str) -> list:
         try:
             info = client.connect(timeout_s=args.connect_timeout)
             if args.mode == "async":
-                from gendp_sim.rollout import check_prefix_mode
+                from gendp_client.scheduling import check_prefix_mode
 
                 try:
                     check_prefix_mode(info, args.execution)

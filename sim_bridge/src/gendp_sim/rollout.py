@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from gendp_client.scheduling import PREFIX_MODES, check_prefix_mode, scheduler_mode_of
 from gendp_protocols.messages import ACTION_SPACES
 
 from gendp_sim.env import SimEnv
@@ -283,43 +284,8 @@ def _step_or_hold(env: SimEnv, action: np.ndarray | None, action_space: str) -> 
     return 0
 
 
-EXECUTION_MODES = ("latest", "ensemble", "rtc", "inpaint")
-"""How an asynchronous rollout executes chunks. ``latest``: the newest chunk from its first
-step not yet past; ``ensemble``: overlapping chunks averaged (the scheduler's modes);
-``rtc`` / ``inpaint``: real-time chunking: every observation carries the committed prefix
-(``PolicyClient.with_prefix``: the actions the robot executes until the chunk can arrive,
-from the p90 of measured round trips), the robot executes it, then the new chunk from the
-first step after it (``latest``). Which of the two the chunks honour is the server's
-setting (``--prefix-mode``): the rollout only checks that the server's info says the
-mode asked for, so a table never names a mode the server did not run."""
-
-PREFIX_MODES = ("rtc", "inpaint")
-"""The execution modes that send the committed prefix."""
-
-
 REQUEST_MODES = ("cadence", "every")
 """How an asynchronous rollout asks for chunks (see :func:`run_async_policy_rollout`)."""
-
-
-def scheduler_mode_of(execution: str) -> str:
-    """The :class:`ActionScheduler` mode of an execution mode (:data:`EXECUTION_MODES`)."""
-    if execution not in EXECUTION_MODES:
-        raise ValueError(f"execution mode {execution!r}: expected one of {EXECUTION_MODES}")
-    return "ensemble" if execution == "ensemble" else "latest"
-
-
-def check_prefix_mode(info, execution: str) -> None:
-    """Raise ValueError unless a server with ``info`` runs ``execution``'s prefix conditioning
-    (nothing to check for ``latest`` / ``ensemble``: they send no prefix)."""
-    if execution not in PREFIX_MODES:
-        return
-    served = getattr(info, "prefix_mode", "")
-    if served != execution:
-        said = f"serves prefix mode {served!r}" if served else "does not say its prefix mode"
-        raise ValueError(
-            f"execution mode {execution!r}: server {info.server_id} {said}; start it with "
-            f"--prefix-mode {execution} (protocol 1.2)"
-        )
 
 
 @dataclass
@@ -336,7 +302,7 @@ class AsyncStats:
     late_steps: int = 0
     """Control steps simulated after their due wall time (the sim fell behind)."""
     execution: str = "latest"
-    """The execution mode (:data:`EXECUTION_MODES`)."""
+    """The execution mode (:data:`gendp_client.scheduling.EXECUTION_MODES`)."""
     delay_estimate_ms: list[float] = field(default_factory=list)
     """rtc / inpaint: the client's delay estimate (wall ms, p90 of recent round trips) each
     committed prefix was cut to, one per prefix sent."""
