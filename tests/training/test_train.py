@@ -119,6 +119,24 @@ def test_config_presets_and_files(tmp_path: Path) -> None:
         load_train_config(f)
 
 
+def test_config_file_paths_relative_to_the_file(tmp_path: Path, monkeypatch) -> None:
+    """A report's train_config names its references and backbone beside itself: they are
+    found from any working directory; a hub id and a missing path stay as written."""
+    report = tmp_path / "report"
+    (report / "references").mkdir(parents=True)
+    (report / "backbone").mkdir()
+    f = report / "train_config.yaml"
+    f.write_text("references: references\nfields:\n  backbone: {kind: learned, model: backbone}\n")
+    monkeypatch.chdir(tmp_path)
+    cfg = load_train_config(f)
+    assert cfg.references == str((report / "references").resolve())
+    assert cfg.fields["backbone"]["model"] == str((report / "backbone").resolve())
+    f.write_text("fields:\n  backbone: {kind: dinov2, model: facebook/dinov2-small}\n")
+    assert load_train_config(f).fields["backbone"]["model"] == "facebook/dinov2-small"
+    f.write_text("references: elsewhere\n")
+    assert load_train_config(f).references == "elsewhere"
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_mixed_precision_training_and_inference(tmp_path: Path) -> None:
     cfg = load_train_config(

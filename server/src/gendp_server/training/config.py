@@ -98,7 +98,10 @@ class TrainConfig(_Strict):
 def load_train_config(spec: str | Path, **overrides: Any) -> TrainConfig:
     """A preset name (``tiny``, ``small``, ``gendp``) or a ``.yaml``/``.yml``/``.json`` file.
 
-    A file may name ``base: PRESET`` to start from a preset; its keys override it.
+    A file may name ``base: PRESET`` to start from a preset; its keys override it. In a
+    file, a relative ``references`` or ``fields.backbone.model`` that names a path beside
+    the file is read from there (a committed report's config names its files relative to
+    itself and still trains from any working directory); a hub id stays as it is.
     """
     path = Path(spec)
     if not path.suffix and (PRESET_DIR / f"{spec}.yaml").is_file():
@@ -111,12 +114,31 @@ def load_train_config(spec: str | Path, **overrides: Any) -> TrainConfig:
     data = data or {}
     if not isinstance(data, dict):
         raise ValueError(f"config: {path} must hold a mapping")
+    _resolve_beside(data, path.parent)
     base = data.pop("base", None)
     if base is not None:
         merged = load_train_config(base).model_dump(mode="json")
         data = _merge(merged, data)
     data = _merge(data, overrides)
     return TrainConfig.model_validate(data)
+
+
+def _resolve_beside(data: dict[str, Any], folder: Path) -> None:
+    """Relative file paths of a config file made absolute against its folder, where they
+    exist there (see :func:`load_train_config`)."""
+
+    def beside(value: Any) -> Any:
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            candidate = folder / value
+            if candidate.exists():
+                return str(candidate.resolve())
+        return value
+
+    if "references" in data:
+        data["references"] = beside(data["references"])
+    backbone = (data.get("fields") or {}).get("backbone")
+    if isinstance(backbone, dict) and "model" in backbone:
+        backbone["model"] = beside(backbone["model"])
 
 
 def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
