@@ -41,7 +41,7 @@ import math
 import threading
 from collections import Counter
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from gendp_protocols import ACTION_SPACES, ActionChunk, CommittedPrefix, Observation, ServerInfo
@@ -537,7 +537,7 @@ class ChunkRequests:
 
 
 ExecutionMode = Literal["latest", "ensemble", "rtc", "inpaint"]
-EXECUTION_MODES: tuple[str, ...] = ("latest", "ensemble", "rtc", "inpaint")
+EXECUTION_MODES: tuple[str, ...] = get_args(ExecutionMode)
 """How a bridge executes chunks (``gendp-sim eval --execution``, ``gendp-robot run
 --execution`` / ``control.scheduler_mode``). ``latest``: the newest chunk from its first
 step not yet past; ``ensemble``: overlapping chunks averaged (the scheduler's modes);
