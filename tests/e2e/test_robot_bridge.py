@@ -57,17 +57,22 @@ def calibration(cfg) -> Calibration:
     return cal
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    cfg = bridge_config()
-    root = tmp_path_factory.mktemp("robot_e2e")
+def bridge_checkpoint(path: Path, cfg) -> Path:
+    """A random-weight checkpoint for ``cfg``'s cameras whose actions stay within +-0.03 rad
+    of the fake arms' ready pose (see the module docstring)."""
     centre = np.tile(np.append(FAKE_START_RAD, 0.5), 2)
-    ckpt = make_checkpoint(
-        root / "ckpt",
+    return make_checkpoint(
+        path,
         image_size=IMAGE,
         cameras=tuple(c.name for c in cfg.cameras),
         action_limits=(centre - 0.03, centre + 0.03),
     )
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    root = tmp_path_factory.mktemp("robot_e2e")
+    ckpt = bridge_checkpoint(root / "ckpt", bridge_config())
     proc = ServerProcess(ckpt, free_port(), root / "server.log", server_id="robot-e2e")
     proc.start()
     try:
@@ -154,13 +159,7 @@ def test_real_time_chunking_through_the_robot_bridge(
     refused before anything moves."""
     cfg = bridge_config()
     cfg.robot_id = "aloha-rtc"
-    centre = np.tile(np.append(FAKE_START_RAD, 0.5), 2)
-    ckpt = make_checkpoint(
-        tmp_path / "ckpt",
-        image_size=IMAGE,
-        cameras=tuple(c.name for c in cfg.cameras),
-        action_limits=(centre - 0.03, centre + 0.03),
-    )
+    ckpt = bridge_checkpoint(tmp_path / "ckpt", cfg)
     flags = ["--prefix-mode", "inpaint", "--max-obs-age-s", "30"]
     server = server_factory(ckpt, free_port(), server_id="robot-rtc", extra_args=flags)
     session = None

@@ -152,6 +152,8 @@ class PolicyRunner:
         self.requests: ChunkRequests | None = None
         self.server_errors = 0
         self.stale_camera_skips = 0
+        self.with_prefix = config.control.scheduler_mode in PREFIX_MODES
+        """rtc / inpaint: requests carry the committed prefix."""
         self.prefix_committed: list[int] = []
         self.prefix_delay_ms: list[float] = []
         self.chunk_prefix_steps: list[int] = []
@@ -162,7 +164,7 @@ class PolicyRunner:
         self.latency_ms.append((time.time_ns() - chunk.obs_capture_time_ns) / 1e6)
         if self.requests is not None:
             self.requests.answered(chunk.obs_capture_time_ns)
-        if self.config.control.scheduler_mode in PREFIX_MODES:
+        if self.with_prefix:
             self.chunk_prefix_steps.append(int(chunk.prefix_steps or 0))
         self.executor.submit(chunk)
 
@@ -216,7 +218,6 @@ class PolicyRunner:
         self.client.on_error = self._on_error
         self.executor.start()
         interval = observation_interval_s(self.config.control.obs_interval_s, info)
-        with_prefix = self.config.control.scheduler_mode in PREFIX_MODES
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_t = time.monotonic()
         try:
@@ -252,7 +253,7 @@ class PolicyRunner:
                             self.executor.state_at(t_cap),
                             self.T_world_base,
                         )
-                        if use == "request" and with_prefix:
+                        if use == "request" and self.with_prefix:
                             obs = self._with_prefix(obs)
                         self.client.publish(obs, history_only=use == "history")
                         if use == "request":  # how old its newest frame was when it left
@@ -297,7 +298,7 @@ class PolicyRunner:
         return obs
 
     def _prefix_summary(self) -> dict[str, float] | None:
-        if self.config.control.scheduler_mode not in PREFIX_MODES:
+        if not self.with_prefix:
             return None
         with_steps = [k for k in self.chunk_prefix_steps if k > 0]
         return {
