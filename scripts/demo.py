@@ -114,14 +114,22 @@ def stop_server(server: subprocess.Popen, timeout_s: float = 30.0) -> None:
 
 
 @contextlib.contextmanager
-def serving(ckpt: Path, log_path: Path, env: dict, timeout_s: float = 300.0) -> Iterator[int]:
+def serving(
+    ckpt: Path,
+    log_path: Path,
+    env: dict,
+    timeout_s: float = 300.0,
+    extra: list[str] | None = None,
+) -> Iterator[int]:
     """``gendp-server serve`` of ``ckpt`` alone on a free loopback port (zenoh only, JSON
-    log to ``log_path``), ready; yields the port and stops the server on the way out."""
+    log to ``log_path``, ``extra`` serve arguments), ready; yields the port and stops the
+    server on the way out."""
     port = free_port()
     with log_path.open("w") as fh:
         server = subprocess.Popen(
             [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
-             "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json"],
+             "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json",
+             *(extra or [])],
             cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
         )  # fmt: skip
     try:
@@ -183,10 +191,13 @@ def _cpu_has_bf16() -> bool:
 
 
 # ----------------------------------------------------------------------------- references
-def reference_picks(task: str, width: int, height: int, out: Path) -> dict[str, Any]:
+def reference_picks(
+    task: str, width: int, height: int, out: Path, channels: dict[str, str] | None = None
+) -> dict[str, Any]:
     """Render seed 0 of the task (train split), save the camera images and pick each
     reference channel's pixel from the simulator's part labels (the pixel deepest inside
-    the part in every camera that sees it: right by construction).
+    the part in every camera that sees it: right by construction). ``channels`` (name ->
+    part or object) defaults to the task's ``reference_channels``.
 
     Returns the picks JSON of ``gendp-fields make-references`` ({name: {image: [[x, y]]}},
     image paths relative to ``out``'s parent, where the demo runs it).
@@ -200,7 +211,10 @@ def reference_picks(task: str, width: int, height: int, out: Path) -> dict[str, 
     obs, labels = env.observe_labelled()
     try:
         pixels = reference_pixels(
-            env.part_table(), labels, [c.depth for c in obs.cameras], env.task.reference_channels
+            env.part_table(),
+            labels,
+            [c.depth for c in obs.cameras],
+            channels or env.task.reference_channels,
         )
     except ValueError as e:
         raise SystemExit(f"[demo] {e}") from None
@@ -213,6 +227,17 @@ def reference_picks(task: str, width: int, height: int, out: Path) -> dict[str, 
             if i in cams:
                 picks.setdefault(name, {})[os.path.relpath(img, out.parent)] = [list(cams[i])]
     return picks
+
+
+def parse_channels(text: str) -> dict[str, str]:
+    """``NAME=PART,...`` -> {name: part}; a bare ``PART`` names its channel after it."""
+    out: dict[str, str] = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, _, part = item.partition("=")
+        out[name.strip()] = (part or name).strip()
+    if not out:
+        raise argparse.ArgumentTypeError("--channels: no channel given")
+    return out
 
 
 def train_backbone(
@@ -259,12 +284,11 @@ def checkpoint_matches(ckpt: Path, refs: Path) -> bool:
         return False
     from gendp_server.fields.references import ReferenceDescriptors
 
-    have = (json.loads((ckpt / "config.json").read_text()).get("references") or {}).get(
-        "descriptor_space"
-    )
-    want = ReferenceDescriptors.load(refs).descriptor_space
+    got = json.loads((ckpt / "config.json").read_text()).get("references") or {}
+    ref = ReferenceDescriptors.load(refs)
+    have, want = (got.get("descriptor_space"), got.get("names")), (ref.descriptor_space, ref.names)
     if have != want:
-        log(f"train: {ckpt} was trained in descriptor space {have}, this run's is {want}: "
+        log(f"train: {ckpt} was trained with references {have}, this run's are {want}: "
             "retraining")  # fmt: skip
     return have == want
 
@@ -378,6 +402,14 @@ def main() -> int:
     ap.add_argument("--backbone-id", default="facebook/dinov2-small")
     ap.add_argument("--num-points", type=int, default=512)
     ap.add_argument(
+        "--channels",
+        type=parse_channels,
+        default=None,
+        help="semantic channels as NAME=PART,... (parts or objects of the task's part table, "
+        "e.g. pencil=pencil,pencil_tip=pencil_tip,sharpener_hole=sharpener_hole; default: "
+        "the task's reference_channels)",
+    )
+    ap.add_argument(
         "--gripper-points", type=int, default=48, help="gripper model points per arm (demo preset)"
     )
     ap.add_argument("--width", type=int, default=320)
@@ -394,6 +426,10 @@ def main() -> int:
     )
     ap.add_argument("--async-rtf", type=float, default=1.0, help="async eval real-time factor")
     args = ap.parse_args()
+    if args.channels is None:
+        from gendp_sim.tasks import TASKS
+
+        args.channels = dict(TASKS[args.task].reference_channels)
 
     t_start = time.monotonic()
     async_table: dict[str, Any] | None = None
@@ -429,7 +465,9 @@ def main() -> int:
     if backbone == "learned":
         model = str(train_backbone(args, store, out, timings, env))
     refs = out / "references"
-    picks = reference_picks(args.task, args.width, args.height, out / "reference_images")
+    picks = reference_picks(
+        args.task, args.width, args.height, out / "reference_images", args.channels
+    )
     (out / "reference_picks.json").write_text(json.dumps(picks, indent=2))
     cmd = [str(BIN / "gendp-fields"), "make-references", "--backbone", backbone,
            "--images", *sorted({i for p in picks.values() for i in p}),
@@ -584,6 +622,7 @@ def write_report(
         f"# GenDP demo: {args.task}",
         "",
         f"- backbone: {backbone_note}",
+        "- semantic channels: " + ", ".join(f"`{k}` ({v})" for k, v in args.channels.items()),
         f"- demonstrations: {args.episodes} (train instances), images {args.width}x{args.height}, "
         f"K = {args.num_points} points, preset `{args.preset}`",
         f"- total wall time: {total / 60:.1f} min on {os.cpu_count()} CPU cores",

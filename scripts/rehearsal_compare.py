@@ -52,7 +52,31 @@ EVAL_NOTES = {
     "sim-sync": "gendp-sim eval, synchronous (the sim waits for each chunk)",
     "sim-async": "gendp-sim eval --mode async, real-time factor 1",
     "robot": "gendp-robot run on the simulated ALOHA (gendp-rehearsal evaluate), real time",
+    "-MODE": "the real-time evaluations with `--execution MODE` (latest, ensemble, rtc, "
+    "inpaint; the default is the bridge's own); `rtc` evaluations get a server with "
+    "`--prefix-mode rtc`, the others the default server (`--prefix-mode inpaint`)",
 }
+
+
+def parse_kind(kind: str) -> tuple[str, str | None]:
+    """``robot`` -> (robot, None); ``robot-rtc`` -> (robot, rtc); ``sim-async-inpaint`` ->
+    (sim-async, inpaint). Raises ``ValueError`` naming what is wrong."""
+    from gendp_client.scheduling import EXECUTION_MODES
+
+    for base in EVALS:
+        if kind == base:
+            return base, None
+        mode = kind.removeprefix(base + "-")
+        if mode != kind and mode in EXECUTION_MODES:
+            if base == "sim-sync":
+                raise ValueError(f"{kind}: an execution mode needs a real-time evaluation")
+            return base, mode
+    raise ValueError(f"{kind}: EVAL in {EVALS}, optionally -MODE with MODE in {EXECUTION_MODES}")
+
+
+def server_args(kind: str) -> list[str]:
+    """The server an evaluation needs: rtc guidance for ``-rtc``, the default otherwise."""
+    return ["--prefix-mode", "rtc"] if parse_kind(kind)[1] == "rtc" else []
 
 
 def world_args(args: argparse.Namespace) -> list[str]:
@@ -135,30 +159,35 @@ def eval_command(
     """The evaluation ``kind`` of ``args.eval_episodes`` seeds from ``first_seed`` (train
     split) against the server on ``port``."""
     endpoint = f"tcp/127.0.0.1:{port}"
-    if kind == "robot":
+    base, execution = parse_kind(kind)
+    mode = ["--execution", execution] if execution else []
+    if base == "robot":
         return [str(BIN / "gendp-rehearsal"), "--workdir", str(args.out / "rig-eval"),
                 *world_args(args), "--fps", str(args.fps), "--split", "train",
                 "evaluate", "--connect", endpoint, "--episodes", str(args.eval_episodes),
-                "--first-seed", str(first_seed), "--duration", str(args.duration), "--out", str(out)]  # fmt: skip
+                "--first-seed", str(first_seed), "--duration", str(args.duration), "--out", str(out),
+                *mode]  # fmt: skip
     steps = round(args.duration / 0.04)  # control steps of 40 ms
     cmd = [str(BIN / "gendp-sim"), "eval", "--task", args.task, "--split", "train",
            "--episodes", str(args.eval_episodes), "--seed-start", str(first_seed),
            "--connect", endpoint, "--robot-id", f"compare-{kind}", "--max-steps", str(steps),
            "--no-early-end", "--gif-episodes", "2", "--out", str(out)]  # fmt: skip
-    if kind == "sim-async":
-        cmd += ["--mode", "async", "--real-time-factor", "1"]
+    if base == "sim-async":
+        cmd += ["--mode", "async", "--real-time-factor", "1", *mode]
     return cmd
 
 
 def evaluate(
     args: argparse.Namespace, source: str, ckpt: Path, kinds: list[str], timings: dict, env: dict
 ) -> dict[str, Any]:
-    """Serve ``ckpt`` alone; each evaluation in turn (one robot at a time)."""
+    """Serve ``ckpt`` alone (one server per prefix mode the evaluations need); each
+    evaluation in turn (one robot at a time)."""
     results = {}
     todo = [k for k in kinds if not (args.out / f"eval-{source}-{k}" / "success.json").exists()]
-    if todo:
-        with demo.serving(ckpt, args.out / f"server-{source}.log", env) as port:
-            for kind in todo:
+    for extra in {tuple(server_args(k)) for k in todo}:
+        log = args.out / f"server-{source}{'-rtc' if extra else ''}.log"
+        with demo.serving(ckpt, log, env, extra=list(extra)) as port:
+            for kind in [k for k in todo if tuple(server_args(k)) == extra]:
                 out = args.out / f"eval-{source}-{kind}"
                 demo.run(eval_command(args, kind, port, out), f"eval {source} {kind}", timings, env)
     for kind in kinds:
@@ -177,6 +206,7 @@ def cell(table: dict[str, Any]) -> dict[str, Any]:
         row["stops"] = table["stops"]
         row["outside_workspace"] = table["outside_workspace_samples"]
         row["sim_rtf"] = table["sim_rtf"]
+        row["prefixes"] = {k: table.get(k, 0) for k in ("prefixes_sent", "chunks_with_prefix")}
     if "async" in table:
         a = table["async"]
         row["async"] = {
@@ -259,7 +289,11 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         ("item 3 (training source, same evaluation)", ("rig", "sim-sync"), ("sim", "sim-sync")),
         ("item 4 (bridge, same checkpoint, real time)", ("rig", "robot"), ("rig", "sim-async")),
         ("item 4 (sim-trained checkpoint)", ("sim", "robot"), ("sim", "sim-async")),
-    ]
+    ] + [
+        (f"item 4 ({source}-trained, --execution {mode})", (source, f"robot-{mode}"),
+         (source, f"sim-async-{mode}" if (source, f"sim-async-{mode}") in rows else "sim-async"))
+        for source in SOURCES for mode in ("latest", "ensemble", "rtc", "inpaint")
+    ]  # fmt: skip
     lines += ["| comparison | a | b | within each other's interval |", "| --- | --- | --- | --- |"]
     for name, a, b in pairs:
         if a in rows and b in rows:
@@ -269,12 +303,12 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
                 f"{'/'.join(b)} {pct(rows[b]['strict'])} | {'yes' if ok else 'no'} |"
             )
     lines += ["", "## The robot bridge's own figures", ""]
-    for (source, _kind), r in rows.items():
+    for (source, kind), r in rows.items():
         if "executor" not in r:
             continue
         ex = r["executor"]
         lines.append(
-            f"- trained on `{source}`: executor median {ex['rate_hz'].get('median', 0):.2f} Hz, "
+            f"- `{source}` / `{kind}`: executor median {ex['rate_hz'].get('median', 0):.2f} Hz, "
             f"tick p99 median {ex['tick_p99_ms'].get('median', 0):.1f} ms (worst "
             f"{ex['tick_p99_ms'].get('max', 0):.1f}), period error p99 median "
             f"{ex['period_err_p99_ms'].get('median', 0):.1f} ms, {ex['overruns']} overruns "
@@ -282,13 +316,15 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
             f"safety stops {len(r['stops'])} ("
             f"{'; '.join(s['reason'].split('. ')[0] for s in r['stops']) or 'none'}); "
             f"end effector outside the box in "
-            f"{r['outside_workspace']} samples; simulated time {r['sim_rtf']}"
+            f"{r['outside_workspace']} samples; simulated time {r['sim_rtf']}; requests with "
+            f"a committed prefix {r['prefixes']['prefixes_sent']}, chunks conditioned on one "
+            f"{r['prefixes']['chunks_with_prefix']}"
         )
-    for (source, _kind), r in rows.items():
+    for (source, kind), r in rows.items():
         if r.get("async"):
             a = r["async"]
             lines.append(
-                f"- sim-async, trained on `{source}`: sustained real-time factor "
+                f"- `{source}` / `{kind}`: sustained real-time factor "
                 f"{a['sustained_rtf_median']:.2f}, frame -> chunk p50 {a['latency_ms_median']:.0f} "
                 f"ms, p90 {a['latency_ms_p90']:.0f} ms"
             )
@@ -322,7 +358,9 @@ def main() -> int:
         "--evals",
         nargs="+",
         default=["rig:sim-sync", "rig:sim-async", "rig:robot", "sim:sim-sync", "sim:robot"],
-        help="SOURCE:EVAL pairs to run (sources rig, sim; evals sim-sync, sim-async, robot)",
+        help="SOURCE:EVAL pairs to run (sources rig, sim; evals sim-sync, sim-async, robot, "
+        "the real-time ones optionally with -MODE, an execution mode: robot-rtc, "
+        "sim-async-inpaint, ...)",
     )
     args = ap.parse_args()
     args.demo = (args.demo or ROOT / "reports" / "demo" / args.task).resolve()
@@ -335,9 +373,13 @@ def main() -> int:
     t0 = time.monotonic()
     wanted: dict[str, list[str]] = {}
     for pair in args.evals:
-        source, kind = pair.split(":")
-        if source not in SOURCES or kind not in EVALS:
-            raise SystemExit(f"--evals {pair}: SOURCE in {SOURCES}, EVAL in {EVALS}")
+        source, _, kind = pair.partition(":")
+        if source not in SOURCES:
+            raise SystemExit(f"--evals {pair}: SOURCE in {SOURCES}")
+        try:
+            parse_kind(kind)
+        except ValueError as e:
+            raise SystemExit(f"--evals {pair}: {e}") from None
         wanted.setdefault(source, []).append(kind)
     # only the demonstrations an evaluated policy is trained on
     makers = {"rig": record, "sim": collect}

@@ -14,6 +14,31 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def test_script_arguments_name_what_is_wrong() -> None:
+    """demo.py --channels and rehearsal_compare.py --evals parse what their help says."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import demo
+        import rehearsal_compare as rc
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    assert demo.parse_channels("pencil, tip=pencil_tip,") == {
+        "pencil": "pencil",
+        "tip": "pencil_tip",
+    }
+    with pytest.raises(Exception, match="no channel"):
+        demo.parse_channels(" , ")
+    assert rc.parse_kind("robot") == ("robot", None)
+    assert rc.parse_kind("robot-rtc") == ("robot", "rtc")
+    assert rc.parse_kind("sim-async-inpaint") == ("sim-async", "inpaint")
+    assert rc.server_args("robot-rtc") == ["--prefix-mode", "rtc"]
+    assert rc.server_args("sim-async-inpaint") == rc.server_args("sim-sync") == []
+    with pytest.raises(ValueError, match="real-time"):
+        rc.parse_kind("sim-sync-rtc")
+    with pytest.raises(ValueError, match="robot-fast: EVAL in"):
+        rc.parse_kind("robot-fast")
+
+
 # About 4 min alone on 2 cores; a box with both cores busy can take three times that.
 @pytest.mark.timeout(1800)
 def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
@@ -55,7 +80,8 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         assert all(not Path(img).is_absolute() for p in picks.values() for img in p)
     else:
         assert backbone.startswith("- backbone: DINOv2 weights `"), backbone
-    for needle in ("## Success", "| seen | strict | 1 |", "| unseen | gendp_criterion | 1 |",
+    for needle in ("## Success", "| seen | strict | 1 |",
+                   "- semantic channels: `pencil` (pencil), `sharpener` (sharpener)", "| unseen | gendp_criterion | 1 |",
                    "Wilson 95%", "Where episodes stop", "| seen | released | 1 |",
                    "## Asynchronous evaluation (seen)", "| sync (same 1 seeds) | strict | 1 |",
                    "| async | strict | 1 |",
