@@ -294,13 +294,16 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
          (source, f"sim-async-{mode}" if (source, f"sim-async-{mode}") in rows else "sim-async"))
         for source in SOURCES for mode in ("latest", "ensemble", "rtc", "inpaint")
     ]  # fmt: skip
-    lines += ["| comparison | a | b | within each other's interval |", "| --- | --- | --- | --- |"]
+    lines += [
+        "| comparison | a | b | within each other's interval: strict | GenDP's criterion |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for name, a, b in pairs:
         if a in rows and b in rows:
-            ok = overlap(rows[a]["strict"], rows[b]["strict"])
+            ok = ["yes" if overlap(rows[a][c], rows[b][c]) else "no" for c in ("strict", "gendp")]
             lines.append(
                 f"| {name} | {'/'.join(a)} {pct(rows[a]['strict'])} | "
-                f"{'/'.join(b)} {pct(rows[b]['strict'])} | {'yes' if ok else 'no'} |"
+                f"{'/'.join(b)} {pct(rows[b]['strict'])} | {ok[0]} | {ok[1]} |"
             )
     lines += ["", "## The robot bridge's own figures", ""]
     for (source, kind), r in rows.items():
