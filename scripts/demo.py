@@ -192,12 +192,12 @@ def _cpu_has_bf16() -> bool:
 
 # ----------------------------------------------------------------------------- references
 def reference_picks(
-    task: str, width: int, height: int, out: Path, channels: dict[str, str] | None = None
+    task: str, width: int, height: int, out: Path, channels: dict[str, str]
 ) -> dict[str, Any]:
     """Render seed 0 of the task (train split), save the camera images and pick each
     reference channel's pixel from the simulator's part labels (the pixel deepest inside
-    the part in every camera that sees it: right by construction). ``channels`` (name ->
-    part or object) defaults to the task's ``reference_channels``.
+    the part in every camera that sees it: right by construction). ``channels``: name ->
+    part or object (``--channels``, by default the task's ``reference_channels``).
 
     Returns the picks JSON of ``gendp-fields make-references`` ({name: {image: [[x, y]]}},
     image paths relative to ``out``'s parent, where the demo runs it).
@@ -214,7 +214,7 @@ def reference_picks(
             env.part_table(),
             labels,
             [c.depth for c in obs.cameras],
-            channels or env.task.reference_channels,
+            channels,
         )
     except ValueError as e:
         raise SystemExit(f"[demo] {e}") from None
