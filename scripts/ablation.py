@@ -132,6 +132,21 @@ def oracle_references(demo_dir: Path, out: Path, task: str, timings: dict, env: 
     rgb_references(out, out, "oracle references", timings, env)
 
 
+def oracle_channels_match(demo_dir: Path, task: str) -> None:
+    """The oracle codes the task's reference channels (`gendp_sim.labels.oracle_lut`, the
+    same table `gendp-sim eval --oracle-images` uses); a demo run with other channels
+    (``demo.py --channels``) would be compared against labels of other parts."""
+    from gendp_sim.tasks import TASKS
+
+    picks = json.loads((demo_dir / "reference_picks.json").read_text())
+    default = TASKS[task].reference_channels
+    if list(picks) != list(default):
+        raise SystemExit(
+            f"oracle: {demo_dir} has channels {sorted(picks)}, the oracle codes the task's "
+            f"reference channels {sorted(default)}; run the oracle on a demo with those"
+        )
+
+
 def trained_steps(train_dir: Path) -> int | None:
     try:
         return int(json.loads((train_dir / "metrics.json").read_text())["step"])
@@ -260,6 +275,8 @@ def main() -> int:
     if args.report_only:
         write_report(out, args, saved_rows(out))
         return 0
+    if "oracle" in args.variants:
+        oracle_channels_match(args.demo, args.task)
     for variant in args.variants:
         timings: dict[str, float] = {}
         vdir = out / variant

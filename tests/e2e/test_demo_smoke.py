@@ -14,10 +14,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_script_arguments_name_what_is_wrong() -> None:
-    """demo.py --channels and rehearsal_compare.py --evals parse what their help says."""
+def test_script_arguments_name_what_is_wrong(tmp_path: Path) -> None:
+    """demo.py --channels and rehearsal_compare.py --evals parse what their help says;
+    ablation.py's oracle refuses a demo whose channels are not the ones it codes."""
     sys.path.insert(0, str(ROOT / "scripts"))
     try:
+        import ablation
         import demo
         import rehearsal_compare as rc
     finally:
@@ -37,6 +39,13 @@ def test_script_arguments_name_what_is_wrong() -> None:
         rc.parse_kind("sim-sync-rtc")
     with pytest.raises(ValueError, match="robot-fast: EVAL in"):
         rc.parse_kind("robot-fast")
+    picks = {"pencil": {}, "sharpener": {}}
+    (tmp_path / "reference_picks.json").write_text(json.dumps(picks))
+    ablation.oracle_channels_match(tmp_path, "insert_pencil")
+    picks["sharpener_hole"] = {}
+    (tmp_path / "reference_picks.json").write_text(json.dumps(picks))
+    with pytest.raises(SystemExit, match="sharpener_hole"):
+        ablation.oracle_channels_match(tmp_path, "insert_pencil")
 
 
 # About 4 min alone on 2 cores; a box with both cores busy can take three times that.
