@@ -135,16 +135,31 @@ def oracle_references(demo_dir: Path, out: Path, task: str, timings: dict, env: 
 def oracle_channels_match(demo_dir: Path, task: str) -> None:
     """The oracle codes the task's reference channels (`gendp_sim.labels.oracle_lut`, the
     same table `gendp-sim eval --oracle-images` uses); a demo run with other channels
-    (``demo.py --channels``) would be compared against labels of other parts."""
+    (``demo.py --channels``) would be compared against labels of other parts. The demo
+    writes its channels' parts to ``channels.json``; a run from before it only has the
+    names in ``reference_picks.json``, which is all that can be compared there."""
     from gendp_sim.tasks import TASKS
 
+    default = dict(TASKS[task].reference_channels)
+    mapping = demo_dir / "channels.json"
+    if mapping.exists():
+        channels = json.loads(mapping.read_text())
+        if channels != default:
+            raise SystemExit(
+                f"oracle: {demo_dir} has channels {channels} (name: part), the oracle codes "
+                f"the task's reference channels {default}; run the oracle on a demo with those"
+            )
+        return
     picks = json.loads((demo_dir / "reference_picks.json").read_text())
-    default = TASKS[task].reference_channels
-    if list(picks) != list(default):
+    if sorted(picks) != sorted(default):
         raise SystemExit(
             f"oracle: {demo_dir} has channels {sorted(picks)}, the oracle codes the task's "
             f"reference channels {sorted(default)}; run the oracle on a demo with those"
         )
+    demo.log(
+        f"oracle: {demo_dir} has no channels.json (a run from before it): its channel "
+        f"names match the task's, their parts are not recorded and taken to be the task's"
+    )
 
 
 def trained_steps(train_dir: Path) -> int | None:

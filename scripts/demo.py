@@ -469,6 +469,9 @@ def main() -> int:
         args.task, args.width, args.height, out / "reference_images", args.channels
     )
     (out / "reference_picks.json").write_text(json.dumps(picks, indent=2))
+    # the parts the channels name: the ablation's oracle codes the task's own
+    # (`scripts/ablation.py`), and a run with other parts must not be compared against it
+    (out / "channels.json").write_text(json.dumps(args.channels, indent=2))
     cmd = [str(BIN / "gendp-fields"), "make-references", "--backbone", backbone,
            "--images", *sorted({i for p in picks.values() for i in p}),
            "--points", "reference_picks.json", "--out", "references"]  # fmt: skip

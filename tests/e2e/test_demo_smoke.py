@@ -46,6 +46,16 @@ def test_script_arguments_name_what_is_wrong(tmp_path: Path) -> None:
     (tmp_path / "reference_picks.json").write_text(json.dumps(picks))
     with pytest.raises(SystemExit, match="sharpener_hole"):
         ablation.oracle_channels_match(tmp_path, "insert_pencil")
+    # a run that reuses the default names for other parts: its channels.json says so
+    (tmp_path / "channels.json").write_text(
+        json.dumps({"pencil": "pencil_tip", "sharpener": "sharpener_hole"})
+    )
+    with pytest.raises(SystemExit, match="pencil_tip"):
+        ablation.oracle_channels_match(tmp_path, "insert_pencil")
+    (tmp_path / "channels.json").write_text(
+        json.dumps({"sharpener": "sharpener", "pencil": "pencil"})
+    )
+    ablation.oracle_channels_match(tmp_path, "insert_pencil")
 
 
 # About 4 min alone on 2 cores; a box with both cores busy can take three times that.
@@ -86,6 +96,8 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         assert (ckpt / "backbone" / "descriptor.safetensors").is_file()
         picks = json.loads((out / "reference_picks.json").read_text())
         assert set(picks) == {"pencil", "sharpener"}
+        channels = json.loads((out / "channels.json").read_text())
+        assert channels == {"pencil": "pencil", "sharpener": "sharpener"}
         assert all(not Path(img).is_absolute() for p in picks.values() for img in p)
     else:
         assert backbone.startswith("- backbone: DINOv2 weights `"), backbone

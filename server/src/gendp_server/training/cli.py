@@ -10,10 +10,16 @@ torchrun --nproc-per-node 4 -m gendp_server.training.cli --dataset ... (docs/tra
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from gendp_server.policy.checkpoint import CheckpointError
+# Before torch loads its OpenMP runtime: its threads spin-wait by default, and with anything
+# else on the cores a training crawls (measured on 2 cores beside another training: under
+# 1000 steps in 64 CPU-minutes spinning, 1.5 steps/s passive). A value the user sets wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from gendp_server.policy.checkpoint import CheckpointError  # noqa: E402
 
 
 def _inspect(argv: list[str]) -> int:
