@@ -230,11 +230,15 @@ def write_report(out: Path, args: argparse.Namespace, rows: dict[str, dict]) -> 
         lo, hi = r["ci95"]
         return f"{r['successes']}/{r['n']} ({100 * r['rate']:.0f}%, {100 * lo:.0f}-{100 * hi:.0f}%)"
 
+    seed = args.seed
+    if seed is None:  # the demo's (TrainConfig's default when its config sets none)
+        seed = json.loads((args.demo / "train_config.yaml").read_text()).get("seed", 0)
     lines = [
         f"# Semantic-field ablation: {args.task}",
         "",
         f"Same demonstrations (`{os.path.relpath(args.demo / 'demos.zarr', ROOT)}`), preset "
-        f"and seed; **{args.steps} optimizer steps** each; evaluation synchronous, seeds "
+        f"and training seed ({seed}); "
+        f"**{args.steps} optimizer steps** each; evaluation synchronous, seeds "
         f"1000-{999 + args.eval_episodes} per split, n = {args.eval_episodes}. Rates with "
         "Wilson 95% intervals.",
         "",
@@ -246,6 +250,20 @@ def write_report(out: Path, args: argparse.Namespace, rows: dict[str, dict]) -> 
         cells = [format_rate(t[s]["success"]) for s in ("seen", "unseen")]
         cells += [format_rate(t[s]["gendp_criterion"]) for s in ("seen", "unseen")]
         lines.append(f"| {name} | {NOTES[name]} | " + " | ".join(cells) + " |")
+    # where the episodes stop: each milestone of the task's check, reached at any step
+    stages = next((list(r["tables"]["seen"].get("milestones", {})) for r in rows.values()), [])
+    if stages:
+        lines += ["", "Where episodes stop (episodes that reached each milestone, of "
+                  f"{args.eval_episodes}):", "",
+                  "| variant | split | " + " | ".join(stages) + " | strict |",
+                  "| --- | --- | " + " | ".join("---:" for _ in stages) + " | ---: |"]  # fmt: skip
+        for name, row in rows.items():
+            for split in ("seen", "unseen"):
+                t = row["tables"][split]
+                m = t.get("milestones", {})
+                cells = [str(m[k]["successes"]) if k in m else "-" for k in stages]
+                cells.append(str(t["success"]["successes"]))
+                lines.append(f"| {name} | {split} | " + " | ".join(cells) + " |")
     lines += ["", "How each row was made:", ""]
     for name, row in rows.items():
         lines.append(f"- `{name}`: {row['how']}")
@@ -258,7 +276,11 @@ def write_report(out: Path, args: argparse.Namespace, rows: dict[str, dict]) -> 
     (out / "ABLATION.md").write_text("\n".join(lines))
     (out / "ablation.json").write_text(
         json.dumps(
-            {"args": vars(args) | {"demo": str(args.demo), "out": str(args.out)}, "rows": rows},
+            {
+                "args": vars(args)
+                | {"demo": os.path.relpath(args.demo, ROOT), "out": os.path.relpath(out, ROOT)},
+                "rows": rows,
+            },
             indent=2,
             default=str,
         )
@@ -272,6 +294,8 @@ def main() -> int:
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--steps", type=int, required=True, help="optimizer steps per variant")
     ap.add_argument("--eval-episodes", type=int, default=20, help="per split")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="training seed of every trained row (default: the demo's)")  # fmt: skip
     ap.add_argument("--reuse-learned", action="store_true",
                     help="the demo's checkpoint and evaluation for `learned` (same steps)")  # fmt: skip
     ap.add_argument("--out", type=Path, default=None, help="default reports/ablation/TASK")
@@ -292,6 +316,8 @@ def main() -> int:
         return 0
     if "oracle" in args.variants:
         oracle_channels_match(args.demo, args.task)
+    if args.seed is not None and args.reuse_learned:
+        raise SystemExit("--seed with --reuse-learned: the demo's checkpoint has its own seed")
     for variant in args.variants:
         timings: dict[str, float] = {}
         vdir = out / variant
@@ -323,6 +349,8 @@ def main() -> int:
             oracle_references(args.demo, vdir, args.task, timings, env)
         cfg = variant_config(base, variant, args.demo, vdir)
         cfg["num_steps"] = args.steps
+        if args.seed is not None:
+            cfg["seed"] = args.seed
         (vdir / "train_config.yaml").write_text(json.dumps(cfg, indent=2))
         train_dir = vdir / "train"
         if trained_steps(train_dir) != args.steps:
