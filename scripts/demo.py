@@ -8,7 +8,8 @@
 2. train the ``learned`` descriptor backbone on the demonstrations' part labels
    (``gendp-fields train-backbone``; skipped when DINOv2 weights are available), and make
    reference descriptors in the first demo frame at pixels picked from the simulator's part
-   labels (``gendp-fields make-references``),
+   labels (``gendp-fields make-references``), each channel calibrated on the
+   demonstrations' labels (``gendp-fields calibrate-references``),
 3. train a small policy on semantic fields (``gendp-train``),
 4. start the policy server (``gendp-server serve``) on a loopback zenoh endpoint,
 5. evaluate closed loop through the sim bridge on seen and unseen instances
@@ -290,7 +291,11 @@ def checkpoint_matches(ckpt: Path, refs: Path) -> bool:
     if have != want:
         log(f"train: {ckpt} was trained with references {have}, this run's are {want}: "
             "retraining")  # fmt: skip
-    return have == want
+        return False
+    if (got.get("metadata") or {}).get("calibration") != ref.calibration:
+        log(f"train: {ckpt} was trained with another channel calibration: retraining")
+        return False
+    return True
 
 
 # ----------------------------------------------------------------------------- server
@@ -400,6 +405,13 @@ def main() -> int:
         "--backbone-steps", type=int, default=1500, help="learned backbone training steps"
     )
     ap.add_argument("--backbone-id", default="facebook/dinov2-small")
+    ap.add_argument(
+        "--calibrate",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="learned backbone: calibrate each channel on the train labels "
+        "(gendp-fields calibrate-references)",
+    )
     ap.add_argument("--num-points", type=int, default=512)
     ap.add_argument(
         "--channels",
@@ -478,6 +490,19 @@ def main() -> int:
     if model:
         cmd += ["--model", model]
     run(cmd, "references", timings, env, cwd=out)
+    if backbone == "learned" and args.calibrate:
+        # each channel mapped onto [0, 1] where it separates its part from the task's
+        # other parts, measured on the train demonstrations' labels
+        # (gendp_server.fields.calibration; docs/ablation-report/ for why)
+        from gendp_sim.labels import part_table
+
+        (out / "parts.json").write_text(json.dumps(part_table(args.task).to_dict(), indent=2))
+        run(
+            [str(BIN / "gendp-fields"), "calibrate-references", "--backbone", backbone,
+             "--model", model, "--references", "references", "--episodes", str(store),
+             "--channels", "channels.json", "--parts", "parts.json"],
+            "calibration", timings, env, cwd=out,
+        )  # fmt: skip
 
     # 3. training
     train_dir = out / "train"

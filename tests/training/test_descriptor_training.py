@@ -88,3 +88,46 @@ def test_trains_on_a_store_collected_with_labels(tmp_path: Path) -> None:
     assert meta["training"]["n_images"] == len(used.color)
     with pytest.raises(SystemExit, match="one of --frames"):
         fields_main(["train-backbone", "--out", str(tmp_path / "x")])
+
+    # calibrate-references on the same store: the constants come from its labels, the
+    # fields apply them (monotone: the calibrated channel is the raw one rescaled)
+    from gendp_server.fields.config import BackboneConfig, FieldsConfig
+    from gendp_server.fields.pipeline import FieldsPipeline
+    from gendp_server.fields.references import ReferenceDescriptors
+
+    parts = ReferenceDescriptors.load(student / "part_references")
+    pick = {"pencil": "pencil_tip", "sharpener": "sharpener_body"}
+    ReferenceDescriptors(
+        list(pick),
+        np.stack([parts.descriptors[parts.names.index(p)] for p in pick.values()]),
+        parts.descriptor_space,
+    ).save(tmp_path / "refs")
+    (tmp_path / "channels.json").write_text(
+        json.dumps({"pencil": "pencil", "sharpener": "sharpener"})
+    )
+    objects = {"pencil": ["pencil_body", "pencil_tip", "pencil_eraser"],
+               "sharpener": ["sharpener_body", "sharpener_hole"]}  # fmt: skip
+    (tmp_path / "parts.json").write_text(json.dumps({"objects": objects}))
+    assert fields_main(["calibrate-references", "--backbone", "learned", "--model", str(student),
+                        "--references", str(tmp_path / "refs"), "--episodes", str(store),
+                        "--channels", str(tmp_path / "channels.json"),
+                        "--parts", str(tmp_path / "parts.json"), "--frame-every", "5",
+                        "--out", str(tmp_path / "cal")]) == 0  # fmt: skip
+    calibrated = ReferenceDescriptors.load(tmp_path / "cal")
+    assert (tmp_path / "cal" / "calibration.png").is_file()
+    c = calibrated.calibration["channels"]
+    assert c["pencil"]["stats"]["own"] == objects["pencil"]
+    assert set(c["pencil"]["stats"]["against"]) <= set(objects["sharpener"])
+    assert calibrated.calibration["source"]["frames_sha256"]
+    lo, hi = calibrated.calibration_range()
+    cfg = FieldsConfig(backbone=BackboneConfig(kind="learned", model=str(student)), num_points=128)
+    obs = st.read_observation(info.index, 0)
+    raw = FieldsPipeline(cfg, ReferenceDescriptors.load(tmp_path / "refs")).compute([obs])[0]
+    out = FieldsPipeline(cfg, calibrated).compute([obs])[0]
+    assert np.allclose(out.points, raw.points)
+    want = np.clip((raw.semantic - lo) / (hi - lo), 0, 1)
+    assert np.allclose(out.semantic, want, atol=1e-5)
+    with pytest.raises(SystemExit, match="names no part"):
+        fields_main(["calibrate-references", "--backbone", "learned", "--model", str(student),
+                     "--references", str(tmp_path / "refs"), "--episodes", str(store),
+                     "--out", str(tmp_path / "cal2")])  # fmt: skip

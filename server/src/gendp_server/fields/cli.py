@@ -12,9 +12,11 @@
     gendp-fields train-backbone --episodes demos.zarr --eval-frames unseen.npz --out student/
     gendp-fields train-backbone ... --teacher dinov2 --model facebook/dinov2-small
     gendp-fields make-references --backbone learned --model student/ ...
+    gendp-fields calibrate-references --backbone learned --model student/ \\
+        --references refs/ --episodes demos.zarr --channels channels.json --parts parts.json
 
-``train.npz`` comes from ``gendp-sim labelled-frames`` (colour, depth, part labels); the
-episode store holds no label images, so ``--episodes`` is not a source of training data.
+``train.npz`` comes from ``gendp-sim labelled-frames`` (colour, depth, part labels);
+``--episodes`` takes a store collected with ``gendp-sim collect --labels``.
 
 ``picks.json``: ``{"NAME": {"IMAGE": [[x, y], ...], ...}, ...}`` where IMAGE is an index
 into ``--images``, the path given there, or its file name.
@@ -221,7 +223,9 @@ def channel_maps(pipe, images: np.ndarray) -> np.ndarray:
     feats = torch.nn.functional.interpolate(feats, size=(H, W), mode="bilinear")
     flat = feats.permute(0, 2, 3, 1).reshape(V, H * W, -1)
     refs = torch.from_numpy(pipe.references.descriptors.copy())
-    return semantic_fields(flat, refs).reshape(V, H, W, -1).numpy()
+    rng = pipe.references.calibration_range()
+    cal = None if rng is None else tuple(torch.from_numpy(a) for a in rng)
+    return semantic_fields(flat, refs, cal).reshape(V, H, W, -1).numpy()
 
 
 def cmd_pictures(args: argparse.Namespace) -> int:
@@ -357,6 +361,55 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate_references(args: argparse.Namespace) -> int:
+    from gendp_server.fields import calibration as cal
+    from gendp_server.training.descriptors import LabelledFrames
+
+    cfg = load_config(args.config)
+    bb_cfg = _backbone_config(args, cfg.backbone)
+    backbone = load_backbone(bb_cfg, args.device)
+    refs = ReferenceDescriptors.load(
+        args.references, backbone.descriptor_space, backbone.feature_dim
+    )
+    channels = json.loads(Path(args.channels).read_text()) if args.channels else {}
+    channels = {n: channels.get(n, n) for n in refs.names}
+    parts = json.loads(Path(args.parts).read_text()) if args.parts else {}
+    frames = LabelledFrames.from_store(args.episodes, args.frame_every, args.max_images)
+    part_names = list(parts.get("names") or frames.part_names)
+    if not part_names:
+        raise SystemExit(
+            f"calibrate-references: {args.episodes} names no part labels; give --parts"
+        )
+    if frames.split and frames.split != "train":
+        raise SystemExit(
+            f"calibrate-references: {args.episodes} is the {frames.split!r} split; calibrate "
+            "on train-split frames only (the unseen split is for measuring)"
+        )
+    print(f"calibrate-references: {len(frames.color)} labelled images from {args.episodes}")
+    values = cal.channel_values(backbone, refs, frames.color, cfg.feature_sampling)
+    try:
+        fitted = cal.fit(
+            values, frames.labels, part_names, channels, parts.get("objects"), args.quantile
+        )
+    except ValueError as e:
+        raise SystemExit(f"calibrate-references: {e}") from None
+    refs.calibration = cal.to_json(
+        fitted, {"episodes": str(args.episodes), "frames_sha256": frames.sha256,
+                 "images": int(len(frames.color)), "channels": channels},
+    )  # fmt: skip
+    out = refs.save(args.out or args.references)
+    cal.plot(out / "calibration.png", values, frames.labels, part_names, fitted)
+    for name, c in fitted.items():
+        against = ", ".join(f"{p} {s['median']:.3f}" for p, s in c.stats.get("against", {}).items())
+        note = f" ({c.stats['identity']})" if "identity" in c.stats else ""
+        print(
+            f"  {name}: lo {c.lo:.3f} -> 0, hi {c.hi:.3f} -> 1{note}; medians: own "
+            f"{c.stats['own_median']:.3f}, {against}"
+        )
+    print(f"wrote calibrated references to {out} (picture {out / 'calibration.png'})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gendp-fields", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -379,6 +432,23 @@ def build_parser() -> argparse.ArgumentParser:
     mr.add_argument("--click", action="append", metavar="NAME", help="pick NAME by clicking")
     mr.add_argument("--out", required=True, help="output directory")
     mr.set_defaults(func=cmd_make_references)
+
+    cr = sub.add_parser(
+        "calibrate-references",
+        help="map each channel onto [0, 1] where it separates its part (train-split labels)",
+    )
+    backbone_args(cr)
+    cr.add_argument("--references", required=True, help="reference directory to calibrate")
+    cr.add_argument("--episodes", required=True,
+                    help="train-split store collected with `gendp-sim collect --labels`")  # fmt: skip
+    cr.add_argument("--channels", help="JSON {channel: part or object} (default: the names)")
+    cr.add_argument("--parts", help="JSON {names: [...], objects: {object: [parts]}}")
+    cr.add_argument("--frame-every", type=int, default=10)
+    cr.add_argument("--max-images", type=int, default=160)
+    cr.add_argument("--quantile", type=float, default=0.9,
+                    help="lo: this quantile of the channel on the strongest other part")  # fmt: skip
+    cr.add_argument("--out", help="output directory (default: in place)")
+    cr.set_defaults(func=cmd_calibrate_references)
 
     pc = sub.add_parser("pictures", help="PNG + PLY of the semantic fields of one observation")
     backbone_args(pc)

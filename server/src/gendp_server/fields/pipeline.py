@@ -168,6 +168,10 @@ class FieldsPipeline:
             if references is None
             else torch.from_numpy(references.descriptors.copy()).to(self.device)
         )
+        rng = None if references is None else references.calibration_range()
+        self._calibration = (
+            None if rng is None else tuple(torch.from_numpy(a).to(self.device) for a in rng)
+        )
         cfg = self.config
         lo, hi = cfg.workspace.bounds()
         self._lo = np.asarray(lo, dtype=np.float32)
@@ -481,7 +485,7 @@ class FieldsPipeline:
 
         t0 = time.perf_counter()
         if self._refs is not None:
-            sem = semantic_fields(descriptors, self._refs).cpu().numpy()
+            sem = semantic_fields(descriptors, self._refs, self._calibration).cpu().numpy()
         else:
             sem = np.zeros((B, cfg.num_points, 0), dtype=np.float32)
         timings["semantic"] = _ms(t0)

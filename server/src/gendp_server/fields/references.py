@@ -52,6 +52,9 @@ class ReferenceDescriptors:
     descriptor_space: str
     backbone_model: str = ""
     sources: dict[str, list[ReferenceSource]] = field(default_factory=dict)
+    calibration: dict[str, Any] | None = None
+    """Per-channel ``lo``/``hi`` measured on labelled train frames
+    (:mod:`gendp_server.fields.calibration`); None: the clamped cosine as it is."""
 
     def __post_init__(self) -> None:
         self.descriptors = np.ascontiguousarray(self.descriptors, dtype=np.float32)
@@ -65,6 +68,23 @@ class ReferenceDescriptors:
             raise ValueError(f"names: duplicates in {self.names}")
         if not np.isfinite(self.descriptors).all():
             raise ValueError("descriptors: contain NaN or infinite values")
+        if self.calibration:
+            from gendp_server.fields.calibration import from_json
+
+            from_json(self.calibration, self.names)  # raises on a bad or partial table
+        else:
+            self.calibration = None
+
+    def calibration_range(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi) float32 (M,) of the calibrated channels, or None (uncalibrated)."""
+        if not self.calibration:
+            return None
+        from gendp_server.fields.calibration import from_json
+
+        chans = from_json(self.calibration, self.names)
+        lo = np.array([chans[n].lo for n in self.names], dtype=np.float32)
+        hi = np.array([chans[n].hi for n in self.names], dtype=np.float32)
+        return lo, hi
 
     @property
     def feature_dim(self) -> int:
@@ -101,6 +121,7 @@ class ReferenceDescriptors:
                 ]
                 for n, srcs in self.sources.items()
             },
+            **({"calibration": self.calibration} if self.calibration else {}),
         }
 
     def content_sha256(self) -> str:
@@ -109,6 +130,11 @@ class ReferenceDescriptors:
         h.update(json.dumps([self.names, self.descriptor_space]).encode())
         h.update(str(self.descriptors.shape).encode())
         h.update(self.descriptors.tobytes())
+        rng = self.calibration_range()
+        if rng is not None:  # uncalibrated references keep the hash they always had
+            h.update(b"calibration")
+            h.update(rng[0].tobytes())
+            h.update(rng[1].tobytes())
         return h.hexdigest()
 
     def save(self, directory: str | Path) -> Path:
@@ -176,6 +202,7 @@ class ReferenceDescriptors:
             descriptor_space=meta["descriptor_space"],
             backbone_model=meta.get("backbone_model", ""),
             sources=sources,
+            calibration=meta.get("calibration"),
         )
 
     def to_dict(self) -> dict[str, Any]:
