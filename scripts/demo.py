@@ -490,20 +490,6 @@ def main() -> int:
     if model:
         cmd += ["--model", model]
     run(cmd, "references", timings, env, cwd=out)
-    if backbone == "learned" and args.calibrate:
-        # each channel mapped onto [0, 1] where it separates its part from the task's
-        # other parts, measured on the train demonstrations' labels
-        # (gendp_server.fields.calibration; docs/ablation-report/ for why)
-        from gendp_sim.labels import part_table
-
-        (out / "parts.json").write_text(json.dumps(part_table(args.task).to_dict(), indent=2))
-        run(
-            [str(BIN / "gendp-fields"), "calibrate-references", "--backbone", backbone,
-             "--model", model, "--references", "references", "--episodes", str(store),
-             "--channels", "channels.json", "--parts", "parts.json"],
-            "calibration", timings, env, cwd=out,
-        )  # fmt: skip
-
     # 3. training
     train_dir = out / "train"
     cfg: dict[str, Any] = {
@@ -533,6 +519,22 @@ def main() -> int:
                    mixed_precision="bf16" if _cpu_has_bf16() else "auto",
                    optim={"lr": 1.0e-3, "warmup_steps": 200})  # fmt: skip
     (out / "train_config.yaml").write_text(json.dumps(cfg, indent=2))
+    if backbone == "learned" and args.calibrate:
+        # each channel mapped onto [0, 1] where it separates its part from the task's
+        # other parts, measured on the train demonstrations' labels with the training's
+        # fields settings
+        # (gendp_server.fields.calibration; docs/ablation-report/ for why)
+        from gendp_sim.labels import part_table
+
+        (out / "parts.json").write_text(json.dumps(part_table(args.task).to_dict(), indent=2))
+        run(
+            [str(BIN / "gendp-fields"), "calibrate-references", "--backbone", backbone,
+             "--model", model, "--references", "references", "--episodes", str(store),
+             "--channels", "channels.json", "--parts", "parts.json",
+             "--config", "train_config.yaml"],
+            "calibration", timings, env, cwd=out,
+        )  # fmt: skip
+
     help_text = subprocess.run(
         [str(BIN / "gendp-train"), "--help"], capture_output=True, text=True, check=False
     ).stdout

@@ -72,33 +72,6 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
     return float(u / (n_pos * n_neg))
 
 
-def point_labels(
-    points: np.ndarray, cameras: list, labels: list[np.ndarray], tol_m: float
-) -> np.ndarray:
-    """Label (N,) int of each world point (N, 3): the label image's pixel where the point
-    projects (rounded, like the fusion) in the view whose depth agrees best; -1 where no
-    view's depth is within ``tol_m``."""
-    best_err = np.full(len(points), np.inf)
-    out = np.full(len(points), -1, dtype=np.int64)
-    for cam, lab in zip(cameras, labels):
-        T = np.linalg.inv(cam.T_world_camera)
-        pc = points @ T[:3, :3].T + T[:3, 3]
-        z = pc[:, 2]
-        safe = np.where(z > 1e-6, z, 1e-6)
-        u = np.round(cam.K[0, 0] * pc[:, 0] / safe + cam.K[0, 2]).astype(np.int64)
-        v = np.round(cam.K[1, 1] * pc[:, 1] / safe + cam.K[1, 2]).astype(np.int64)
-        H, W = lab.shape
-        inside = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        depth = cam.depth_m()
-        err = np.full(len(points), np.inf)
-        observed = depth[v[inside], u[inside]]
-        err[inside] = np.where(observed > 0, np.abs(observed - z[inside]), np.inf)
-        better = (err < best_err) & (err <= tol_m)
-        out[better] = lab[v[better], u[better]]
-        best_err = np.minimum(best_err, np.where(better, err, np.inf))
-    return out
-
-
 def make_label_references(args, backbone, channels: dict[str, str], out: Path):
     from gendp_server.fields.reference_maker import make_references
     from gendp_sim.env import SimEnv
@@ -245,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
     from gendp_server.fields.backbones import load_backbone
+    from gendp_server.fields.calibration import point_labels
     from gendp_server.fields.cli import load_config
     from gendp_server.fields.config import BackboneConfig
     from gendp_server.fields.pipeline import FieldsPipeline

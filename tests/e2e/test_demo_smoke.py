@@ -99,6 +99,11 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         channels = json.loads((out / "channels.json").read_text())
         assert channels == {"pencil": "pencil", "sharpener": "sharpener"}
         assert all(not Path(img).is_absolute() for p in picks.values() for img in p)
+        # each channel calibrated on the run's own labelled demonstrations, and the
+        # checkpoint carries the constants it was trained with
+        meta = json.loads((ckpt / "config.json").read_text())["references"]["metadata"]
+        assert set(meta["calibration"]["channels"]) == {"pencil", "sharpener"}
+        assert (out / "references" / "calibration.png").is_file()
     else:
         assert backbone.startswith("- backbone: DINOv2 weights `"), backbone
     for needle in ("## Success", "| seen | strict | 1 |",

@@ -27,7 +27,7 @@ def test_fit_maps_the_strongest_other_part_to_0_and_the_part_to_1() -> None:
     values, labels = _pixels(np.random.default_rng(0))
     (c,) = cal.fit(values, labels, PARTS, {"mug_handle": "mug_handle"}, OBJECTS).values()
     body = values[labels == 3, 0]
-    assert c.lo == pytest.approx(np.quantile(body, 0.9))  # the body, not the table
+    assert c.lo == pytest.approx(np.median(body))  # the body, not the table (0.99)
     assert c.hi == pytest.approx(np.median(values[labels == 4, 0]))
     assert set(c.stats["against"]) == {"mug_body", "tree_pole", "tree_branch"}
     # descriptors along one axis scaled so that their cosine with the reference is the value

@@ -9,13 +9,19 @@ monotonically onto [0, 1] where it separates:
 
     value = clamp((cosine - lo) / (hi - lo), 0, 1)
 
-``hi`` is the median of the channel on its own part's pixels and ``lo`` the largest
-``quantile`` (0.9 by default) of it over the pixels of any *other* part of the task's
-objects (the table, the robot and the background are not among them: the demo drops the
-table and removes the arm). Both come from the part labels of train-split frames (an
-episode store collected with ``--labels``): training data only, like the backbone's
-weights; the policy never sees a label. A monotone map keeps each channel's ranking
-(its AUC, up to ties at the clamp); what changes is the contrast the policy reads.
+``hi`` is the median of the channel on its own part's points and ``lo`` the largest
+``quantile`` (the median by default) of it over the points of any *other* part of the
+task's objects: the typical value of the part most like it goes to 0, its own typical
+value to 1. (On hang_mug's train frames the 0.9 quantile of the mug body lies within
+0.004 of the handle's median, which would make the channel a hard threshold inside the
+noise; the medians keep it graded.) The table, the robot and the background are not
+among the other parts: the demo drops the table and removes the arm. Both constants are
+measured on the fields as the policy gets them (the training config's fused scene
+points, each labelled by projecting it into the cameras' part labels) on train-split
+frames of an episode store collected with ``--labels``: training data only, like the
+backbone's weights; the policy never sees a label. A monotone map keeps each channel's
+ranking (its AUC, up to ties at the clamp); what changes is the contrast the policy
+reads.
 
 The constants live in the references (``references.json``'s ``calibration``), so the
 checkpoint trained on calibrated channels is served with the same ones (they are part
@@ -32,7 +38,7 @@ import numpy as np
 
 COMMON_PARTS = ("background", "table", "robot")
 """Label names that are never a channel's negatives (see the module docstring)."""
-DEFAULT_QUANTILE = 0.9
+DEFAULT_QUANTILE = 0.5
 MIN_SPAN = 1e-3
 """A channel whose ``hi - lo`` is below this is left uncalibrated (identity)."""
 
@@ -139,34 +145,79 @@ def from_json(d: dict[str, Any] | None, names: Sequence[str]) -> dict[str, Chann
     return out
 
 
-def channel_values(
-    backbone: Any,
-    references: Any,
-    color: np.ndarray,
-    feature_sampling: str = "gendp",
-    batch: int = 8,
+def point_labels(
+    points: np.ndarray, cameras: Sequence[Any], labels: Sequence[np.ndarray], tol_m: float
 ) -> np.ndarray:
-    """(N, H, W, M) clamped cosines of N (H, W, 3) uint8 images with every reference,
-    sampled at every pixel the way the fusion samples features."""
-    from gendp_server.fields.reference_maker import image_features, similarity_maps
+    """Label (N,) int of each world point (N, 3): the label image's pixel where the point
+    projects (rounded, like the fusion) in the view whose depth agrees best; -1 where no
+    view's depth is within ``tol_m``. ``cameras``: the observation's (``K``,
+    ``T_world_camera``, ``depth_m()``), ``labels``: one (H, W) image per camera."""
+    best_err = np.full(len(points), np.inf)
+    out = np.full(len(points), -1, dtype=np.int64)
+    for cam, lab in zip(cameras, labels):
+        T = np.linalg.inv(cam.T_world_camera)
+        pc = points @ T[:3, :3].T + T[:3, 3]
+        z = pc[:, 2]
+        safe = np.where(z > 1e-6, z, 1e-6)
+        u = np.round(cam.K[0, 0] * pc[:, 0] / safe + cam.K[0, 2]).astype(np.int64)
+        v = np.round(cam.K[1, 1] * pc[:, 1] / safe + cam.K[1, 2]).astype(np.int64)
+        H, W = lab.shape
+        inside = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        depth = cam.depth_m()
+        err = np.full(len(points), np.inf)
+        observed = depth[v[inside], u[inside]]
+        err[inside] = np.where(observed > 0, np.abs(observed - z[inside]), np.inf)
+        better = (err < best_err) & (err <= tol_m)
+        out[better] = lab[v[better], u[better]]
+        best_err = np.minimum(best_err, np.where(better, err, np.inf))
+    return out
 
-    out = []
-    for i in range(0, len(color), batch):
-        imgs = list(color[i : i + batch])
-        feats = image_features(backbone, imgs)
-        out.append(
-            np.stack(
-                [
-                    similarity_maps(
-                        feats, ref, imgs[0].shape[:2], backbone.sampling_prescale,
-                        feature_sampling,  # type: ignore[arg-type]
-                    )
-                    for ref in references.descriptors
-                ],
-                axis=-1,
-            )
-        )  # fmt: skip
-    return np.concatenate(out)
+
+def field_values(
+    pipeline: Any,
+    store: Any,
+    every: int = 10,
+    max_frames: int = 200,
+    tol_m: float = 0.01,
+    batch: int = 8,
+    progress: bool = True,
+) -> tuple[np.ndarray, np.ndarray, list[str], str]:
+    """The fields as the policy sees them on a labelled store's frames, each scene point
+    labelled by projecting it into the label images (:func:`point_labels`).
+
+    ``pipeline``: a FieldsPipeline with the (uncalibrated) references; ``store`` an
+    EpisodeStore collected with ``--labels``. Every ``every``-th frame of every labelled
+    episode, thinned evenly to ``max_frames``. Returns values (N, M), labels (N,), the
+    part names and a sha256 naming the episodes and frames taken."""
+    import hashlib
+
+    from tqdm import tqdm
+
+    infos = [i for i in store.episodes() if store.has_labels(i.index)]
+    if not infos:
+        raise ValueError("no episode has part labels (collect with `gendp-sim collect --labels`)")
+    names = [str(n) for n in infos[0].meta.get("part_labels", [])]
+    picks = [(i, t) for i in infos for t in range(0, i.length, max(1, every))]
+    if len(picks) > max_frames:
+        keep = np.unique(np.linspace(0, len(picks) - 1, max_frames).round().astype(int))
+        picks = [picks[k] for k in keep]
+    digest = hashlib.sha256()
+    values, labels = [], []
+    bar = tqdm(total=len(picks), desc="calibrate", unit="frame", disable=not progress)
+    for b in range(0, len(picks), batch):
+        chunk = picks[b : b + batch]
+        obs = [store.read_observation(info.index, t) for info, t in chunk]
+        for (info, t), o, out in zip(chunk, obs, pipeline.compute(obs)):
+            digest.update(f"{info.episode_id}:{t};".encode())
+            n = out.n_scene_points
+            lab_imgs = [store.read_labels(info.index, c.name, t, t + 1)[0] for c in o.cameras]
+            lab = point_labels(out.points[:n].astype(np.float64), o.cameras, lab_imgs, tol_m)
+            keep = lab >= 0
+            values.append(out.semantic[:n][keep])
+            labels.append(lab[keep])
+        bar.update(len(chunk))
+    bar.close()
+    return np.concatenate(values), np.concatenate(labels), names, digest.hexdigest()
 
 
 def fit(

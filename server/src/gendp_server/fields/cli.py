@@ -362,43 +362,48 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate_references(args: argparse.Namespace) -> int:
+    from gendp_protocols.episodes import EpisodeStore
+
     from gendp_server.fields import calibration as cal
-    from gendp_server.training.descriptors import LabelledFrames
+    from gendp_server.fields.pipeline import FieldsPipeline
 
     cfg = load_config(args.config)
-    bb_cfg = _backbone_config(args, cfg.backbone)
-    backbone = load_backbone(bb_cfg, args.device)
-    refs = ReferenceDescriptors.load(
-        args.references, backbone.descriptor_space, backbone.feature_dim
-    )
+    cfg = cfg.model_copy(update={"backbone": _backbone_config(args, cfg.backbone)})
+    refs = ReferenceDescriptors.load(args.references)
+    if refs.calibration:
+        raise SystemExit(
+            f"calibrate-references: {args.references} is calibrated already; calibrate the "
+            "references make-references wrote"
+        )
+    pipe = FieldsPipeline(cfg, refs, device=args.device)  # refuses another descriptor space
     channels = json.loads(Path(args.channels).read_text()) if args.channels else {}
     channels = {n: channels.get(n, n) for n in refs.names}
     parts = json.loads(Path(args.parts).read_text()) if args.parts else {}
-    frames = LabelledFrames.from_store(args.episodes, args.frame_every, args.max_images)
-    part_names = list(parts.get("names") or frames.part_names)
-    if not part_names:
+    store = EpisodeStore(args.episodes, mode="r")
+    splits = {str(i.meta.get("split", "")) for i in store.episodes()} - {""}
+    if splits - {"train"}:
         raise SystemExit(
-            f"calibrate-references: {args.episodes} names no part labels; give --parts"
+            f"calibrate-references: {args.episodes} holds the {sorted(splits)} split(s); "
+            "calibrate on train-split episodes only (the unseen split is for measuring)"
         )
-    if frames.split and frames.split != "train":
-        raise SystemExit(
-            f"calibrate-references: {args.episodes} is the {frames.split!r} split; calibrate "
-            "on train-split frames only (the unseen split is for measuring)"
-        )
-    print(f"calibrate-references: {len(frames.color)} labelled images from {args.episodes}")
-    values = cal.channel_values(backbone, refs, frames.color, cfg.feature_sampling)
     try:
-        fitted = cal.fit(
-            values, frames.labels, part_names, channels, parts.get("objects"), args.quantile
+        values, labels, names, sha = cal.field_values(
+            pipe, store, args.frame_every, args.max_frames, args.label_tol_m
         )
+        part_names = list(parts.get("names") or names)
+        if not part_names:
+            raise ValueError(f"{args.episodes} names no part labels; give --parts")
+        fitted = cal.fit(values, labels, part_names, channels, parts.get("objects"), args.quantile)
     except ValueError as e:
         raise SystemExit(f"calibrate-references: {e}") from None
+    print(f"calibrate-references: {len(values)} labelled field points from {args.episodes}")
     refs.calibration = cal.to_json(
-        fitted, {"episodes": str(args.episodes), "frames_sha256": frames.sha256,
-                 "images": int(len(frames.color)), "channels": channels},
+        fitted, {"episodes": str(args.episodes), "frames_sha256": sha,
+                 "points": int(len(values)), "channels": channels,
+                 "fields_cache_key": pipe.cache_key()},
     )  # fmt: skip
     out = refs.save(args.out or args.references)
-    cal.plot(out / "calibration.png", values, frames.labels, part_names, fitted)
+    cal.plot(out / "calibration.png", values, labels, part_names, fitted)
     for name, c in fitted.items():
         against = ", ".join(f"{p} {s['median']:.3f}" for p, s in c.stats.get("against", {}).items())
         note = f" ({c.stats['identity']})" if "identity" in c.stats else ""
@@ -444,8 +449,10 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument("--channels", help="JSON {channel: part or object} (default: the names)")
     cr.add_argument("--parts", help="JSON {names: [...], objects: {object: [parts]}}")
     cr.add_argument("--frame-every", type=int, default=10)
-    cr.add_argument("--max-images", type=int, default=160)
-    cr.add_argument("--quantile", type=float, default=0.9,
+    cr.add_argument("--max-frames", type=int, default=200)
+    cr.add_argument("--label-tol-m", type=float, default=0.01,
+                    help="a point takes the label of the view whose depth agrees within this")  # fmt: skip
+    cr.add_argument("--quantile", type=float, default=0.5,
                     help="lo: this quantile of the channel on the strongest other part")  # fmt: skip
     cr.add_argument("--out", help="output directory (default: in place)")
     cr.set_defaults(func=cmd_calibrate_references)

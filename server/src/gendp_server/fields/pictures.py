@@ -79,7 +79,7 @@ def render_png(
             cax = fig.add_subplot(grid[r, -1])
             fig.colorbar(
                 matplotlib.cm.ScalarMappable(norm=norm, cmap=CHANNEL_CMAP), cax=cax
-            ).set_label(f"{name}: cosine, clamped", fontsize=7)
+            ).set_label(f"{name} (0-1)", fontsize=7)
             cax.tick_params(labelsize=6)
     fig.suptitle((title + "  " if title else "") + "(red-edged crosses: gripper model points)",
                  fontsize=9)  # fmt: skip
@@ -127,7 +127,7 @@ def render_overlay(
             ax.set_xticks([])
             ax.set_yticks([])
     if mappable is not None:
-        fig.colorbar(mappable, ax=axes, fraction=0.02, pad=0.01).set_label("cosine, clamped")
+        fig.colorbar(mappable, ax=axes, fraction=0.02, pad=0.01).set_label("semantic channel (0-1)")
     if title:
         fig.suptitle(title, fontsize=10)
     path = Path(path)
