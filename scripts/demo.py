@@ -8,8 +8,8 @@
 2. train the ``learned`` descriptor backbone on the demonstrations' part labels
    (``gendp-fields train-backbone``; skipped when DINOv2 weights are available), and make
    reference descriptors in the first demo frame at pixels picked from the simulator's part
-   labels (``gendp-fields make-references``), each channel calibrated on the
-   demonstrations' labels (``gendp-fields calibrate-references``),
+   labels (``gendp-fields make-references``); with ``--calibrate`` each channel is then
+   calibrated on the demonstrations' labels (``gendp-fields calibrate-references``),
 3. train a small policy on semantic fields (``gendp-train``),
 4. start the policy server (``gendp-server serve``) on a loopback zenoh endpoint,
 5. evaluate closed loop through the sim bridge on seen and unseen instances
@@ -407,10 +407,10 @@ def main() -> int:
     ap.add_argument("--backbone-id", default="facebook/dinov2-small")
     ap.add_argument(
         "--calibrate",
-        action=argparse.BooleanOptionalAction,
-        default=True,
+        action="store_true",
         help="learned backbone: calibrate each channel on the train labels "
-        "(gendp-fields calibrate-references)",
+        "(gendp-fields calibrate-references; measured in docs/ablation-report/: on hang_mug "
+        "seen success up, unseen not, so it is not the default)",
     )
     ap.add_argument("--num-points", type=int, default=512)
     ap.add_argument(
@@ -652,7 +652,14 @@ def write_report(
         f"# GenDP demo: {args.task}",
         "",
         f"- backbone: {backbone_note}",
-        "- semantic channels: " + ", ".join(f"`{k}` ({v})" for k, v in args.channels.items()),
+        "- semantic channels: "
+        + ", ".join(f"`{k}` ({v})" for k, v in args.channels.items())
+        + (
+            "; each calibrated on the demonstrations' part labels "
+            "([references/calibration.png](references/calibration.png))"
+            if args.calibrate and (out / "references" / "calibration.png").exists()
+            else ""
+        ),
         f"- demonstrations: {args.episodes} (train instances), images {args.width}x{args.height}, "
         f"K = {args.num_points} points, preset `{args.preset}`",
         f"- total wall time: {total / 60:.1f} min on {os.cpu_count()} CPU cores",

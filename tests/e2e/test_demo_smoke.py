@@ -67,7 +67,7 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         "--episodes", "2", "--eval-episodes", "1", "--train-steps", "6",
         "--train-minutes", "2", "--width", "160", "--height", "120",
         "--num-points", "128", "--gripper-points", "16", "--workers", "1",
-        "--async-episodes", "1", "--backbone-steps", "30", "--out", str(out),
+        "--async-episodes", "1", "--backbone-steps", "30", "--calibrate", "--out", str(out),
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1700)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]

@@ -111,7 +111,7 @@ def fit_channel(
     stats = {
         "own": [part_names[i] for i in own],
         "own_median": hi,
-        "own_pixels": int(own_mask.sum()),
+        "own_points": int(own_mask.sum()),
         "against": per_part,
         "quantile": quantile,
     }
