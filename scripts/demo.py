@@ -490,6 +490,7 @@ def main() -> int:
     if model:
         cmd += ["--model", model]
     run(cmd, "references", timings, env, cwd=out)
+
     # 3. training
     train_dir = out / "train"
     cfg: dict[str, Any] = {

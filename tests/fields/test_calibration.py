@@ -57,7 +57,7 @@ def test_unknown_parts_name_what_is_wrong() -> None:
     values, labels = _pixels(np.random.default_rng(2))
     with pytest.raises(ValueError, match="'pencil_tip' names no part"):
         cal.fit(values, labels, PARTS, {"tip": "pencil_tip"}, OBJECTS)
-    with pytest.raises(ValueError, match="no pixel of"):
+    with pytest.raises(ValueError, match="no point of"):
         cal.fit(values, np.full_like(labels, 3), PARTS, {"h": "mug_handle"}, OBJECTS)
 
 

@@ -127,6 +127,9 @@ def test_trains_on_a_store_collected_with_labels(tmp_path: Path) -> None:
     assert np.allclose(out.points, raw.points)
     want = np.clip((raw.semantic - lo) / (hi - lo), 0, 1)
     assert np.allclose(out.semantic, want, atol=1e-5)
+    with pytest.raises(SystemExit, match="calibrated already"):
+        fields_main(["calibrate-references", "--backbone", "learned", "--model", str(student),
+                     "--references", str(tmp_path / "cal"), "--episodes", str(store)])  # fmt: skip
     with pytest.raises(SystemExit, match="names no part"):
         fields_main(["calibrate-references", "--backbone", "learned", "--model", str(student),
                      "--references", str(tmp_path / "refs"), "--episodes", str(store),

@@ -51,13 +51,6 @@ class ChannelCalibration:
     hi: float
     stats: dict[str, Any]
 
-    @property
-    def is_identity(self) -> bool:
-        return self.lo == 0.0 and self.hi == 1.0
-
-
-IDENTITY = ChannelCalibration(0.0, 1.0, {})
-
 
 def resolve_parts(
     part_names: Sequence[str], objects: dict[str, Sequence[str]], target: str
@@ -89,12 +82,12 @@ def fit_channel(
     part_names: Sequence[str],
     quantile: float = DEFAULT_QUANTILE,
 ) -> ChannelCalibration:
-    """One channel's ``lo``/``hi`` from its pixel values and their part labels (1-D)."""
+    """One channel's ``lo``/``hi`` from its values on labelled points (both 1-D)."""
     own = tuple(own)
     own_mask = np.isin(labels, own)
     if not own_mask.any():
         raise ValueError(
-            f"calibration: no pixel of {[part_names[i] for i in own]} in the labelled frames"
+            f"calibration: no point of {[part_names[i] for i in own]} in the labelled frames"
         )
     hi = float(np.median(values[own_mask]))
     per_part: dict[str, dict[str, float]] = {}
