@@ -8,8 +8,9 @@
 2. train the ``learned`` descriptor backbone on the demonstrations' part labels
    (``gendp-fields train-backbone``; skipped when DINOv2 weights are available), and make
    reference descriptors in the first demo frame at pixels picked from the simulator's part
-   labels (``gendp-fields make-references``); with ``--calibrate`` each channel is then
-   calibrated on the demonstrations' labels (``gendp-fields calibrate-references``),
+   labels (``gendp-fields make-references``), then each channel calibrated on the
+   demonstrations' labels (``gendp-fields calibrate-references``; ``--no-calibrate``
+   skips it),
 3. train a small policy on semantic fields (``gendp-train``),
 4. start the policy server (``gendp-server serve``) on a loopback zenoh endpoint,
 5. evaluate closed loop through the sim bridge on seen and unseen instances
@@ -407,10 +408,12 @@ def main() -> int:
     ap.add_argument("--backbone-id", default="facebook/dinov2-small")
     ap.add_argument(
         "--calibrate",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="learned backbone: calibrate each channel on the train labels "
-        "(gendp-fields calibrate-references; measured in docs/ablation-report/: on hang_mug "
-        "seen success up, unseen not, so it is not the default)",
+        "(gendp-fields calibrate-references; measured in docs/ablation-report/ against the "
+        "raw channels on the same demonstrations and backbone: seen success doubled on both "
+        "tasks, unseen 5/20 against 0/20 on insert_pencil, unchanged on hang_mug)",
     )
     ap.add_argument("--num-points", type=int, default=512)
     ap.add_argument(
