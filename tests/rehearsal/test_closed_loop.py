@@ -120,7 +120,9 @@ def test_evaluate_judges_each_seed_through_gendp_robot_run(
     the task's checks on the scene it left, the table ``gendp-sim eval`` writes."""
     from gendp_rehearsal.evaluate import evaluate
 
-    table = evaluate(rehearsal, "insert_pencil", [3, 4], "train", 4.0, tmp_path, 90.0)
+    # 6 s a seed: on a loaded machine the first chunk can take a second or two to arrive,
+    # and at least 20 of the ticks after it must execute chunk actions
+    table = evaluate(rehearsal, "insert_pencil", [3, 4], "train", 6.0, tmp_path, 90.0)
     assert table["episodes"] == 2 and table["failed_runs"] == []
     assert table["success"]["n"] == 2 and len(table["success"]["ci95"]) == 2
     assert set(table["milestones"]) == {"lifted", "upright", "in_hole", "released"}

@@ -94,7 +94,10 @@ def test_a_demonstrations_actions_through_gendp_robot_run_do_the_task(
         world.stop()
     assert world.error is None, world.error
     out = capsys.readouterr().out
-    print(f"replay through gendp-robot run: {wall:.1f} s, {judged}, milestones {reached}")
+    print(
+        f"replay through gendp-robot run: {wall:.1f} s, {judged}, milestones {reached}, "
+        f"sim rtf {world.achieved_rtf():.3f}, slipped {world.slipped_s:.2f} s"
+    )
     assert before["strict"] is False  # the task was not done before the run
     assert len(pipeline.assigned) == 1  # one bridge episode, replaying the demonstration
-    assert judged["strict"], (judged, reached, out[-3000:])
+    assert judged["strict"], (judged, reached, world.slipped_s, out[-3000:])
