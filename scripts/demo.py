@@ -496,11 +496,18 @@ def main() -> int:
 
     # 3. training
     train_dir = out / "train"
+
+    # paths relative to the report's folder where they lie in it (gendp-train resolves them
+    # beside the config file), so a committed report names no machine's folders
+    def beside(p: str | Path) -> str:
+        inside = Path(p).resolve().is_relative_to(out.resolve())
+        return os.path.relpath(p, out) if inside else str(p)
+
     cfg: dict[str, Any] = {
         "base": "small" if args.preset == "demo" else args.preset,
         "num_steps": args.train_steps,
-        "references": str(refs),
-        "fields": {"backbone": {"kind": backbone, **({"model": model} if model else {})},
+        "references": beside(refs),
+        "fields": {"backbone": {"kind": backbone, **({"model": beside(model)} if model else {})},
                    "num_points": args.num_points, "pixel_stride": args.pixel_stride},
         "policy": {"num_points": args.num_points},
     }  # fmt: skip
