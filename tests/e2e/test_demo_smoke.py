@@ -99,6 +99,11 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         channels = json.loads((out / "channels.json").read_text())
         assert channels == {"pencil": "pencil", "sharpener": "sharpener"}
         assert all(not Path(img).is_absolute() for p in picks.values() for img in p)
+        # the training config names its files relative to the report (a committed report
+        # names no machine's folders), and gendp-train found them beside it
+        train_cfg = json.loads((out / "train_config.yaml").read_text())
+        assert train_cfg["references"] == "references"
+        assert train_cfg["fields"]["backbone"]["model"] == "backbone"
         # each channel calibrated on the run's own labelled demonstrations, and the
         # checkpoint carries the constants it was trained with
         meta = json.loads((ckpt / "config.json").read_text())["references"]["metadata"]
