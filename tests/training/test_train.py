@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from gendp_server.fields.cli import load_config as load_fields_config
 from gendp_server.policy import load_checkpoint
 from gendp_server.training.config import load_train_config
 from gendp_server.training.trainer import TrainData, train
@@ -131,8 +132,11 @@ def test_config_file_paths_relative_to_the_file(tmp_path: Path, monkeypatch) -> 
     cfg = load_train_config(f)
     assert cfg.references == str((report / "references").resolve())
     assert cfg.fields["backbone"]["model"] == str((report / "backbone").resolve())
+    # the fields CLI reads the same file's fields section the same way
+    assert load_fields_config(str(f)).backbone.model == str((report / "backbone").resolve())
     f.write_text("fields:\n  backbone: {kind: dinov2, model: facebook/dinov2-small}\n")
     assert load_train_config(f).fields["backbone"]["model"] == "facebook/dinov2-small"
+    assert load_fields_config(str(f)).backbone.model == "facebook/dinov2-small"
     f.write_text("references: elsewhere\n")
     assert load_train_config(f).references == "elsewhere"
 

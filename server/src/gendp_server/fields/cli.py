@@ -39,7 +39,7 @@ from gendp_server.fields.backbones import (
     export_dinov2_onnx,
     load_backbone,
 )
-from gendp_server.fields.config import BackboneConfig, FieldsConfig
+from gendp_server.fields.config import BackboneConfig, FieldsConfig, resolve_backbone_beside
 from gendp_server.fields.reference_maker import (
     Picks,
     image_features,
@@ -50,7 +50,9 @@ from gendp_server.fields.references import ReferenceDescriptors
 
 
 def load_config(path: str | None) -> FieldsConfig:
-    """A FieldsConfig from a JSON or YAML file (defaults without a path)."""
+    """A FieldsConfig from a JSON or YAML file (defaults without a path): either a fields
+    mapping or a training config's ``fields`` section. A relative ``backbone.model`` that
+    names a path beside the file is read from there, as ``gendp-train`` reads it."""
     if not path:
         return FieldsConfig()
     text = Path(path).read_text()
@@ -60,7 +62,9 @@ def load_config(path: str | None) -> FieldsConfig:
         data = yaml.safe_load(text) or {}
     else:
         data = json.loads(text)
-    return FieldsConfig.model_validate(data.get("fields", data))
+    fields = data.get("fields", data)
+    resolve_backbone_beside(fields, Path(path).parent)
+    return FieldsConfig.model_validate(fields)
 
 
 def _backbone_config(args: argparse.Namespace, base: BackboneConfig) -> BackboneConfig:

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import TYPE_CHECKING, Literal
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -20,6 +21,28 @@ if TYPE_CHECKING:
 
 FIELDS_CODE_VERSION = "3"
 """Bump when a change in this package changes the numbers it produces."""
+
+
+def path_beside(value: Any, folder: Path) -> Any:
+    """A relative path made absolute against ``folder`` where it exists there.
+
+    A committed report's config names its files relative to itself, so it loads from any
+    working directory; anything else (an absolute path, a hub id, a path that is not
+    there) is returned as it is.
+    """
+    if isinstance(value, str) and value and not Path(value).is_absolute():
+        candidate = Path(folder) / value
+        if candidate.exists():
+            return str(candidate.resolve())
+    return value
+
+
+def resolve_backbone_beside(fields: Any, folder: Path) -> None:
+    """``backbone.model`` of a fields mapping (as read from a config file) resolved
+    against the file's folder, in place (see :func:`path_beside`)."""
+    backbone = fields.get("backbone") if isinstance(fields, dict) else None
+    if isinstance(backbone, dict) and "model" in backbone:
+        backbone["model"] = path_beside(backbone["model"], folder)
 
 
 class _Strict(BaseModel):

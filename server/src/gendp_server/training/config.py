@@ -9,6 +9,8 @@ from typing import Any, ClassVar, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
+from gendp_server.fields.config import path_beside, resolve_backbone_beside
+
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
 
@@ -126,19 +128,9 @@ def load_train_config(spec: str | Path, **overrides: Any) -> TrainConfig:
 def _resolve_beside(data: dict[str, Any], folder: Path) -> None:
     """Relative file paths of a config file made absolute against its folder, where they
     exist there (see :func:`load_train_config`)."""
-
-    def beside(value: Any) -> Any:
-        if isinstance(value, str) and value and not Path(value).is_absolute():
-            candidate = folder / value
-            if candidate.exists():
-                return str(candidate.resolve())
-        return value
-
     if "references" in data:
-        data["references"] = beside(data["references"])
-    backbone = (data.get("fields") or {}).get("backbone")
-    if isinstance(backbone, dict) and "model" in backbone:
-        backbone["model"] = beside(backbone["model"])
+        data["references"] = path_beside(data["references"], folder)
+    resolve_backbone_beside(data.get("fields") or {}, folder)
 
 
 def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
