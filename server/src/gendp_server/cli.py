@@ -63,6 +63,12 @@ def _parser() -> argparse.ArgumentParser:
         "--inject-delay-ms", type=float,
         help="experiments only: hold each chunk this long before sending it (default 0: off)",
     )  # fmt: skip
+    s.add_argument(
+        "--sampler-noise", choices=["per_request", "shared"],
+        help="per_request (default): each chunk's noise seeded by its robot, episode and frame; "
+        "shared: one generator seeded at load",
+    )  # fmt: skip
+    s.add_argument("--sampler-seed", type=int, help="seed of the sampling noise (default 0)")
     s.add_argument("--max-batch", type=int)
     s.add_argument("--batch-window-s", type=float, help="wait this long to batch robots")
     s.add_argument("--torch-threads", type=int, help="torch CPU threads (default: torch's)")
@@ -127,6 +133,8 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "policy_backend",
             "cache_dir",
             "inject_delay_ms",
+            "sampler_noise",
+            "sampler_seed",
             "max_batch",
             "torch_threads",
             "batch_window_s",

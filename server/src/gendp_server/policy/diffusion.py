@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -16,6 +16,24 @@ from gendp_server.policy.pointnet import DP3PointNet
 from gendp_server.policy.pointnet2 import PointNet2Encoder
 from gendp_server.policy.prefix import PrefixMode, rtc_guidance_scale
 from gendp_server.policy.unet import ConditionalUnet1D
+
+Generators = torch.Generator | Sequence[torch.Generator] | None
+"""Sampling noise: one generator for the batch, one per row (each row's noise then
+depends on its own generator only, not on the rows beside it), or None (torch's global)."""
+
+
+def batch_noise(
+    shape: Sequence[int], generator: Generators, device: torch.device, dtype: torch.dtype
+) -> torch.Tensor:
+    """Standard normal noise of ``shape``; with one generator per row, row i is drawn
+    from ``generator[i]`` alone."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)
+    if len(generator) != shape[0]:
+        raise ValueError(f"{len(generator)} generators for a batch of {shape[0]}")
+    return torch.stack(
+        [torch.randn(tuple(shape[1:]), generator=g, device=device, dtype=dtype) for g in generator]
+    )
 
 
 def build_encoder(config: PolicyConfig) -> nn.Module:
@@ -218,18 +236,15 @@ class DiffusionPolicy(nn.Module):
     def sample(
         self,
         cond: torch.Tensor,
-        generator: torch.Generator | None = None,
+        generator: Generators = None,
         prefix: PrefixGuide | None = None,
     ) -> torch.Tensor:
         """Global condition ``(B, G)`` -> normalized actions ``(B, H, D)``. ``prefix``
         (normalized here) conditions the chunk on committed actions: ``inpaint`` or
         ``rtc``; None or mode ``none`` samples exactly as without it."""
         c = self.config
-        x = torch.randn(
-            (cond.shape[0], c.horizon, c.action_dim),
-            generator=generator,
-            device=cond.device,
-            dtype=cond.dtype,
+        x = batch_noise(
+            (cond.shape[0], c.horizon, c.action_dim), generator, cond.device, cond.dtype
         )
         plan = self.ddim_plan(cond.device)
         if plan is None:  # DDPM: diffusers' stochastic step (syncs on CUDA every step)
@@ -243,7 +258,7 @@ class DiffusionPolicy(nn.Module):
         if prefix.mode == "inpaint":
             m = prefix.frozen.to(x)[..., None]
             for i, t in steps:
-                noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+                noise = batch_noise(x.shape, generator, x.device, x.dtype)
                 x = m * plan.add_noise(i, y, noise) + (1 - m) * x
                 x = plan.step(i, self.denoiser(x, t, cond), x)
             return m * y + (1 - m) * x
@@ -293,7 +308,7 @@ class DiffusionPolicy(nn.Module):
         self,
         x: torch.Tensor,
         cond: torch.Tensor,
-        generator: torch.Generator | None,
+        generator: Generators,
         prefix: PrefixGuide | None,
     ) -> torch.Tensor:
         sched = self.inference_scheduler
@@ -307,7 +322,7 @@ class DiffusionPolicy(nn.Module):
         if prefix.mode == "inpaint":
             m = prefix.frozen.to(x)[..., None]
             for t in sched.timesteps:
-                noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+                noise = batch_noise(x.shape, generator, x.device, x.dtype)
                 x = m * sched.add_noise(y, noise, t.reshape(1)) + (1 - m) * x
                 out = self.denoiser(x, t, cond)
                 x = sched.step(out, t, x, generator=generator).prev_sample
@@ -372,7 +387,7 @@ class DiffusionPolicy(nn.Module):
     def predict_actions(
         self,
         point_inputs: torch.Tensor,
-        generator: torch.Generator | None = None,
+        generator: Generators = None,
         prefix: PrefixGuide | None = None,
     ) -> torch.Tensor:
         """``(B, To, K, 3+M) -> (B, H, D)`` actions in data units (``prefix``: see `sample`)."""

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -23,7 +25,7 @@ from gendp_server.policy.checkpoint import (
     validate_fields_config,
 )
 from gendp_server.policy.config import ActionSpace, PolicyConfig
-from gendp_server.policy.diffusion import DiffusionPolicy, PrefixGuide
+from gendp_server.policy.diffusion import DiffusionPolicy, Generators, PrefixGuide
 from gendp_server.policy.normalizer import LinearNormalizer
 from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget
 
@@ -33,8 +35,12 @@ class LoadedPolicy:
 
     ``predict(point_inputs (B, To, K, 3+M)) -> (B, H, D) float32`` in data units (the full
     chunk; executed actions are ``[obs_horizon-1, obs_horizon-1+n_action_steps)``).
-    Sampling noise comes from a generator seeded at load time, so a fresh load gives a
-    reproducible sequence of chunks. The policy's sizes (``action_dim``, ``horizon``, ...)
+    Sampling noise: with ``noise_keys`` (one string per row, e.g. the robot, episode and
+    frame a chunk answers) and ``noise="per_request"``, each row's noise comes from a
+    generator seeded by ``(seed, key)`` alone, so a chunk does not depend on which other
+    requests came before it or share its batch (`noise_seed`); otherwise from one generator
+    seeded at load time, so a fresh load gives a reproducible sequence of chunks. The
+    policy's sizes (``action_dim``, ``horizon``, ...)
     are copied from ``config.policy`` at load time.
     """
 
@@ -48,8 +54,15 @@ class LoadedPolicy:
         seed: int = 0,
         prefix: PrefixConditioning | None = None,
         backend: BackendChoice | None = None,
+        noise: NoiseMode = "per_request",
     ) -> None:
+        if noise not in ("per_request", "shared"):
+            raise ValueError(f"noise: {noise!r} is not 'per_request' or 'shared'")
         self.config = config
+        self.seed = int(seed)
+        self.noise: NoiseMode = noise
+        """``per_request``: `predict` seeds each row from its noise key when given one;
+        ``shared``: one generator seeded at load for every chunk."""
         self.backend = backend or BackendChoice("torch", "torch", "requested", "torch requested")
         """The runtime of the encoder and denoiser and why (`gendp_server.policy.backend`)."""
         self.prefix = prefix or PrefixConditioning()
@@ -108,8 +121,12 @@ class LoadedPolicy:
         point_inputs: torch.Tensor | np.ndarray,
         generator: torch.Generator | None = None,
         prefixes: list[PrefixTarget | None] | None = None,
+        noise_keys: list[str] | None = None,
     ) -> np.ndarray:
         """``(B, To, K, 3+M)`` -> ``(B, H, D)`` float32 actions in data units.
+
+        ``noise_keys`` (one per row; used when ``self.noise`` is ``per_request`` and no
+        ``generator`` is given): row i's noise is seeded by ``noise_seed(self.seed, key)``.
 
         ``prefixes`` (one per row, None for a robot that sent none): committed prefixes on
         the chunk's grid (`gendp_server.policy.prefix.align_prefix`), honoured as
@@ -117,8 +134,16 @@ class LoadedPolicy:
         x = torch.as_tensor(point_inputs, dtype=torch.float32).to(self.device)
         guide = self._guide(prefixes, x.shape[0])
         grad = guide is not None and guide.mode == "rtc"
+        gen: Generators = generator or self.generator
+        if generator is None and noise_keys is not None and self.noise == "per_request":
+            if len(noise_keys) != x.shape[0]:
+                raise ValueError(f"noise_keys: {len(noise_keys)} for a batch of {x.shape[0]}")
+            gen = [
+                torch.Generator(device=self.device).manual_seed(noise_seed(self.seed, k))
+                for k in noise_keys
+            ]
         with torch.inference_mode(not grad), torch.no_grad():
-            out = self.model.predict_actions(x, generator or self.generator, guide)
+            out = self.model.predict_actions(x, gen, guide)
         return out.float().cpu().numpy()
 
     def _guide(self, prefixes: list[PrefixTarget | None] | None, b: int) -> PrefixGuide | None:
@@ -148,6 +173,16 @@ class LoadedPolicy:
         """The executed part ``(..., n_action_steps, D)`` of a full chunk ``(..., H, D)``."""
         s = self.obs_horizon - 1
         return chunk[..., s : s + self.n_action_steps, :]
+
+
+NoiseMode = Literal["per_request", "shared"]
+
+
+def noise_seed(seed: int, key: str) -> int:
+    """A 63-bit generator seed from the server's ``seed`` and a request's ``key`` (stable
+    across processes and platforms, unlike ``hash``)."""
+    digest = hashlib.blake2b(f"{int(seed)}\x00{key}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") >> 1
 
 
 def _check_weights(path: Path, model: DiffusionPolicy, state: dict[str, torch.Tensor]) -> None:
@@ -197,6 +232,7 @@ def load_checkpoint(
     onnx_dir: str | os.PathLike[str] | None = None,
     prefix: PrefixConditioning | None = None,
     cache_dir: str | os.PathLike[str] | None = None,
+    noise: NoiseMode = "per_request",
 ) -> LoadedPolicy:
     """Load a checkpoint directory for inference (EMA weights, eval mode, on ``device``).
 
@@ -207,7 +243,8 @@ def load_checkpoint(
     ``LoadedPolicy.backend`` says which and why). The export is cached in ``cache_dir``
     (default ``~/.cache/gendp``, else a temporary directory; never beside the checkpoint)
     or kept in ``onnx_dir`` when given. ``prefix``: how committed prefixes are honoured
-    (default ``inpaint``; see `gendp_server.policy.prefix`).
+    (default ``inpaint``; see `gendp_server.policy.prefix`). ``seed`` and ``noise``: how
+    sampling noise is seeded (`LoadedPolicy`).
     """
     if backend not in ("auto", "torch", "onnx"):
         raise ValueError(f"backend: {backend!r} is not 'auto', 'torch' or 'onnx'")
@@ -237,4 +274,6 @@ def load_checkpoint(
     choice = choose_backend(
         model, cfg.model_sha256, dev, backend, prefix, cache_dir=cache_dir, onnx_dir=onnx_dir
     )
-    return LoadedPolicy(cfg, model, dev, refs, d, seed=seed, prefix=prefix, backend=choice)
+    return LoadedPolicy(
+        cfg, model, dev, refs, d, seed=seed, prefix=prefix, backend=choice, noise=noise
+    )

@@ -10,6 +10,7 @@ from gendp_protocols.messages import Observation
 from gendp_server.fields import FieldsPipeline
 from gendp_server.policy import LoadedPolicy, load_checkpoint
 from gendp_server.policy.backend import BackendChoice, PolicyBackend
+from gendp_server.policy.loaded import NoiseMode
 from gendp_server.policy.prefix import PrefixConditioning, PrefixTarget
 from gendp_server.service.pipeline import FrameFeatures, PipelineSpec
 
@@ -23,6 +24,9 @@ class CheckpointPipeline:
         self.fields = fields
         self.prefix: PrefixConditioning = policy.prefix
         """How committed prefixes are honoured (the policy's setting)."""
+        self.seeded_noise: bool = policy.noise == "per_request"
+        """The worker passes ``noise_keys=`` (robot, episode, frame) to `predict`, so each
+        chunk's sampling noise is its own (`LoadedPolicy`)."""
         self.backend: BackendChoice = policy.backend
         """The policy's runtime (torch or onnx) and why (the info reply and metrics say)."""
         cfg = policy.config
@@ -63,14 +67,18 @@ class CheckpointPipeline:
         backend: PolicyBackend = "torch",
         prefix: PrefixConditioning | None = None,
         cache_dir: str | Path | None = None,
+        seed: int = 0,
+        noise: NoiseMode = "per_request",
     ) -> CheckpointPipeline:
         policy = load_checkpoint(
             checkpoint,
             device,
             num_inference_steps,
+            seed=seed,
             backend=backend,
             prefix=prefix,
             cache_dir=cache_dir,
+            noise=noise,
         )
         fields_cfg = policy.fields_config()
         if fields_cfg is None:
@@ -91,6 +99,7 @@ class CheckpointPipeline:
         self,
         histories: list[list[FrameFeatures]],
         prefixes: list[PrefixTarget | None] | None = None,
+        noise_keys: list[str] | None = None,
     ) -> np.ndarray:
         x = np.stack([np.stack([f.policy_input for f in h]) for h in histories])
-        return self.policy.predict(torch.from_numpy(x), prefixes=prefixes)
+        return self.policy.predict(torch.from_numpy(x), prefixes=prefixes, noise_keys=noise_keys)

@@ -94,6 +94,14 @@ class ServerSettings(BaseSettings):
     meanwhile, so the delay adds latency without costing throughput. Shown in the info
     reply (``inject_delay_ms``), the ``gendp_inject_delay_seconds`` gauge and each
     chunk's ``timings["injected_delay"]``; never set it on a robot."""
+    sampler_noise: Literal["per_request", "shared"] = "per_request"
+    """How each chunk's sampling noise is seeded (``--sampler-noise``): ``per_request``
+    (default) from ``sampler_seed`` and the robot, episode and frame it answers, so a chunk
+    does not depend on what else the server serves or in which order (a rerun of an
+    episode on the same frames gets the same noise); ``shared``: one generator seeded with
+    ``sampler_seed`` at load, drawn in request order."""
+    sampler_seed: int = Field(default=0, ge=0)
+    """Seed of the sampling noise (``--sampler-seed``)."""
     zenoh: SessionConfig = Field(default_factory=default_zenoh)
     """zenoh session (see :class:`gendp_client.session.SessionConfig`); ``mode: client`` with
     ``connect`` joins a router instead."""

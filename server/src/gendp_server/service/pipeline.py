@@ -100,5 +100,8 @@ class Pipeline(Protocol):
         A pipeline with a ``prefix`` attribute (a
         :class:`~gendp_server.policy.prefix.PrefixConditioning` whose mode is not ``none``)
         also takes ``prefixes=`` (one ``PrefixTarget`` or None per history): the robots'
-        committed prefixes on their chunks' grids, which the chunks must continue."""
+        committed prefixes on their chunks' grids, which the chunks must continue. One with
+        a true ``seeded_noise`` attribute also takes ``noise_keys=`` (one string per
+        history, naming the robot, episode and frame it answers), so that a chunk's
+        sampling noise does not depend on the other requests."""
         ...

@@ -227,6 +227,8 @@ class PolicyServer:
             st.policy_backend,
             prefix=PrefixConditioning(**st.prefix.model_dump()),
             cache_dir=st.cache_dir,
+            seed=st.sampler_seed,
+            noise=st.sampler_noise,
         )
         choice = pipeline.backend
         log_event(
@@ -235,6 +237,8 @@ class PolicyServer:
             checkpoint=str(st.checkpoint),
             policy_backend=choice.backend,
             num_inference_steps=pipeline.policy.num_inference_steps,
+            sampler_noise=st.sampler_noise,
+            sampler_seed=st.sampler_seed,
             seconds=round(time.perf_counter() - t, 3),
             **{k: v for k, v in vars(pipeline.spec).items() if k != "channels"},
         )

@@ -21,7 +21,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from gendp_protocols.errors import INFERENCE_FAILED, NOT_READY, ProtocolError
@@ -52,6 +52,19 @@ class Job:
     error: str | None = None
     prefix: PrefixTarget | None = None
     """The frame's committed prefix on the chunk's grid, when the pipeline honours it."""
+    episode_id: str = ""
+    """The robot's episode when the job was made (the session may move on meanwhile)."""
+
+    def __post_init__(self) -> None:
+        if not self.episode_id:
+            self.episode_id = self.session.episode_id
+
+
+def noise_key(job: Job) -> str:
+    """What a chunk's sampling noise is seeded by: the robot, its episode and the frame
+    answered, so a rerun of the same episode gets the same noise whatever else the server
+    is doing."""
+    return f"{job.session.robot_id}/{job.episode_id}/{job.frame.seq}"
 
 
 @dataclass(frozen=True)
@@ -162,6 +175,8 @@ class InferenceWorker:
         self.max_obs_age_s = config.max_obs_age_s
         self.prefix: PrefixConditioning | None = getattr(pipeline, "prefix", None)
         """How the pipeline honours committed prefixes (None or ``none``: it does not)."""
+        self.seeded_noise: bool = bool(getattr(pipeline, "seeded_noise", False))
+        """The pipeline seeds each chunk's noise from its request (``noise_keys=``)."""
         self.delayed = DelayedReplies(config.inject_delay_s) if config.inject_delay_s > 0 else None
         self.requests: deque[Job] = deque()
         self._stale: list[tuple[Job, ProtocolError]] = []
@@ -397,7 +412,7 @@ class InferenceWorker:
         total_ms = (time.time_ns() - frame.received_ns) * 1e-6
         chunk = ActionChunk(
             robot_id=job.session.robot_id,
-            episode_id=job.session.episode_id,
+            episode_id=job.episode_id,
             obs_seq=frame.seq,
             obs_capture_time_ns=frame.capture_time_ns,
             start_time_ns=start_time,
@@ -500,9 +515,12 @@ class InferenceWorker:
 
     def _policy_step(self, jobs: list[Job]) -> np.ndarray:
         histories = [[f.features for f in j.history] for j in jobs]
-        if all(j.prefix is None for j in jobs):
-            return self.pipeline.predict(histories)  # type: ignore[arg-type]
-        return self.pipeline.predict(histories, prefixes=[j.prefix for j in jobs])  # type: ignore[arg-type,call-arg]
+        kwargs: dict[str, Any] = {}
+        if any(j.prefix is not None for j in jobs):
+            kwargs["prefixes"] = [j.prefix for j in jobs]
+        if self.seeded_noise:
+            kwargs["noise_keys"] = [noise_key(j) for j in jobs]
+        return self.pipeline.predict(histories, **kwargs)  # type: ignore[arg-type]
 
     def _check_actions(self, out: np.ndarray, n: int) -> np.ndarray:
         want = (n, self.spec.horizon, self.spec.action_dim)
@@ -539,7 +557,7 @@ class InferenceWorker:
             robot_id=job.session.robot_id,
             seq=job.frame.seq,
             server_id=self.server_id,
-            episode_id=job.session.episode_id,
+            episode_id=job.episode_id,
         )
         if job.reply_to is None or (self.serves is not None and not self.serves(job, "error")):
             return
