@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 MODES = ("latest", "ensemble", "rtc", "inpaint")
 GRID: tuple[tuple[str, float], ...] = (
     ("sync", 0.0),
@@ -150,12 +152,16 @@ def run_cell(args: argparse.Namespace, mode: str, delay_ms: float) -> dict[str, 
             raise RuntimeError(f"eval exited with {done.returncode}; see {cell_dir / 'eval.log'}")
         table = json.loads((cell_dir / "success.json").read_text())
         row.update(cell_row(table))
+        row["per_seed"] = per_seed(cell_dir / "eval.log")
     except Exception as e:  # the sweep goes on; the table says which cell failed and why
         row["error"] = f"{type(e).__name__}: {e}"
     finally:
         stop(server)
     row["wall_s"] = round(time.monotonic() - t0, 1)
-    print(json.dumps({k: v for k, v in row.items() if k != "per_episode"}), flush=True)
+    print(
+        json.dumps({k: v for k, v in row.items() if k not in ("per_episode", "per_seed")}),
+        flush=True,
+    )
     return row
 
 
@@ -175,6 +181,82 @@ def cell_row(table: dict[str, Any]) -> dict[str, Any]:
                     "chunks", "prefixes_sent", "server_prefix_mode", "late_steps"):  # fmt: skip
             row[key] = a.get(key)
     return row
+
+
+def per_seed(eval_log: Path) -> dict[str, bool]:
+    """Strict success per seed, from the eval's per-episode JSON lines."""
+    out: dict[str, bool] = {}
+    for line in eval_log.read_text(errors="replace").splitlines():
+        if not line.startswith("{"):
+            continue
+        try:
+            ep = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(ep, dict) and "seed" in ep and "success" in ep:
+            out[str(ep["seed"])] = bool(ep["success"])
+    return out
+
+
+def paired(a: dict[str, bool], b: dict[str, bool]) -> dict[str, Any] | None:
+    """Two cells on the same seeds: how often each succeeds where the other fails, the
+    difference in points with a 95% bootstrap interval over seeds, and the exact McNemar
+    p-value (two-sided binomial test on the discordant seeds)."""
+    from scipy.stats import binomtest
+
+    seeds = sorted(set(a) & set(b), key=int)
+    if not seeds:
+        return None
+    x = np.array([a[s] for s in seeds], float)
+    y = np.array([b[s] for s in seeds], float)
+    a_only, b_only = int(((x == 1) & (y == 0)).sum()), int(((x == 0) & (y == 1)).sum())
+    d = x - y
+    rng = np.random.default_rng(0)
+    boots = d[rng.integers(0, len(d), (10_000, len(d)))].mean(axis=1)
+    p = binomtest(a_only, a_only + b_only).pvalue if a_only + b_only else 1.0
+    return {
+        "n": len(seeds),
+        "both": int(((x == 1) & (y == 1)).sum()),
+        "a_only": a_only,
+        "b_only": b_only,
+        "neither": int(((x == 0) & (y == 0)).sum()),
+        "difference_points": 100 * float(d.mean()),
+        "difference_ci95_points": [100 * float(np.quantile(boots, q)) for q in (0.025, 0.975)],
+        "mcnemar_p": float(p),
+    }
+
+
+def paired_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """A table of rtc (and inpaint, ensemble) against `latest` at each delay both ran."""
+    ok = {(r["mode"], r["inject_delay_ms"]): r for r in rows if r.get("per_seed")}
+    lines: list[str] = []
+    for (mode, delay), r in sorted(ok.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        base = ok.get(("latest", delay))
+        if mode in ("latest", "sync") or base is None:
+            continue
+        c = paired(r["per_seed"], base["per_seed"])
+        if c is None:
+            continue
+        r.setdefault("paired_with_latest", c)
+        lo, hi = c["difference_ci95_points"]
+        lines.append(
+            f"| {mode} vs latest | {delay:g} | {c['n']} | {c['both']} | {c['a_only']} "
+            f"| {c['b_only']} | {c['neither']} | {c['difference_points']:+.1f} "
+            f"({lo:+.1f} to {hi:+.1f}) | {c['mcnemar_p']:.3f} |"
+        )
+    if not lines:
+        return []
+    return [
+        "",
+        "Paired on seeds (each seed run in both cells): successes of both, of the mode "
+        "only, of `latest` only, of neither; the difference in points with a 95% "
+        "bootstrap interval over seeds, and the exact McNemar p-value.",
+        "",
+        "| cells | delay ms | seeds | both | mode only | latest only | neither "
+        "| difference (points) | McNemar p |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+        *lines,
+    ]
 
 
 def _pct(row: dict[str, Any]) -> str:
@@ -226,6 +308,7 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
             f"{_num(r.get('latency_ms_p90'))} | {_num(r.get('delay_estimate_ms_median'))} "
             f"| {prefix} | {_num(r.get('sustained_rtf_median'), '.2f')} |"
         )
+    lines += paired_lines(rows)
     return "\n".join(lines) + "\n"
 
 
@@ -302,10 +385,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out = args.out or Path("reports/latency-sweep") / f"{args.task}-{args.split}"
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [run_cell(args, mode, delay) for mode, delay in parse_cells(args.cells)]
+    md = markdown(rows, args)
     (args.out / "sweep.json").write_text(json.dumps({"cells": rows}, indent=2))
-    (args.out / "SWEEP.md").write_text(markdown(rows, args))
+    (args.out / "SWEEP.md").write_text(md)
     plot(rows, args.out / "success_vs_delay.png", f"{args.task} ({args.split})")
-    print(markdown(rows, args))
+    print(md)
     return 1 if any("error" in r for r in rows) else 0
 
 
