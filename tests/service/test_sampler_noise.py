@@ -41,9 +41,14 @@ def test_noise_seed_is_stable_and_keyed() -> None:
     assert noise_seed(0, "robot/ep/0") == 2867409372891232255
 
 
+@pytest.mark.parametrize("scheduler", ["ddim", "ddpm"])
 @pytest.mark.parametrize("mode", ["none", "inpaint"])
-def test_a_rows_noise_depends_on_its_key_alone(tmp_path: Path, mode: str) -> None:
-    d = create_random_checkpoint(tmp_path / "ck", num_points=40)
+def test_a_rows_noise_depends_on_its_key_alone(tmp_path: Path, mode: str, scheduler: str) -> None:
+    """DDIM draws noise once; DDPM (and inpaint) at every step, through diffusers' step
+    with one generator per row."""
+    d = create_random_checkpoint(
+        tmp_path / "ck", num_points=40, noise={"inference_scheduler": scheduler}
+    )
     pol = load_checkpoint(d, num_inference_steps=4, prefix=PrefixConditioning(mode=mode))
     x = torch.rand(3, pol.obs_horizon, 40, 5) * 0.2
     prefixes = None

@@ -23,16 +23,27 @@ depends on its own generator only, not on the rows beside it), or None (torch's 
 
 
 def batch_noise(
-    shape: Sequence[int], generator: Generators, device: torch.device, dtype: torch.dtype
+    shape: Sequence[int],
+    generator: Generators,
+    device: torch.device,
+    dtype: torch.dtype,
+    rows: Sequence[bool] | None = None,
 ) -> torch.Tensor:
     """Standard normal noise of ``shape``; with one generator per row, row i is drawn
-    from ``generator[i]`` alone."""
+    from ``generator[i]`` alone, and only for the ``rows`` that need it (zeros elsewhere),
+    so a row's noise stream does not depend on what the rows beside it need."""
     if generator is None or isinstance(generator, torch.Generator):
         return torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)
     if len(generator) != shape[0]:
         raise ValueError(f"{len(generator)} generators for a batch of {shape[0]}")
+    need = [True] * shape[0] if rows is None else [bool(r) for r in rows]
     return torch.stack(
-        [torch.randn(tuple(shape[1:]), generator=g, device=device, dtype=dtype) for g in generator]
+        [
+            torch.randn(tuple(shape[1:]), generator=g, device=device, dtype=dtype)
+            if n
+            else torch.zeros(tuple(shape[1:]), device=device, dtype=dtype)
+            for g, n in zip(generator, need)
+        ]
     )
 
 
@@ -257,8 +268,9 @@ class DiffusionPolicy(nn.Module):
         y = self.normalizer.normalize(prefix.target.to(x))
         if prefix.mode == "inpaint":
             m = prefix.frozen.to(x)[..., None]
+            rows = prefix.frozen.any(dim=1).tolist()
             for i, t in steps:
-                noise = batch_noise(x.shape, generator, x.device, x.dtype)
+                noise = batch_noise(x.shape, generator, x.device, x.dtype, rows)
                 x = m * plan.add_noise(i, y, noise) + (1 - m) * x
                 x = plan.step(i, self.denoiser(x, t, cond), x)
             return m * y + (1 - m) * x
@@ -321,8 +333,9 @@ class DiffusionPolicy(nn.Module):
         y = self.normalizer.normalize(prefix.target.to(x))
         if prefix.mode == "inpaint":
             m = prefix.frozen.to(x)[..., None]
+            rows = prefix.frozen.any(dim=1).tolist()
             for t in sched.timesteps:
-                noise = batch_noise(x.shape, generator, x.device, x.dtype)
+                noise = batch_noise(x.shape, generator, x.device, x.dtype, rows)
                 x = m * sched.add_noise(y, noise, t.reshape(1)) + (1 - m) * x
                 out = self.denoiser(x, t, cond)
                 x = sched.step(out, t, x, generator=generator).prev_sample
