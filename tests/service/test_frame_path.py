@@ -31,7 +31,7 @@ from gendp_server.service.intake import Intake
 from gendp_server.service.server import PolicyServer, build_service
 from gendp_server.service.sessions import SessionRegistry
 from gendp_server.service.validation import check_observation
-from gendp_server.service.worker import InferenceWorker
+from gendp_server.service.worker import InferenceWorker, noise_key_of
 
 from tests.conftest import free_port
 from tests.e2e.server_fixture import FrameSource, make_checkpoint
@@ -139,12 +139,15 @@ def _serve_and_check(server: PolicyServer, checkpoint: Path, port: int) -> None:
     obs = source.next()
     check_observation(obs, spec, obs.robot_id)  # the frame passes the checks the intake makes
 
-    # what the listed pipeline computes for this frame, alone (the server has not drawn
-    # any noise yet: no warm-up), with its own freshly seeded policy on the backend the
-    # server's ``policy_backend: auto`` picked (ONNX Runtime when it matched torch at load)
+    # what the listed pipeline computes for this frame, alone, with its own freshly loaded
+    # policy on the backend the server's ``policy_backend: auto`` picked (ONNX Runtime when
+    # it matched torch at load) and the noise the server draws for this frame (per request:
+    # seeded by the robot, episode and frame)
     reference = CheckpointPipeline.load(checkpoint, "cpu", backend=pipe.backend.backend)
     feats = reference.compute_frames([obs])
-    want = reference.predict([[feats[0]] * spec.obs_horizon])[0, spec.obs_horizon - 1 :]
+    key = noise_key_of(obs.robot_id, obs.episode_id, obs.seq)
+    want = reference.predict([[feats[0]] * spec.obs_horizon], noise_keys=[key])
+    want = want[0, spec.obs_horizon - 1 :]
 
     with open_session(loopback(port)) as session:
         replies = list(session.get(keys.infer(obs.robot_id), payload=encode(obs), timeout=60))

@@ -29,6 +29,7 @@ from gendp_server import cli
 from gendp_server.policy.onnx_runtime import _OrtModule
 from gendp_server.service.checkpoint_pipeline import CheckpointPipeline
 from gendp_server.service.server import PolicyServer, build_service
+from gendp_server.service.worker import noise_key_of
 
 from tests.conftest import free_port
 from tests.e2e.server_fixture import FrameSource, make_checkpoint
@@ -45,11 +46,14 @@ def _infer(port: int, obs) -> ActionChunk:
 
 
 def _want(checkpoint: Path, obs, **load) -> np.ndarray:
-    """The chunk a freshly loaded pipeline (fresh noise, like the server's) computes."""
+    """The chunk a freshly loaded pipeline computes for ``obs`` with the noise the server
+    draws for it (per request: seeded by the robot, episode and frame)."""
     pipe = CheckpointPipeline.load(checkpoint, "cpu", **load)
     spec = pipe.spec
     feats = pipe.compute_frames([obs])
-    return pipe.predict([[feats[0]] * spec.obs_horizon])[0, spec.obs_horizon - 1 :]
+    key = noise_key_of(obs.robot_id, obs.episode_id, obs.seq)
+    out = pipe.predict([[feats[0]] * spec.obs_horizon], noise_keys=[key])
+    return out[0, spec.obs_horizon - 1 :]
 
 
 def _gauge(server: PolicyServer, backend: str, requested: str, reason: str) -> float | None:

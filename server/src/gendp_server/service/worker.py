@@ -64,7 +64,12 @@ def noise_key(job: Job) -> str:
     """What a chunk's sampling noise is seeded by: the robot, its episode and the frame
     answered, so a rerun of the same episode gets the same noise whatever else the server
     is doing."""
-    return f"{job.session.robot_id}/{job.episode_id}/{job.frame.seq}"
+    return noise_key_of(job.session.robot_id, job.episode_id, job.frame.seq)
+
+
+def noise_key_of(robot_id: str, episode_id: str, seq: int) -> str:
+    """The noise key of frame ``seq`` of ``robot_id``'s episode ``episode_id``."""
+    return f"{robot_id}/{episode_id}/{seq}"
 
 
 @dataclass(frozen=True)
