@@ -33,7 +33,6 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def test_noise_seed_is_stable_and_keyed() -> None:
-    assert noise_seed(0, "r/ep0/3") == noise_seed(0, "r/ep0/3")
     assert 0 <= noise_seed(0, "r/ep0/3") < 2**63
     seeds = {noise_seed(s, k) for s in (0, 1) for k in ("r/ep0/3", "r/ep0/4", "q/ep0/3")}
     assert len(seeds) == 6

@@ -52,12 +52,11 @@ class Job:
     error: str | None = None
     prefix: PrefixTarget | None = None
     """The frame's committed prefix on the chunk's grid, when the pipeline honours it."""
-    episode_id: str = ""
+    episode_id: str = field(init=False)
     """The robot's episode when the job was made (the session may move on meanwhile)."""
 
     def __post_init__(self) -> None:
-        if not self.episode_id:
-            self.episode_id = self.session.episode_id
+        self.episode_id = self.session.episode_id
 
 
 def noise_key(job: Job) -> str:
