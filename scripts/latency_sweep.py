@@ -227,32 +227,45 @@ def paired(a: dict[str, bool], b: dict[str, bool]) -> dict[str, Any] | None:
 
 
 def paired_lines(rows: list[dict[str, Any]]) -> list[str]:
-    """A table of rtc (and inpaint, ensemble) against `latest` at each delay both ran."""
+    """A table of rtc (and inpaint, ensemble) against `latest` at each delay both ran, and
+    of every async cell against `sync` at +0 (the upper bound) where the sweep has it."""
     ok = {(r["mode"], r["inject_delay_ms"]): r for r in rows if r.get("per_seed")}
     lines: list[str] = []
-    for (mode, delay), r in sorted(ok.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+
+    def line(label: str, delay: float, c: dict[str, Any]) -> str:
+        lo, hi = c["difference_ci95_points"]
+        return (
+            f"| {label} | {delay:g} | {c['n']} | {c['both']} | {c['a_only']} "
+            f"| {c['b_only']} | {c['neither']} | {c['difference_points']:+.1f} "
+            f"({lo:+.1f} to {hi:+.1f}) | {c['mcnemar_p']:.3f} |"
+        )
+
+    order = sorted(ok.items(), key=lambda kv: (kv[0][1], kv[0][0]))
+    for (mode, delay), r in order:
         base = ok.get(("latest", delay))
         if mode in ("latest", "sync") or base is None:
             continue
         c = paired(r["per_seed"], base["per_seed"])
-        if c is None:
+        if c is not None:
+            r.setdefault("paired_with_latest", c)
+            lines.append(line(f"{mode} vs latest", delay, c))
+    sync = ok.get(("sync", 0.0))
+    for (mode, delay), r in order if sync is not None else ():
+        if mode == "sync":
             continue
-        r.setdefault("paired_with_latest", c)
-        lo, hi = c["difference_ci95_points"]
-        lines.append(
-            f"| {mode} vs latest | {delay:g} | {c['n']} | {c['both']} | {c['a_only']} "
-            f"| {c['b_only']} | {c['neither']} | {c['difference_points']:+.1f} "
-            f"({lo:+.1f} to {hi:+.1f}) | {c['mcnemar_p']:.3f} |"
-        )
+        c = paired(r["per_seed"], sync["per_seed"])
+        if c is not None:
+            r.setdefault("paired_with_sync", c)
+            lines.append(line(f"{mode} vs sync +0", delay, c))
     if not lines:
         return []
     return [
         "",
-        "Paired on seeds (each seed run in both cells): successes of both, of the mode "
-        "only, of `latest` only, of neither; the difference in points with a 95% "
-        "bootstrap interval over seeds, and the exact McNemar p-value.",
+        "Paired on seeds (each seed run in both cells): successes of both, of the first "
+        "cell only, of the second only, of neither; the difference in points (first minus "
+        "second) with a 95% bootstrap interval over seeds, and the exact McNemar p-value.",
         "",
-        "| cells | delay ms | seeds | both | mode only | latest only | neither "
+        "| cells | delay ms | seeds | both | first only | second only | neither "
         "| difference (points) | McNemar p |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
         *lines,
@@ -276,8 +289,14 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
     lines = [
         f"# Success under inference delay: {args.task} ({args.split})",
         "",
-        f"Checkpoint `{args.checkpoint}`, {args.episodes} episodes per cell from seed "
-        f"{args.seed_start}, real-time factor {args.real_time_factor:g} (async cells), one "
+        (
+            "Cells merged from " + ", ".join(f"`{d}`" for d in args.combine) + " (`--combine`;"
+            " each cell's n is in its strict column)"
+            if getattr(args, "combine", None)
+            else f"Checkpoint `{args.checkpoint}`, {args.episodes} episodes per cell from seed "
+            f"{args.seed_start}"
+        )
+        + f", real-time factor {args.real_time_factor:g} (async cells), one "
         "robot and nothing else on each cell's server. Delay = the server's "
         "`--inject-delay-ms`, added before each chunk is sent; latency = frame capture -> "
         "chunk in hand, measured by the bridge (includes the delay). Success: "
@@ -373,7 +392,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--replot", action="store_true",
                     help="only redraw --out's success_vs_delay.png from its sweep.json")  # fmt: skip
+    ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="SWEEP_DIR",
+                    help="run nothing: merge the cells of these sweeps (their sweep.json, "
+                    "the same checkpoint and seeds) into --out's tables and plot")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.combine:
+        if args.out is None:
+            ap.error("--combine needs --out")
+        rows = [
+            {**r, "from": str(d)}
+            for d in args.combine
+            for r in json.loads((d / "sweep.json").read_text())["cells"]
+        ]
+        return write_sweep(rows, args)
     if args.replot:
         if args.out is None:
             ap.error("--replot needs --out")
@@ -385,6 +416,12 @@ def main(argv: list[str] | None = None) -> int:
     args.out = args.out or Path("reports/latency-sweep") / f"{args.task}-{args.split}"
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [run_cell(args, mode, delay) for mode, delay in parse_cells(args.cells)]
+    return write_sweep(rows, args)
+
+
+def write_sweep(rows: list[dict[str, Any]], args: argparse.Namespace) -> int:
+    """``sweep.json``, ``SWEEP.md`` and ``success_vs_delay.png`` under ``--out``."""
+    args.out.mkdir(parents=True, exist_ok=True)
     md = markdown(rows, args)
     (args.out / "sweep.json").write_text(json.dumps({"cells": rows}, indent=2))
     (args.out / "SWEEP.md").write_text(md)

@@ -55,3 +55,36 @@ def test_paired_counts_and_mcnemar(tmp_path: Path) -> None:
     assert sum(line.startswith("| rtc vs latest | 200 |") for line in table) == 1
     assert not any("| 100 |" in line for line in table)
     assert rows[1]["paired_with_latest"]["a_only"] == 12
+
+
+def test_async_cells_pair_with_sync_and_sweeps_combine(tmp_path: Path) -> None:
+    sw = _sweep()
+    sync = {str(s): s % 10 < 6 for s in range(1000, 1020)}  # 12/20
+    rtc = {str(s): s % 10 < 5 for s in range(1000, 1020)}  # 10/20, a subset of sync's
+    rows = [
+        {"mode": "sync", "inject_delay_ms": 0.0, "per_seed": sync},
+        {"mode": "rtc", "inject_delay_ms": 200.0, "per_seed": rtc},
+    ]
+    table = sw.paired_lines(rows)
+    (vs_sync,) = [line for line in table if line.startswith("| rtc vs sync +0 | 200 |")]
+    assert "| 20 | 10 | 0 | 2 | 8 | -10.0 " in vs_sync
+    assert not any(line.startswith("| sync vs") for line in table)
+    # two sweep folders merged into one table without running anything
+    for name, r in (("a", rows[0]), ("b", rows[1])):
+        cell = {
+            **r,
+            "cell": name,
+            "success": {"successes": 1, "n": 20, "rate": 0.05, "ci95": [0.0, 0.2]},
+            "gendp_criterion": {"successes": 1, "n": 20, "rate": 0.05, "ci95": [0.0, 0.2]},
+        }
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "sweep.json").write_text(json.dumps({"cells": [cell]}))
+    out = tmp_path / "both"
+    rc = sw.main(["--task", "insert_pencil", "--combine", str(tmp_path / "a"),
+                  str(tmp_path / "b"), "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    md = (out / "SWEEP.md").read_text()
+    assert "Cells merged from" in md and "| rtc vs sync +0 | 200 |" in md
+    merged = json.loads((out / "sweep.json").read_text())["cells"]
+    assert [c["from"] for c in merged] == [str(tmp_path / "a"), str(tmp_path / "b")]
+    assert (out / "success_vs_delay.png").is_file()
