@@ -348,7 +348,12 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     ):
         for i, mode in enumerate(MODES):
             pts = sorted(
-                (r[key], r["success"]) for r in ok if r["mode"] == mode and r.get(key) is not None
+                (
+                    (r[key], r["success"])
+                    for r in ok
+                    if r["mode"] == mode and r.get(key) is not None
+                ),
+                key=lambda p: p[0],
             )
             if not pts:
                 continue
