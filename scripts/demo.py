@@ -427,6 +427,13 @@ def main() -> int:
     ap.add_argument(
         "--gripper-points", type=int, default=48, help="gripper model points per arm (demo preset)"
     )
+    ap.add_argument(
+        "--workspace-z-min",
+        type=float,
+        default=0.003,
+        help="lowest scene point kept, m above the table (demo preset; 0.003 drops the table "
+        "and keeps the 1 cm-thick pencil; hang_mug's tree base plate is 12 mm thick)",
+    )
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--workers", type=int, default=2)
@@ -516,7 +523,7 @@ def main() -> int:
         # remove the arm's own points and append points sampled on the gripper model at
         # its measured pose, so the K points go to the objects and the hand.
         cfg["fields"].update(
-            workspace={"z": [0.003, 0.5]},
+            workspace={"z": [args.workspace_z_min, 0.5]},
             remove_robot_radius_m=0.02,
             gripper_points_per_arm=args.gripper_points,
         )
