@@ -3,6 +3,7 @@
     .venv/bin/python scripts/latency_sweep.py --checkpoint reports/demo/insert_pencil/ckpt \\
         --task insert_pencil --split seen --episodes 20 --out reports/latency-sweep/insert_pencil
     ... --cells rtc:200 --episodes 1                    (one cell, to check the plumbing)
+    ... --combine SWEEP_DIR SWEEP_DIR --out DIR          (tables of finished sweeps' cells)
 
 The grid: every execution mode (``latest``, ``ensemble``, ``rtc``, ``inpaint``) at +0 and
 +200 ms of server-side delay, ``latest`` and ``rtc`` also at +100 and +400 ms, and ``sync``
@@ -399,7 +400,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="only redraw --out's success_vs_delay.png from its sweep.json")  # fmt: skip
     ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="SWEEP_DIR",
                     help="run nothing: merge the cells of these sweeps (their sweep.json, "
-                    "the same checkpoint and seeds) into --out's tables and plot")  # fmt: skip
+                    "the same checkpoint and seeds) into --out's tables and plot; in the "
+                    "paired tables a later cell replaces an earlier one of the same mode "
+                    "and delay")  # fmt: skip
     args = ap.parse_args(argv)
     if args.combine:
         if args.out is None:
