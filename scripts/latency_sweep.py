@@ -293,7 +293,7 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
         (
             "Cells merged from " + ", ".join(f"`{d}`" for d in args.combine) + " (`--combine`;"
             " each cell's n is in its strict column)"
-            if getattr(args, "combine", None)
+            if args.combine
             else f"Checkpoint `{args.checkpoint}`, {args.episodes} episodes per cell from seed "
             f"{args.seed_start}"
         )
