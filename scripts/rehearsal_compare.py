@@ -22,6 +22,18 @@
    - ``robot``: ``gendp-rehearsal evaluate``: ``gendp-robot run`` on the simulated rig at
      real time (item 4: beside ``sim-async``, same seeds, same real-time factor).
 
+``--checkpoint CKPT`` adds the source ``ckpt``: that checkpoint as it is (no recording,
+collection or training), e.g. the demo's own, whose 4 cameras at 320x240 these 2 cores
+cannot render at real time through the rig: ``--rtf 0.2`` then runs both real-time
+evaluations at that real-time factor (the rig on simulated time, ``gendp-sim eval --mode
+async --real-time-factor 0.2``; the server's frame-age check is widened, since the rig's
+capture stamps are simulated time and fall behind the host's clock):
+
+    .venv/bin/python scripts/rehearsal_compare.py --task insert_pencil \
+        --checkpoint reports/demo/insert_pencil/train/checkpoint --cameras 4 --width 320 \
+        --height 240 --fps 25 --rtf 0.2 --duration 10 --evals ckpt:sim-async ckpt:robot \
+        --out reports/rehearsal/insert_pencil-demo-rtf0.2
+
 Every step is skipped when its output is already there (delete it to redo). Writes
 ``--out/REPORT.md`` (table, per-arm figures), ``compare.json`` and ``compare.png``. It needs
 the server, the trainer and both bridges, so it lives in ``scripts/``.
@@ -42,16 +54,20 @@ import demo  # noqa: E402  (scripts/demo.py: run, free_port, wait_ready, stop_se
 
 ROOT = demo.ROOT
 BIN = demo.BIN
-SOURCES = ("rig", "sim")
+SOURCES = ("rig", "sim", "ckpt")
 SOURCE_NOTES = {
     "rig": "episodes recorded through gendp-robot record (teleop, the scripted operator)",
     "sim": "episodes collected by gendp-sim collect (the scripted expert)",
+    "ckpt": "the checkpoint given by --checkpoint, as it is",
 }
+WIDE_OBS_AGE_S = 1e6
+"""The server's ``--max-obs-age-s`` below real time: the rig's stamps are simulated time."""
 EVALS = ("sim-sync", "sim-async", "robot")
 EVAL_NOTES = {
     "sim-sync": "gendp-sim eval, synchronous (the sim waits for each chunk)",
-    "sim-async": "gendp-sim eval --mode async, real-time factor 1",
-    "robot": "gendp-robot run on the simulated ALOHA (gendp-rehearsal evaluate), real time",
+    "sim-async": "gendp-sim eval --mode async at the real-time factor --rtf (default 1)",
+    "robot": "gendp-robot run on the simulated ALOHA (gendp-rehearsal evaluate) at --rtf "
+    "(default 1: real time; below 1 the bridge runs on simulated time)",
     "-MODE": "the real-time evaluations with `--execution MODE` (latest, ensemble, rtc, "
     "inpaint; the default is the bridge's own); `rtc` evaluations get a server with "
     "`--prefix-mode rtc`, the others the default server (`--prefix-mode inpaint`)",
@@ -74,14 +90,21 @@ def parse_kind(kind: str) -> tuple[str, str | None]:
     raise ValueError(f"{kind}: EVAL in {EVALS}, optionally -MODE with MODE in {EXECUTION_MODES}")
 
 
-def server_args(kind: str) -> list[str]:
-    """The server an evaluation needs: rtc guidance for ``-rtc``, the default otherwise."""
-    return ["--prefix-mode", "rtc"] if parse_kind(kind)[1] == "rtc" else []
+def server_args(kind: str, rtf: float = 1.0) -> list[str]:
+    """The server an evaluation needs: rtc guidance for ``-rtc``, the default otherwise;
+    below real time a frame-age check wide enough for simulated capture stamps."""
+    extra = ["--prefix-mode", "rtc"] if parse_kind(kind)[1] == "rtc" else []
+    return extra + (["--max-obs-age-s", str(WIDE_OBS_AGE_S)] if rtf != 1.0 else [])
 
 
 def world_args(args: argparse.Namespace) -> list[str]:
     return ["--task", args.task, "--cameras", str(args.cameras),
             "--width", str(args.width), "--height", str(args.height)]  # fmt: skip
+
+
+def rig_args(args: argparse.Namespace) -> list[str]:
+    """The rig's world: the cameras, their frame rate and the real-time factor."""
+    return [*world_args(args), "--fps", str(args.fps), "--rtf", str(args.rtf)]
 
 
 def episodes_in(store: Path) -> int:
@@ -102,8 +125,8 @@ def record(args: argparse.Namespace, timings: dict, env: dict) -> Path:
     if have:
         raise SystemExit(f"{store} holds {have} of {args.episodes} episodes: delete it")
     demo.run(
-        [str(BIN / "gendp-rehearsal"), "--workdir", str(workdir), *world_args(args),
-         "--fps", str(args.fps), "record-episodes", "--episodes", str(args.episodes),
+        [str(BIN / "gendp-rehearsal"), "--workdir", str(workdir), *rig_args(args),
+         "record-episodes", "--episodes", str(args.episodes),
          "--first-seed", "0", "--pace", str(args.pace)],
         "record (rig)", timings, env,
     )  # fmt: skip
@@ -163,7 +186,7 @@ def eval_command(
     mode = ["--execution", execution] if execution else []
     if base == "robot":
         return [str(BIN / "gendp-rehearsal"), "--workdir", str(args.out / "rig-eval"),
-                *world_args(args), "--fps", str(args.fps), "--split", "train",
+                *rig_args(args), "--split", "train",
                 "evaluate", "--connect", endpoint, "--episodes", str(args.eval_episodes),
                 "--first-seed", str(first_seed), "--duration", str(args.duration), "--out", str(out),
                 *mode]  # fmt: skip
@@ -173,7 +196,7 @@ def eval_command(
            "--connect", endpoint, "--robot-id", f"compare-{kind}", "--max-steps", str(steps),
            "--no-early-end", "--gif-episodes", "2", "--out", str(out)]  # fmt: skip
     if base == "sim-async":
-        cmd += ["--mode", "async", "--real-time-factor", "1", *mode]
+        cmd += ["--mode", "async", "--real-time-factor", str(args.rtf), *mode]
     return cmd
 
 
@@ -184,10 +207,11 @@ def evaluate(
     evaluation in turn (one robot at a time)."""
     results = {}
     todo = [k for k in kinds if not (args.out / f"eval-{source}-{k}" / "success.json").exists()]
-    for extra in {tuple(server_args(k)) for k in todo}:
-        log = args.out / f"server-{source}{'-rtc' if extra else ''}.log"
+    for extra in {tuple(server_args(k, args.rtf)) for k in todo}:
+        rtc = "--prefix-mode" in extra
+        log = args.out / f"server-{source}{'-rtc' if rtc else ''}.log"
         with demo.serving(ckpt, log, env, extra=list(extra)) as port:
-            for kind in [k for k in todo if tuple(server_args(k)) == extra]:
+            for kind in [k for k in todo if tuple(server_args(k, args.rtf)) == extra]:
                 out = args.out / f"eval-{source}-{kind}"
                 demo.run(eval_command(args, kind, port, out), f"eval {source} {kind}", timings, env)
     for kind in kinds:
@@ -266,7 +290,9 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         f"Command: `.venv/bin/python scripts/rehearsal_compare.py --task {args.task} "
         f"--episodes {args.episodes} --steps {args.steps} --eval-episodes {args.eval_episodes} "
         f"--cameras {args.cameras} --width {args.width} --height {args.height} --fps {args.fps} "
-        f"--duration {args.duration} --pace {args.pace} --evals {' '.join(args.evals)}`",
+        f"--duration {args.duration} --pace {args.pace} --rtf {args.rtf}"
+        + (f" --checkpoint {rel(args.checkpoint)}" if args.checkpoint else "")
+        + f" --evals {' '.join(args.evals)}`",
         "",
         f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
         f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
@@ -276,6 +302,14 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         f"- Evaluation: seeds 1000..{999 + args.eval_episodes} of the train split, "
         f"{args.duration} s per episode, the strict end-state check and GenDP's criterion, "
         "Wilson 95% intervals.",
+        f"- Real-time factor of the real-time evaluations: {args.rtf}"
+        + (
+            " (simulated seconds per wall second; the rig's bridge on simulated time: its "
+            "ticks, frame ages and frame -> chunk are simulated milliseconds, the sim "
+            "bridge's frame -> chunk is wall milliseconds, x the factor for simulated)."
+            if args.rtf != 1.0
+            else "."
+        ),
         "",
         "| trained on | evaluated by | strict | GenDP's criterion |",
         "| --- | --- | --- | --- |",
@@ -289,6 +323,7 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         ("item 3 (training source, same evaluation)", ("rig", "sim-sync"), ("sim", "sim-sync")),
         ("item 4 (bridge, same checkpoint, real time)", ("rig", "robot"), ("rig", "sim-async")),
         ("item 4 (sim-trained checkpoint)", ("sim", "robot"), ("sim", "sim-async")),
+        ("item 4 (the given checkpoint)", ("ckpt", "robot"), ("ckpt", "sim-async")),
     ] + [
         (f"item 4 ({source}-trained, --execution {mode})", (source, f"robot-{mode}"),
          (source, f"sim-async-{mode}" if (source, f"sim-async-{mode}") in rows else "sim-async"))
@@ -351,6 +386,12 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=120)
     ap.add_argument("--fps", type=int, default=30, help="the rig's cameras")
+    ap.add_argument(
+        "--rtf", type=float, default=1.0, help="real-time factor of the real-time evaluations"
+    )
+    ap.add_argument(
+        "--checkpoint", type=Path, default=None, help="the source `ckpt`: evaluate this checkpoint"
+    )
     ap.add_argument("--workers", type=int, default=1, help="gendp-sim collect")
     ap.add_argument(
         "--pace", type=float, default=1.5, help="record: the operator's pace (gendp-rehearsal)"
@@ -384,12 +425,19 @@ def main() -> int:
         except ValueError as e:
             raise SystemExit(f"--evals {pair}: {e}") from None
         wanted.setdefault(source, []).append(kind)
+    if "ckpt" in wanted and args.checkpoint is None:
+        raise SystemExit("--evals ckpt:...: give the checkpoint (--checkpoint)")
+    if args.checkpoint is not None:
+        args.checkpoint = args.checkpoint.resolve()
     # only the demonstrations an evaluated policy is trained on
     makers = {"rig": record, "sim": collect}
-    stores = {source: makers[source](args, timings, env) for source in wanted}
+    stores = {s: makers[s](args, timings, env) for s in wanted if s in makers}
     rows: dict[tuple[str, str], dict] = {}
     for source, kinds in wanted.items():
-        ckpt = train(args, source, stores[source], timings, env)
+        if source == "ckpt":
+            ckpt = args.checkpoint
+        else:
+            ckpt = train(args, source, stores[source], timings, env)
         for kind, table in evaluate(args, source, ckpt, kinds, timings, env).items():
             rows[(source, kind)] = cell(table)
     timings["total"] = time.monotonic() - t0

@@ -158,6 +158,9 @@ class GrpcPolicyClient:
         self._stream_call: grpc.RpcContext | None = None
         self.counters: Counter[str] = Counter()
         self.delay = DelayEstimator()
+        self.now_ns: Callable[[], int] = time.time_ns
+        """The clock chunk arrivals are stamped on for :attr:`delay` (the capture clock; a
+        simulated robot on simulated time sets its own)."""
         """Round trips (capture -> chunk in hand) of this robot's chunks, as
         :attr:`PolicyClient.delay`; its p90 is the delay :meth:`with_prefix` commits to."""
         self._health_period_s = health_period_s
@@ -257,7 +260,7 @@ class GrpcPolicyClient:
                 ) from None
             raise ServerError(error_from_rpc(e)) from None
         chunk = chunk_from_pb(reply, self.max_bytes)
-        self.delay.record_chunk(chunk, time.time_ns())
+        self.delay.record_chunk(chunk, self.now_ns())
         with self._lock:
             self._latest = chunk
         return chunk
@@ -308,7 +311,7 @@ class GrpcPolicyClient:
                 if self.on_error:
                     self.on_error(err)
                 return
-            self.delay.record_chunk(chunk, time.time_ns())
+            self.delay.record_chunk(chunk, self.now_ns())
             with self._lock:
                 self._latest = chunk
             self.counters["chunks_received"] += 1

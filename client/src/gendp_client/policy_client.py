@@ -179,6 +179,9 @@ class PolicyClient:
         self.on_server_switch = on_server_switch
         self.counters: Counter[str] = Counter()
         self.delay = DelayEstimator()
+        self.now_ns: Callable[[], int] = time.time_ns
+        """The clock chunk arrivals are stamped on for :attr:`delay` (the capture clock; a
+        simulated robot on simulated time sets its own)."""
         """Round trips (capture -> chunk in hand) of this robot's chunks; its p90 is the delay
         :meth:`with_prefix` commits to."""
         self._seen_chunks: OrderedDict[tuple[str, int], str] = OrderedDict()
@@ -419,7 +422,7 @@ class PolicyClient:
                 ) from None
             if isinstance(msg, Error):
                 raise ServerError(msg)
-            self.delay.record_chunk(msg, time.time_ns())
+            self.delay.record_chunk(msg, self.now_ns())
             self._record_chunk(msg)
             self._note_chunk_server(msg)
             return msg
@@ -485,7 +488,7 @@ class PolicyClient:
             return
         if not self._first_chunk(chunk):
             return
-        self.delay.record_chunk(chunk, time.time_ns())
+        self.delay.record_chunk(chunk, self.now_ns())
         self._record_chunk(chunk)
         self._note_chunk_server(chunk)
         cb = self.on_chunk

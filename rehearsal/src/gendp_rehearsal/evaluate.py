@@ -38,16 +38,17 @@ class _OperatorAtTheStop:
 
     def __init__(self, rehearsal: Rehearsal, duration_s: float) -> None:
         self.r, self.limit_s = rehearsal, duration_s + STOP_GRACE_S
-        self.presses: list[float] = []  # seconds into the run
+        self.presses: list[float] = []  # seconds into the run (the bridge's clock)
+        self.clock = rehearsal.world.clock
         self._done = threading.Event()
-        self._t0 = time.monotonic()
+        self._t0 = self.clock.monotonic()
         self._thread = threading.Thread(target=self._run, name="eval-operator", daemon=True)
 
     def _run(self) -> None:
-        while not self._done.wait(self.limit_s if not self.presses else 5.0):
+        while not self.clock.wait(self._done, self.limit_s if not self.presses else 5.0):
             if self.r.operator is not None:
                 self.r.operator.keys.put("x")
-                self.presses.append(round(time.monotonic() - self._t0, 1))
+                self.presses.append(round(self.clock.monotonic() - self._t0, 1))
 
     def __enter__(self) -> _OperatorAtTheStop:
         self._thread.start()
@@ -76,7 +77,7 @@ class _Watcher:
     def _run(self) -> None:
         world = self.r.world
         bases = world.arm_bases()
-        while not self._stop.wait(self.sample_s):
+        while not world.clock.wait(self._stop, world.clock_s(self.sample_s)):
             with world.lock:
                 self.reached |= set(world.task.reached())
                 self.gendp_any = self.gendp_any or bool(world.task.gendp_criterion())

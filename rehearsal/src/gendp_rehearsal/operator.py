@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from gendp_protocols.robot import vx300s
 from gendp_protocols.rotations import pose_from_ee_action
+from gendp_robot import clock
 from gendp_robot.arms import control_table as ct
 from gendp_robot.arms.arm import Arm
 from gendp_robot.config import RobotConfig, ServoChain
@@ -59,16 +60,17 @@ class OperatorKeys(KeyReader):
 
 
 class _Hand:
-    """Moves one servo's horn: linear in wall time from where it was to the newest target."""
+    """Moves one servo's horn: linear in the bridge's time (:mod:`gendp_robot.clock`, the
+    servo's own clock) from where it was to the newest target."""
 
     def __init__(self, servo: SimulatedServo) -> None:
         self.servo = servo
         self.p0 = self.p1 = float(servo.position)
-        self.t0 = self.t1 = time.monotonic()
+        self.t0 = self.t1 = clock.monotonic()
         servo.hand = self
 
     def move(self, ticks: float, over_s: float) -> None:
-        now = time.monotonic()
+        now = clock.monotonic()
         self.p0, self.p1 = self(now), float(ticks)
         self.t0, self.t1 = now, now + max(over_s, 1e-6)
 
@@ -260,7 +262,7 @@ class ScriptedOperator:
         self.keys.put("s")
         self._say("recording; playing the expert")
         dt_sim = CONTROL_DT * pace
-        dt_wall = dt_sim / self.world.rtf
+        dt_hand = self.world.clock_s(dt_sim)
         with self.world.lock:
             for i, arm in enumerate(self.world.arms):
                 arm.target = self._leader_joints(i)[:6].copy()  # the expert plans from here
@@ -282,7 +284,7 @@ class ScriptedOperator:
                     q, ok = seeds[i], False
                 self.take.ik_failures += int(not ok)
                 seeds[i] = q
-                self._move_leader(i, q, float(grip[i]), dt_wall)
+                self._move_leader(i, q, float(grip[i]), dt_hand)
             self.take.expert_steps += 1
             t_sim += dt_sim
             if not self.world.wait_sim_time(t_sim):

@@ -50,15 +50,18 @@ class Rehearsal:
     @contextlib.contextmanager
     def _seams(self) -> Iterator[None]:
         import gendp_robot.cli as robot_cli
+        import gendp_robot.clock as robot_clock
         import gendp_robot.keys as robot_keys
 
         saved_hw, saved_keys = robot_cli._hardware, robot_keys.KeyReader
         saved_signals = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGUSR1)}
         robot_cli._hardware = self._hardware
         robot_keys.KeyReader = lambda: self.operator.keys  # noqa: E731 - the operator's
+        saved_clock = robot_clock.install(self.world.clock)  # simulated time unless rtf 1
         try:
             yield
         finally:
+            robot_clock.install(saved_clock)
             robot_cli._hardware, robot_keys.KeyReader = saved_hw, saved_keys
             for s, h in saved_signals.items():
                 signal.signal(s, h)

@@ -18,6 +18,17 @@ When the machine cannot keep up (a render or a busy CPU holds physics back by mo
 than ``max_lag_s``), simulated time slips instead of racing: the lag is dropped and
 counted (:attr:`SimWorld.slipped_s`), so the achieved factor is known
 (:meth:`SimWorld.achieved_rtf`).
+
+The bridge's clock (:mod:`gendp_robot.clock`): at ``rtf`` 1 the bridge runs on the host's
+clocks, as on the day. At any other factor it must run on simulated time, or its 50 Hz
+loop, camera rates and chunk times would be ``1 / rtf`` too fast for the scene:
+:attr:`SimWorld.clock` is then a :class:`SimClock` (``clock="sim"``; ``"host"`` or
+``"sim"`` can be asked for at any factor), which the rehearsal installs for the length of
+each ``gendp-robot`` command. A lab's machine that cannot render the workcell in real time
+(4 cameras at 320x240 want about 2.5 cores at 30 fps) runs the same bridge code at, say,
+``rtf`` 0.25: every stamp, tick and frame age is then in simulated seconds, and the
+server's compute time shrinks by the same factor, exactly as in ``gendp-sim eval --mode
+async --real-time-factor``.
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ import time
 from collections import deque
 
 import numpy as np
+from gendp_robot.clock import HOST, Clock
 from gendp_sim.cameras import OPENGL_TO_OPENCV, CameraSpec, default_rig
 from gendp_sim.env import SimEnv
 from gendp_sim.scene import PHYSICS_DT
@@ -35,6 +47,63 @@ from gendp_sim.scene import PHYSICS_DT
 log = logging.getLogger(__name__)
 
 ARM_DIM = 7  # 6 joints + gripper opening (0 closed .. 1 open)
+CLOCKS = ("auto", "host", "sim")
+
+
+class SimClock:
+    """Simulated time as a :class:`gendp_robot.clock.Clock`.
+
+    ``monotonic()`` is the world's simulated seconds, ``time_ns()`` the host's time at the
+    world's start plus simulated nanoseconds. Between physics steps the reading moves on
+    with the wall clock (times ``rtf``) but never past the next step, so it is smooth,
+    never goes back, and stalls when physics does (a slip). ``sleep`` and ``wait`` pace by
+    it, polling the host's clock at most every 2 ms.
+    """
+
+    name = "sim"
+
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+        self.epoch_ns = time.time_ns()
+        self._last = 0.0
+        self._lock = threading.Lock()
+
+    def monotonic(self) -> float:
+        sim_s, wall = self.world._tick
+        extra = 0.0 if wall is None else (time.perf_counter() - wall) * self.world.rtf
+        t = sim_s + min(max(extra, 0.0), PHYSICS_DT * 0.999)
+        with self._lock:
+            if t < self._last:
+                t = self._last
+            self._last = t
+        return t
+
+    def time_ns(self) -> int:
+        return self.epoch_ns + round(self.monotonic() * 1e9)
+
+    def _poll_s(self, remaining_sim_s: float) -> float:
+        return min(max(remaining_sim_s / self.world.rtf, 0.0002), 0.002)
+
+    def sleep(self, seconds: float) -> None:
+        if seconds <= 0:
+            return
+        target = self.monotonic() + seconds
+        while (left := target - self.monotonic()) > 0:
+            if self.world.stopped:
+                time.sleep(left / self.world.rtf)  # physics is over: the host's time
+                return
+            time.sleep(self._poll_s(left))
+
+    def wait(self, event: threading.Event, timeout_s: float | None) -> bool:
+        if timeout_s is None:
+            return event.wait()
+        target = self.monotonic() + timeout_s
+        while (left := target - self.monotonic()) > 0:
+            if self.world.stopped:
+                return event.wait(left / self.world.rtf)
+            if event.wait(self._poll_s(left)):
+                return True
+        return event.is_set()
 
 
 class SimWorld:
@@ -55,9 +124,12 @@ class SimWorld:
         rtf: float = 1.0,
         max_lag_s: float = 0.1,
         render_process: bool = True,
+        clock: str = "auto",
     ) -> None:
         if rtf <= 0:
             raise ValueError(f"rtf: must be positive, got {rtf}")
+        if clock not in CLOCKS:
+            raise ValueError(f"clock: {clock!r} is not one of {', '.join(CLOCKS)}")
         self.specs = list(cameras or default_rig())
         self._renderer = None
         if render_process:  # started first: it builds its copy of the scene meanwhile
@@ -76,17 +148,29 @@ class SimWorld:
         self._targets = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
         self._state = [t.copy() for t in self._targets]
         self.sim_time = 0.0
+        self._tick: tuple[float, float | None] = (0.0, None)  # (sim s, perf_counter at it)
         self.steps = 0
         self.slipped_s = 0.0
         self.renders = 0
         self.render_s = 0.0
         self.board: tuple | None = None  # (BoardConfig, T_world_board, actor) while laid out
-        # (time.time_ns(), scene state) after each physics step, for pictures of an instant
+        # (self.clock.time_ns(), scene state) after each physics step, for pictures of an instant
         self._history: deque[tuple[int, dict]] = deque(maxlen=round(1.0 / PHYSICS_DT))
         self._wall0: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
+        sim = clock == "sim" or (clock == "auto" and self.rtf != 1.0)
+        self.clock: Clock = SimClock(self) if sim else HOST
+        """The bridge's clock on this rig (see the module docstring)."""
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
+
+    def clock_s(self, sim_s: float) -> float:
+        """How long ``sim_s`` simulated seconds are on :attr:`clock`."""
+        return sim_s if isinstance(self.clock, SimClock) else sim_s / self.rtf
 
     # ------------------------------------------------------------ driver side
     @property
@@ -107,7 +191,7 @@ class SimWorld:
     def render(self, camera: int, at_ns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(color (H, W, 3) uint8 RGB, depth (H, W) uint16 mm) of one camera.
 
-        ``at_ns`` (``time.time_ns()`` clock): show the scene as it was then (the exposure
+        ``at_ns`` (:attr:`clock`'s ``time_ns``): show the scene as it was then (the exposure
         instant), from the states kept after each physics step for the last second; with
         the render process only (in-process pictures show the scene now)."""
         if self._renderer is not None:
@@ -227,6 +311,7 @@ class SimWorld:
             self._renderer.wait_ready()
         self._stop.clear()
         self._wall0 = time.monotonic()
+        self._tick = (self.sim_time, time.perf_counter())
         self._thread = threading.Thread(target=self._run, name="sim-physics", daemon=True)
         self._thread.start()
 
@@ -285,13 +370,14 @@ class SimWorld:
                 arm.compensate_gravity()
             self.cell.scene.step()
             state = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
+            self.steps += 1
+            self.sim_time = self.steps * PHYSICS_DT
+            self._tick = (self.sim_time, time.perf_counter())  # one assignment, as _state
             if self._renderer is not None:
                 from gendp_rehearsal.render_process import scene_state
 
-                self._history.append((time.time_ns(), scene_state(self.env)))
+                self._history.append((self.clock.time_ns(), scene_state(self.env)))
         self._state = state  # one assignment: readers see a whole snapshot
-        self.steps += 1
-        self.sim_time = self.steps * PHYSICS_DT
 
     def _run(self) -> None:
         try:

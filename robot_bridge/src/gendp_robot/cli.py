@@ -6,12 +6,12 @@ import argparse
 import json
 import logging
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 from gendp_client.scheduling import EXECUTION_MODES
 
+from gendp_robot import clock
 from gendp_robot.config import RobotConfig, fake_config
 
 log = logging.getLogger("gendp_robot")
@@ -118,11 +118,12 @@ def cmd_run(args: argparse.Namespace) -> int:
             key = keys.get()
             if key in ("x", " "):
                 estop.trigger(f"key {key!r}")
-            time.sleep(0.02)
+            clock.sleep(0.02)
 
     threading.Thread(target=watch_keys, daemon=True).start()
     session = open_session(session_cfg)
     client = PolicyClient(session, cfg.robot_id, accept_action_spaces=["joint_pos", "ee_pose"])
+    client.now_ns = clock.time_ns  # arrivals on the capture clock (the delay estimate)
     try:
         runner = PolicyRunner(cfg, rig, cams, client, hw.T_world_base(), estop)
         summary = runner.run(args.duration, connect_timeout_s=args.connect_timeout)

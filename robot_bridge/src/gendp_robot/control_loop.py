@@ -7,12 +7,13 @@ ones after it, and a tick more than one period late is skipped (counted as an ov
 from __future__ import annotations
 
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+
+from gendp_robot import clock
 
 
 @dataclass
@@ -59,26 +60,26 @@ class RateLoop:
         return self._stop.is_set()
 
     def run(self, duration_s: float | None = None) -> None:
-        t0 = time.perf_counter()
+        t0 = clock.monotonic()
         k = 0
         while not self._stop.is_set():
             deadline = t0 + k * self.period_s
             if duration_s is not None and deadline - t0 >= duration_s:
                 break
-            now = time.perf_counter()
+            now = clock.monotonic()
             if deadline > now:
-                self._stop.wait(deadline - now)
+                clock.wait(self._stop, deadline - now)
                 if self._stop.is_set():
                     break
-            start = time.perf_counter()
+            start = clock.monotonic()
             if start - deadline > self.period_s:  # fell a whole period behind: skip ahead
                 self.overruns += 1
                 k = int((start - t0) / self.period_s) + 1
                 continue
             self._late.append(start - deadline)
             self._starts.append(start)
-            keep_going = self.tick(time.time_ns(), k)
-            self._busy.append(time.perf_counter() - start)
+            keep_going = self.tick(clock.time_ns(), k)
+            self._busy.append(clock.monotonic() - start)
             self.ticks += 1
             k += 1
             if keep_going is False:

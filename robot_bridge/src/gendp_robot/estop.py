@@ -14,7 +14,8 @@ from __future__ import annotations
 import logging
 import signal
 import threading
-import time
+
+from gendp_robot import clock
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,7 @@ class EStop:
         """A safe stop that never escalates (for stops raised by code, e.g. bus errors)."""
         if not self._event.is_set():
             self.reason = reason
-            self.time_ns = time.time_ns()
+            self.time_ns = clock.time_ns()
             self._event.set()
             log.error(
                 "STOP: %s. Moving the arms to their sleep pose; press again (or SIGUSR2) "
@@ -51,7 +52,7 @@ class EStop:
         """Torque off at once, wherever the arms are."""
         if not self._event.is_set():
             self.reason = reason
-            self.time_ns = time.time_ns()
+            self.time_ns = clock.time_ns()
             self._event.set()
         if not self._hard.is_set():
             self.hard_reason = reason

@@ -8,11 +8,11 @@ readings over ``sample_s``. The measured mappings replace the preset's in the ro
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
 
 import numpy as np
 
+from gendp_robot import clock
 from gendp_robot.arms.arm import Arm
 from gendp_robot.arms.rig import ArmRig
 from gendp_robot.config import GripperMapping, RobotConfig
@@ -30,10 +30,10 @@ def measure_gripper(arm: Arm, prompt: Prompt, sample_s: float = 1.0) -> GripperM
     for state in ("open", "closed"):
         prompt(arm, state)
         samples = []
-        t_end = time.monotonic() + sample_s
-        while time.monotonic() < t_end:
+        t_end = clock.monotonic() + sample_s
+        while clock.monotonic() < t_end:
             samples.append(arm.read_gripper_rad())
-            time.sleep(0.02)
+            clock.sleep(0.02)
         angles[state] = float(np.median(samples))
     travel = abs(angles["open"] - angles["closed"])
     if travel < MIN_TRAVEL_RAD:

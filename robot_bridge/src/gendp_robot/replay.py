@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from gendp_protocols.messages import ActionChunk
 
+from gendp_robot import clock
 from gendp_robot.executor import SafeExecutor
 
 
@@ -26,7 +25,7 @@ def approach_and_follow(
         + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (actions[0] - present)[None]
     )
     steps = np.concatenate([ramp, actions], axis=0).astype(np.float32)
-    now = time.time_ns()
+    now = clock.time_ns()
     return ActionChunk(
         robot_id=robot_id,
         episode_id="replay",
@@ -54,8 +53,8 @@ def replay_actions(
     states = []
     for t in times:
         # Read half a step after the action's time, so the servo has had time to follow.
-        wait = (t - time.time_ns()) * 1e-9 + dt / 2
+        wait = (t - clock.time_ns()) * 1e-9 + dt / 2
         if wait > 0:
-            time.sleep(wait)
+            clock.sleep(wait)
         states.append(executor.present_state())
     return np.stack(states), times

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 import uuid
 from dataclasses import dataclass
 
@@ -25,6 +24,7 @@ from gendp_client.scheduling import (
 )
 from gendp_protocols.messages import ACTION_SPACES, ServerInfo
 
+from gendp_robot import clock
 from gendp_robot.arms.rig import ArmRig
 from gendp_robot.cameras.capture import CameraRig, StaleCameraError
 from gendp_robot.config import RobotConfig
@@ -161,7 +161,7 @@ class PolicyRunner:
     def _on_chunk(self, chunk) -> None:
         self.chunks_received += 1
         # frame -> chunk: from the newest camera frame of the observation to its answer
-        self.latency_ms.append((time.time_ns() - chunk.obs_capture_time_ns) / 1e6)
+        self.latency_ms.append((clock.time_ns() - chunk.obs_capture_time_ns) / 1e6)
         if self.requests is not None:
             self.requests.answered(chunk.obs_capture_time_ns)
         if self.with_prefix:
@@ -218,11 +218,11 @@ class PolicyRunner:
         self.client.on_error = self._on_error
         self.executor.start()
         interval = observation_interval_s(self.config.control.obs_interval_s, info)
-        t_end = None if duration_s is None else time.monotonic() + duration_s
-        next_t = time.monotonic()
+        t_end = None if duration_s is None else clock.monotonic() + duration_s
+        next_t = clock.monotonic()
         try:
             while self.executor.running and not self.estop.triggered:
-                if t_end is not None and time.monotonic() >= t_end:
+                if t_end is not None and clock.monotonic() >= t_end:
                     break
                 try:
                     frames = self.cameras.frames()
@@ -233,7 +233,7 @@ class PolicyRunner:
                     self.executor.paused = "camera_stale"
                     self.stale_camera_skips += 1
                     next_t += interval
-                    time.sleep(max(next_t - time.monotonic(), 0.0))
+                    clock.sleep(max(next_t - clock.monotonic(), 0.0))
                     continue
                 if self.executor.paused == "camera_stale":
                     log.warning("cameras fresh again: sending observations")
@@ -257,10 +257,10 @@ class PolicyRunner:
                             obs = self._with_prefix(obs)
                         self.client.publish(obs, history_only=use == "history")
                         if use == "request":  # how old its newest frame was when it left
-                            self.frame_age_ms.append((time.time_ns() - t_cap) / 1e6)
+                            self.frame_age_ms.append((clock.time_ns() - t_cap) / 1e6)
                         self.observations += 1
                 next_t += interval
-                time.sleep(max(next_t - time.monotonic(), 0.0))
+                clock.sleep(max(next_t - clock.monotonic(), 0.0))
             while self.estop.triggered and self.executor.running:
                 self.executor.join(0.5)  # the safe stop (a second stop makes it hard)
         finally:
@@ -345,9 +345,9 @@ def observation_interval_s(config_s: float, info: ServerInfo) -> float:
 
 
 def wait_for(predicate, timeout_s: float, poll_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    deadline = clock.monotonic() + timeout_s
+    while clock.monotonic() < deadline:
         if predicate():
             return True
-        time.sleep(poll_s)
+        clock.sleep(poll_s)
     return predicate()

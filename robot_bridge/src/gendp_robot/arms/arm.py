@@ -7,11 +7,11 @@ An arm's state is (7,): 6 joint angles in radians, then the gripper normalized t
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 from gendp_protocols.robot import vx300s
 
+from gendp_robot import clock
 from gendp_robot.arms import control_table as ct
 from gendp_robot.arms.bus import DynamixelBus, DynamixelError
 from gendp_robot.config import POSITION_P_GAIN, GripperMapping, ServoChain
@@ -268,7 +268,7 @@ class PuppetArm(Arm):
         current (Dynamixel units); then torque on holding the present position."""
         g = self.ids[6]
         self.bus.reboot(g)
-        time.sleep(self.reboot_wait_s)
+        clock.sleep(self.reboot_wait_s)
         limit = self.bus.read(g, ct.CURRENT_LIMIT)
         if limit < self.gripper_goal_current_units:
             self.bus.write(g, ct.TORQUE_ENABLE, 0)

@@ -22,13 +22,13 @@ from __future__ import annotations
 import logging
 import math
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 from gendp_protocols.messages import CameraFrame
 
+from gendp_robot import clock
 from gendp_robot.cameras.clock import ClockOffsetEstimator
 from gendp_robot.cameras.driver import CameraDevice, CameraDriver, Intrinsics
 from gendp_robot.config import CameraConfig
@@ -119,7 +119,7 @@ class CameraCapture:
                 self.settings = self.device.apply_settings(self.config)
             except Exception as e:  # noqa: BLE001 - not back yet
                 self.error = e
-                self._stop.wait(self.reconnect_backoff_s)
+                clock.wait(self._stop, self.reconnect_backoff_s)
                 continue
             self.error = None
             self.reconnects += 1
@@ -186,7 +186,7 @@ class CameraCapture:
             if self._latest is None:
                 return float("inf")
             t = self._latest.capture_time_ns
-        return ((time.time_ns() if now_ns is None else now_ns) - t) * 1e-9
+        return ((clock.time_ns() if now_ns is None else now_ns) - t) * 1e-9
 
     def wait_first(self, timeout_s: float = 5.0) -> CameraFrame:
         with self._new:
@@ -206,7 +206,7 @@ class CameraCapture:
                 latency_ms_p50=float(np.median(lat) * 1e-6) if len(lat) else float("nan"),
                 settings=dict(self.settings),
                 frame_age_ms=(
-                    (time.time_ns() - self._latest.capture_time_ns) * 1e-6
+                    (clock.time_ns() - self._latest.capture_time_ns) * 1e-6
                     if self._latest is not None
                     else float("nan")
                 ),
@@ -253,7 +253,7 @@ class CameraRig:
         that time (host clock, within the last ``RECENT_S``)."""
         out = [c.latest() for c in self.captures]
         if check_age:
-            now = time.time_ns()
+            now = clock.time_ns()
             stale = [
                 (c.name, c.config.serial, c.frame_age_s(now))
                 for c in self.captures

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
+from gendp_robot import clock
 from gendp_robot.cameras.driver import DeviceInfo, Intrinsics, RawFrames
 from gendp_robot.config import CameraConfig
 
@@ -100,7 +99,7 @@ class RealSenseDevice:
             frames = self._pipeline.wait_for_frames(int(timeout_s * 1000))
         except RuntimeError as e:
             raise TimeoutError(f"camera {self.serial}: no frames in {timeout_s} s ({e})") from e
-        received = time.time_ns()
+        received = clock.time_ns()
         frames = self._align.process(frames)
         color, depth = frames.get_color_frame(), frames.get_depth_frame()
         depth_raw = np.asanyarray(depth.get_data())

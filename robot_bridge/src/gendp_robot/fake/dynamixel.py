@@ -34,11 +34,11 @@ from __future__ import annotations
 import math
 import random
 import threading
-import time
 from collections.abc import Callable
 
 import dynamixel_sdk as dxl
 
+from gendp_robot import clock
 from gendp_robot.arms import control_table as ct
 
 INST_PING, INST_READ, INST_WRITE, INST_REBOOT = 0x01, 0x02, 0x03, 0x08
@@ -69,7 +69,7 @@ class SimulatedServo:
         max_speed_rad_s: float = 6.0,
         fall_rad_s: float = 0.0,
         rest_ticks: float = ct.CENTER_TICKS,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = clock.monotonic,
         mount_drive_mode: int = 0,
         overload_s: float = 1.0,
         overload_error_ticks: float = 150.0,
@@ -294,7 +294,7 @@ class FakeChain:
         self.drop_probability = drop_probability
         self.dropped = 0
         self._rng = random.Random(seed)
-        self._t_couple = time.monotonic()
+        self._t_couple = clock.monotonic()
 
     @property
     def s_per_byte(self) -> float:
@@ -319,7 +319,7 @@ class FakeChain:
 
     def _couple(self) -> None:
         """Shadows turn with their primaries; torqued pairs with goals apart strain."""
-        now = time.monotonic()
+        now = clock.monotonic()
         dt, self._t_couple = now - self._t_couple, now
         for s in self.servos.values():
             if s.primary is None:
@@ -356,7 +356,7 @@ class FakeChain:
         if reply:
             wait += self.latency_timer_ms * 1e-3
         if wait > 0:
-            time.sleep(wait)
+            clock.sleep(wait)
         return reply
 
     def _dispatch(self, sid: int, inst: int, p: bytes) -> bytes:

@@ -9,12 +9,12 @@ consumer that falls behind gets the newest frame and sees a gap in frame numbers
 from __future__ import annotations
 
 import threading
-import time
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
+from gendp_robot import clock
 from gendp_robot.cameras.driver import DeviceInfo, Intrinsics, RawFrames
 from gendp_robot.config import CameraConfig
 
@@ -126,7 +126,7 @@ class FakeRealSenseDevice:
     def start(self) -> None:
         if self.unplugged:
             raise RuntimeError(f"camera {self.serial}: no device connected")
-        self._t0_ns = time.time_ns()
+        self._t0_ns = clock.time_ns()
         self._next = 0
         self._streaming.set()
 
@@ -151,11 +151,11 @@ class FakeRealSenseDevice:
     def wait_frames(self, timeout_s: float) -> RawFrames:
         if not self._streaming.is_set():
             raise RuntimeError(f"camera {self.serial}: wait_frames before start")
-        deadline = time.monotonic() + timeout_s
+        deadline = clock.monotonic() + timeout_s
         if self.unplugged:
-            time.sleep(timeout_s)
+            clock.sleep(timeout_s)
             raise TimeoutError(f"camera {self.serial}: no frames in {timeout_s} s")
-        now = time.time_ns()
+        now = clock.time_ns()
         # Newest frame already exposed (queue of one): skip frames the consumer missed.
         latest = max(self._next, int((now - self._t0_ns) * self.config.fps // 1e9))
         k = latest
@@ -163,12 +163,12 @@ class FakeRealSenseDevice:
         arrival = capture + round(
             (self.latency_ms + self._rng.exponential(self.latency_tail_ms)) * 1e6
         )
-        wait = (arrival - time.time_ns()) * 1e-9
-        if time.monotonic() + max(wait, 0) > deadline:
-            time.sleep(max(deadline - time.monotonic(), 0))
+        wait = (arrival - clock.time_ns()) * 1e-9
+        if clock.monotonic() + max(wait, 0) > deadline:
+            clock.sleep(max(deadline - clock.monotonic(), 0))
             raise TimeoutError(f"camera {self.serial}: no frames in {timeout_s} s")
         if wait > 0:
-            time.sleep(wait)
+            clock.sleep(wait)
         self._next = k + 1
         color, depth = self.scene.render((capture - self._t0_ns) * 1e-9)
         device_ms = self.boot_offset_ms + (capture - self._t0_ns) * 1e-6 * (1 + self.drift)
@@ -181,7 +181,7 @@ class FakeRealSenseDevice:
             timestamp_ms=device_ms,
             domain="hardware_clock",
             frame_number=k,
-            host_receive_ns=time.time_ns(),
+            host_receive_ns=clock.time_ns(),
         )
 
     def stop(self) -> None:
