@@ -383,6 +383,14 @@ def plot_latency(latency: dict[str, dict[str, float]], path: Path) -> bool:
 
 
 # ----------------------------------------------------------------------------- main
+WORKSPACE_Z_MIN = {"insert_pencil": 0.003, "hang_mug": 0.015}
+"""The demo preset's lowest scene point, m above the table, per task. 3 mm drops the table
+and keeps insert_pencil's 1 cm-thick pencil. 15 mm drops hang_mug's tree base plate (a 7 cm
+disc 12 mm thick that took a third of the K points): over three trainings on the same 50
+demonstrations, unseen strict success 19/60 (32%) against 0/20 with the plate, seen 31/60
+(52%) against 13/20 (docs/longer-run-report/, "the tree's base plate")."""
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--task", default="insert_pencil", choices=["insert_pencil", "hang_mug"])
@@ -430,9 +438,10 @@ def main() -> int:
     ap.add_argument(
         "--workspace-z-min",
         type=float,
-        default=0.003,
-        help="lowest scene point kept, m above the table (demo preset; 0.003 drops the table "
-        "and keeps the 1 cm-thick pencil; hang_mug's tree base plate is 12 mm thick)",
+        default=None,
+        help="lowest scene point kept, m above the table (demo preset; default per task: "
+        + ", ".join(f"{t} {z}" for t, z in WORKSPACE_Z_MIN.items())
+        + "; see WORKSPACE_Z_MIN)",
     )
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
@@ -448,6 +457,8 @@ def main() -> int:
     )
     ap.add_argument("--async-rtf", type=float, default=1.0, help="async eval real-time factor")
     args = ap.parse_args()
+    if args.workspace_z_min is None:
+        args.workspace_z_min = WORKSPACE_Z_MIN[args.task]
     if args.channels is None:
         from gendp_sim.tasks import TASKS
 

@@ -1,11 +1,11 @@
 {
   "base": "small",
   "num_steps": 2790,
-  "references": "/work/main/reports/crop/hang_mug/references",
+  "references": "reports/crop/hang_mug/references",
   "fields": {
     "backbone": {
       "kind": "learned",
-      "model": "/work/main/reports/crop/hang_mug/backbone"
+      "model": "reports/crop/hang_mug/backbone"
     },
     "num_points": 512,
     "pixel_stride": 2,
