@@ -35,6 +35,9 @@ def test_script_arguments_name_what_is_wrong(tmp_path: Path) -> None:
     assert rc.parse_kind("sim-async-inpaint") == ("sim-async", "inpaint")
     assert rc.server_args("robot-rtc") == ["--prefix-mode", "rtc"]
     assert rc.server_args("sim-async-inpaint") == rc.server_args("sim-sync") == []
+    # below real time the rig's capture stamps are simulated: the frame-age check widens
+    assert rc.server_args("robot", 0.2) == ["--max-obs-age-s", str(rc.WIDE_OBS_AGE_S)]
+    assert rc.server_args("robot-rtc", 0.5)[:2] == ["--prefix-mode", "rtc"]
     with pytest.raises(ValueError, match="real-time"):
         rc.parse_kind("sim-sync-rtc")
     with pytest.raises(ValueError, match="robot-fast: EVAL in"):

@@ -250,7 +250,8 @@ class CameraRig:
         is older than its ``max_frame_age_s`` (or missing). ``align``: each camera's frame
         nearest the oldest newest capture time (the set shows one instant, see the module
         docstring); otherwise each camera's newest. ``at_ns``: each camera's frame nearest
-        that time (host clock, within the last ``RECENT_S``)."""
+        that time (the bridge's clock, :mod:`gendp_robot.clock`, within the last
+        ``RECENT_S``)."""
         out = [c.latest() for c in self.captures]
         if check_age:
             now = clock.time_ns()
