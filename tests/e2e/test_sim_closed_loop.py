@@ -8,6 +8,7 @@ chunk it sends is a reachable target: the arm must end up inside that box.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -105,18 +106,36 @@ def test_async_episode_runs_on_while_the_server_infers(
     ckpt = make_checkpoint(
         tmp_path / "ckpt", action_space="ee_pose", action_dim=10, action_limits=(lo, hi)
     )
-    server_factory(ckpt, port)
+    # below real time the frames carry simulated time, which falls behind the server's clock
+    server_factory(ckpt, port, extra_args=["--max-obs-age-s", "1e6"])
     env = SimEnv("insert_pencil", width=160, height=120, robot_id="sim-async")
     with open_session(loopback(port)) as session:
         client = PolicyClient(session, "sim-async", accept_action_spaces=["ee_pose"])
+        published: list[tuple[int, bool]] = []
+        publish = client.publish
+
+        def recording(obs, **kw):
+            published.append((obs.capture_time_ns, bool(kw.get("history_only"))))
+            return publish(obs, **kw)
+
+        client.publish = recording
         try:
             info = client.connect(timeout_s=30)
+            wall0 = time.time_ns()
             result, stats = run_async_policy_rollout(
                 env, client, seed=0, split="train", real_time_factor=0.5, max_steps=60
             )
         finally:
             client.close()
     obs_steps = max(1, round(info.obs_interval_s / CONTROL_DT))
+    # each history frame and the request after it are the policy's obs_interval_s apart on
+    # the stamps the server sees (simulated time: at RTF 0.5 wall stamps would be twice
+    # that, and the server's history window would drop the older frame)
+    pairs = [(a, b) for (a, ha), (b, hb) in zip(published, published[1:]) if ha and not hb]
+    assert pairs, published
+    for a, b in pairs:
+        assert b - a == round(obs_steps * CONTROL_DT * 1e9), (a, b)
+    assert wall0 <= published[0][0] <= time.time_ns()  # on the host's epoch, behind it
     assert result.steps == 60 and not result.ended_early
     uses = stats.frame_uses  # the request cadence decided on each due frame, one per interval
     assert sum(uses.values()) == -(-60 // obs_steps)

@@ -153,3 +153,17 @@ def test_gendp_robot_run_below_real_time(
     assert sim >= 4.0 and wall >= 4.0 / RTF, (sim, wall)
     age = float(re.search(r"frame age at publish: p50 ([\d.]+) ms", out).group(1))
     assert 0 < age < 3 * 1000 / FPS, out  # simulated ms, not the growing host-clock lag
+
+    # evaluate: a reset between seeds starts the episode's sim_time at 0; the bridge's
+    # clock goes on (it stalled, and the cameras' first frames with it, when it did not)
+    from gendp_rehearsal.evaluate import evaluate
+
+    before = world.clock.monotonic()
+    table = evaluate(r, "insert_pencil", [3, 4], "train", 3.0, tmp_path / "eval", 90.0)
+    assert world.clock.monotonic() >= before + 6.0
+    assert table["episodes"] == 2 and table["failed_runs"] == [], table["failed_runs"]
+    for row in table["per_episode"]:
+        run = row["run"]
+        assert run["chunks_admitted"] >= 1, run
+        assert 130 <= run["timing"]["ticks"] <= 155, run["timing"]  # 3 simulated s at 50 Hz
+        assert 0 < run["frame_age_ms"]["p50"] < 3 * 1000 / FPS, run["frame_age_ms"]

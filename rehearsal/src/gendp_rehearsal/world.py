@@ -53,8 +53,9 @@ CLOCKS = ("auto", "host", "sim")
 class SimClock:
     """Simulated time as a :class:`gendp_robot.clock.Clock`.
 
-    ``monotonic()`` is the world's simulated seconds, ``time_ns()`` the host's time at the
-    world's start plus simulated nanoseconds. Between physics steps the reading moves on
+    ``monotonic()`` is the world's simulated seconds (summed over its episodes: a reset
+    starts the episode's ``sim_time`` at 0, not this clock), ``time_ns()`` the host's time
+    at the world's creation plus simulated nanoseconds. Between physics steps the reading moves on
     with the wall clock (times ``rtf``) but never past the next step, so it is smooth,
     never goes back, and stalls when physics does (a slip). ``sleep`` and ``wait`` pace by
     it, polling the host's clock at most every 2 ms.
@@ -148,7 +149,11 @@ class SimWorld:
         self._targets = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
         self._state = [t.copy() for t in self._targets]
         self.sim_time = 0.0
-        self._tick: tuple[float, float | None] = (0.0, None)  # (sim s, perf_counter at it)
+        # simulated seconds of the episodes before this one (a reset starts sim_time at 0;
+        # the bridge's clock goes on from where it was)
+        self._earlier_s = 0.0
+        # (the clock's simulated s, perf_counter at it), for SimClock
+        self._tick: tuple[float, float | None] = (0.0, None)
         self.steps = 0
         self.slipped_s = 0.0
         self.renders = 0
@@ -295,7 +300,9 @@ class SimWorld:
             self.task, self.cell, self.arms = self.env.task, self.env.cell, self.env.cell.arms
             self._targets = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
             self._state = [t.copy() for t in self._targets]
+            self._earlier_s += self.sim_time
             self.steps, self.sim_time, self.slipped_s = 0, 0.0, 0.0
+            self._tick = (self._earlier_s, self._tick[1])
         if running:
             self.start()
 
@@ -311,7 +318,7 @@ class SimWorld:
             self._renderer.wait_ready()
         self._stop.clear()
         self._wall0 = time.monotonic()
-        self._tick = (self.sim_time, time.perf_counter())
+        self._tick = (self._earlier_s + self.sim_time, time.perf_counter())
         self._thread = threading.Thread(target=self._run, name="sim-physics", daemon=True)
         self._thread.start()
 
@@ -372,7 +379,7 @@ class SimWorld:
             state = [np.append(a.qpos(), a.gripper_opening()) for a in self.arms]
             self.steps += 1
             self.sim_time = self.steps * PHYSICS_DT
-            self._tick = (self.sim_time, time.perf_counter())  # one assignment, as _state
+            self._tick = (self._earlier_s + self.sim_time, time.perf_counter())  # as _state
             if self._renderer is not None:
                 from gendp_rehearsal.render_process import scene_state
 

@@ -92,7 +92,14 @@ def _server_args(p: argparse.ArgumentParser) -> None:
         help="sync: the sim waits for each chunk; async: simulated time runs on at "
         "--real-time-factor while the server infers",
     )
-    p.add_argument("--real-time-factor", type=float, default=1.0, help="async: sim s per wall s")
+    p.add_argument(
+        "--real-time-factor",
+        type=float,
+        default=1.0,
+        help="async: sim s per wall s; at any factor but 1 frames carry simulated time, so "
+        "the server needs a freshness check as wide as the drift (gendp-server serve "
+        "--max-obs-age-s below real time, --max-future-skew-s above)",
+    )
     p.add_argument(
         "--expiry", type=float, default=1.0, help="async: hold on chunks older than this (s)"
     )

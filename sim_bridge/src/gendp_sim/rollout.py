@@ -373,8 +373,15 @@ def run_async_policy_rollout(
     holds). The scheduler runs on the simulated clock: a chunk answering the frame
     captured at simulated time s is re-stamped from s (its offsets kept), so a server
     that takes L wall seconds costs ``L * real_time_factor`` simulated seconds, the
-    delay a robot running at that speed would see. Frames carry their wall capture time
-    (the server's freshness check applies as on a robot).
+    delay a robot running at that speed would see. At a real-time factor of 1 frames
+    carry their wall capture time (the server's freshness check applies as on a robot).
+    At any other factor they carry simulated time on the host's epoch (the wall time at
+    the episode's start plus the simulated time of the frame), as the rehearsal rig's
+    bridge does below real time: the server picks each request's history frames by
+    capture time at the policy's ``obs_interval_s``, so wall stamps 1 / factor as far
+    apart would drop the history frame from its window and repeat the current one. Such a
+    server needs a freshness check as wide as the run's drift (``gendp-server serve
+    --max-obs-age-s`` below real time, ``--max-future-skew-s`` above).
 
     ``tail``: execute the newest chunk's actions past its horizon while the next chunk is
     late (`ActionScheduler`'s tail); False holds instead (as before the tail existed).
@@ -410,12 +417,23 @@ def run_async_policy_rollout(
         inject_delay_ms=getattr(info, "inject_delay_ms", 0.0),
         requests=requests,
     )
-    sent: dict[int, tuple[int, int]] = {}  # obs seq -> (wall capture ns, sim ns)
+    # obs seq -> (capture stamp the server saw, sim ns, wall ns when it was ready)
+    sent: dict[int, tuple[int, int, int]] = {}
     lock = threading.Lock()
     chunks = [0]
+    sim_stamps = real_time_factor != 1.0
+    epoch_ns = time.time_ns()
 
     def sim_ns(step: int) -> int:
         return round(step * CONTROL_DT * 1e9)
+
+    def stamped(obs, step: int):
+        """``obs`` with the capture stamp the server sees (see the docstring)."""
+        if not sim_stamps:
+            return obs
+        t = epoch_ns + sim_ns(step)
+        cams = [c.model_copy(update={"capture_time_ns": t}) for c in obs.cameras]
+        return obs.model_copy(update={"capture_time_ns": t, "cameras": cams})
 
     def on_chunk(chunk) -> None:
         arrived = time.time_ns()
@@ -423,8 +441,8 @@ def run_async_policy_rollout(
             stamp = sent.get(chunk.obs_seq) if chunk.episode_id == env.episode_id else None
         if stamp is None:
             return  # another episode's, or not ours
-        wall_ns, s_ns = stamp
-        if chunk.obs_capture_time_ns != wall_ns:
+        capture_ns, s_ns, wall_ns = stamp
+        if chunk.obs_capture_time_ns != capture_ns:
             return
         stats.latency_ms.append((arrived - wall_ns) / 1e6)
         stats.prefix_steps.append(int(chunk.prefix_steps or 0))
@@ -436,13 +454,18 @@ def run_async_policy_rollout(
         except IncompatibleChunk:
             log.warning("async rollout: refused an incompatible chunk")
 
-    previous = client.on_chunk
+    previous, previous_now = client.on_chunk, getattr(client, "now_ns", None)
     client.on_chunk = on_chunk
     frames: list[np.ndarray] = []
     holds = steps = 0
     checks = _EpisodeChecks(env, early_end)
     ended_early = False
     t0 = time.monotonic()
+    if sim_stamps:  # arrivals on the frames' clock: the delay estimate is simulated time
+        client.now_ns = lambda: epoch_ns + round((time.monotonic() - t0) * real_time_factor * 1e9)
+    # the delay estimate in simulated seconds: wall seconds x the factor, or as it is when
+    # arrivals are stamped on simulated time
+    delay_scale = 1.0 if sim_stamps else real_time_factor
     try:
         while steps < limit and not ended_early:
             due = t0 + steps * CONTROL_DT / real_time_factor
@@ -453,22 +476,23 @@ def run_async_policy_rollout(
                 stats.late_steps += 1
             use = "request"
             if steps % obs_steps == 0 and cadence is not None:
-                delay_sim_s = client.delay.estimate_s() * real_time_factor
+                delay_sim_s = client.delay.estimate_s() * delay_scale
                 use = cadence.use(sim_ns(steps), scheduler, delay_sim_s)
             if steps % obs_steps == 0 and use == "history":
-                client.publish(observe_now(env), history_only=True)
+                client.publish(stamped(observe_now(env), steps), history_only=True)
                 stats.observations += 1
             elif steps % obs_steps == 0 and use == "request":
                 obs = observe_now(env)
                 wall = obs.capture_time_ns
+                obs = stamped(obs, steps)
                 if with_prefix:
                     estimate_ms = client.delay.estimate_s() * 1e3
-                    obs = client.with_prefix(obs, scheduler, sim_ns(steps), real_time_factor)
+                    obs = client.with_prefix(obs, scheduler, sim_ns(steps), delay_scale)
                     if obs.committed_prefix is not None:
                         stats.delay_estimate_ms.append(estimate_ms)
                         stats.committed_steps.append(obs.committed_prefix.n_committed)
                 with lock:
-                    sent[obs.seq] = (wall, sim_ns(steps))
+                    sent[obs.seq] = (obs.capture_time_ns, sim_ns(steps), wall)
                 client.publish(obs)
                 stats.observations += 1
                 if record_every and (steps // obs_steps) % record_every == 0:
@@ -479,6 +503,8 @@ def run_async_policy_rollout(
             ended_early = checks.may_end
     finally:
         client.on_chunk = previous
+        if sim_stamps:
+            client.now_ns = previous_now
     stats.sustained_rtf = steps * CONTROL_DT / max(time.monotonic() - t0, 1e-9)
     if cadence is not None:
         stats.frame_uses = dict(cadence.counts)
