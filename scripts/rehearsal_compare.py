@@ -294,11 +294,21 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
         + (f" --checkpoint {rel(args.checkpoint)}" if args.checkpoint else "")
         + f" --evals {' '.join(args.evals)}`",
         "",
-        f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
-        f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
-        f"at 25 Hz; {args.steps} optimizer steps each, the demo's configuration "
-        f"(`{rel(args.demo)}/train_config.yaml`, every pixel back-projected); the operator "
-        f"played the expert {args.pace}x slower than `gendp-sim collect` does.",
+    ]
+    if any(s != "ckpt" for s, _ in rows):
+        lines.append(
+            f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
+            f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
+            f"at 25 Hz; {args.steps} optimizer steps each, the demo's configuration "
+            f"(`{rel(args.demo)}/train_config.yaml`, every pixel back-projected); the operator "
+            f"played the expert {args.pace}x slower than `gendp-sim collect` does."
+        )
+    if args.checkpoint is not None:
+        lines.append(
+            f"- `ckpt`: `{rel(args.checkpoint)}` as it is; the rig's {args.cameras} cameras at "
+            f"{args.width}x{args.height}, {args.fps} fps."
+        )
+    lines += [
         f"- Evaluation: seeds 1000..{999 + args.eval_episodes} of the train split, "
         f"{args.duration} s per episode, the strict end-state check and GenDP's criterion, "
         "Wilson 95% intervals.",
