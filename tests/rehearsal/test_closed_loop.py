@@ -21,44 +21,21 @@ from gendp_client.policy_client import PolicyClient
 from gendp_client.session import loopback, open_session
 from gendp_protocols.robot import vx300s
 from gendp_rehearsal.session import Rehearsal
-from gendp_robot.config import SLEEP_POSE_RAD, START_POSE_RAD, RobotConfig
+from gendp_robot.config import SLEEP_POSE_RAD, RobotConfig
 from gendp_robot.estop import EStop
 from gendp_robot.runner import PolicyRunner, wait_for
 
-from tests.conftest import free_port
-from tests.e2e.server_fixture import ServerProcess, make_checkpoint
+from tests.e2e.server_fixture import ServerProcess
 
-from .conftest import FPS, IMAGE, make_world
+from .conftest import CENTRE, FPS, SPAN_RAD, make_world, rig_server
 
 pytestmark = pytest.mark.timeout(400)
-
-SPAN_RAD = 0.04
-CENTRE = np.append(START_POSE_RAD, 0.8)
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    root = tmp_path_factory.mktemp("rehearsal_server")
-    ckpt = make_checkpoint(
-        root / "ckpt",
-        image_size=IMAGE,
-        cameras=("camera_0", "camera_1"),
-        action_space="joint_pos",
-        action_dim=7,
-        action_limits=(CENTRE - SPAN_RAD, CENTRE + SPAN_RAD),
-        # at the rig's 25 Hz record rate, as a policy trained on its episodes: history
-        # frames 40 ms apart, closer than the bridge's default observation spacing (0.1 s),
-        # under which no request was ever sent
-        dt=0.04,
-    )
-    proc = ServerProcess(ckpt, free_port(), root / "server.log", server_id="rehearsal-server")
-    proc.start()
-    try:
-        proc.wait_ready(180.0)
+    with rig_server(tmp_path_factory.mktemp("rehearsal_server"), "rehearsal-server") as proc:
         yield proc
-    finally:
-        if proc.proc is not None and proc.proc.poll() is None:
-            proc.kill()
 
 
 @pytest.fixture(scope="module")

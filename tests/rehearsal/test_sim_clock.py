@@ -23,11 +23,9 @@ from gendp_robot import clock
 from gendp_robot.control_loop import RateLoop
 from gendp_sim.cameras import default_rig
 
-from tests.conftest import free_port
-from tests.e2e.server_fixture import ServerProcess, make_checkpoint
+from tests.e2e.server_fixture import ServerProcess
 
-from .conftest import FPS, IMAGE
-from .test_closed_loop import CENTRE, SPAN_RAD
+from .conftest import FPS, IMAGE, rig_server
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -103,28 +101,10 @@ def test_the_executor_loop_ticks_in_simulated_time(world: SimWorld) -> None:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    root = tmp_path_factory.mktemp("slow_rig_server")
-    ckpt = make_checkpoint(
-        root / "ckpt",
-        image_size=IMAGE,
-        cameras=("camera_0", "camera_1"),
-        action_space="joint_pos",
-        action_dim=7,
-        action_limits=(CENTRE - SPAN_RAD, CENTRE + SPAN_RAD),
-        dt=0.04,
-    )
     # the rig's capture stamps are simulated time and fall behind the host's clock
-    proc = ServerProcess(
-        ckpt, free_port(), root / "server.log", server_id="slow-rig-server",
-        extra_args=["--max-obs-age-s", "1e6"],
-    )  # fmt: skip
-    proc.start()
-    try:
-        proc.wait_ready(180.0)
+    root = tmp_path_factory.mktemp("slow_rig_server")
+    with rig_server(root, "slow-rig-server", ["--max-obs-age-s", "1e6"]) as proc:
         yield proc
-    finally:
-        if proc.proc is not None and proc.proc.poll() is None:
-            proc.kill()
 
 
 def test_gendp_robot_run_below_real_time(
