@@ -139,7 +139,7 @@ class ScriptedOperator:
         rad = g.open_rad if state == "open" else g.closed_rad
         (servo,) = self._servos(chain.port, [chain.ids[GRIPPER]])
         self._hand(servo).move(chain_ticks(chain, GRIPPER, rad), 0.3)
-        time.sleep(0.3 + 0.4 / self.world.rtf)  # the fingers get there
+        self._pause(0.7)  # the fingers get there
 
     # ------------------------------------------------------------ touch points
     TOUCH_HOVER_M = 0.002  # the tip stops this far above the board (a light touch)
@@ -179,9 +179,9 @@ class ScriptedOperator:
             ok = ok and good
             seed = q
             self._move_leader(i, q, opening, 1.0)
-            time.sleep(1.0 + 0.3 / self.world.rtf)
+            self._pause(1.3)
         self.take.ik_failures += int(not ok)
-        time.sleep(0.8 / self.world.rtf)  # the puppet follows and settles
+        self._pause(0.8)  # the puppet follows and settles
         q_sim = self.world.joint_state(i)[:6]
         tip = (arm.T_world_base @ vx300s.forward_kinematics(q_sim))[:3, 3]
         self._say(
@@ -190,6 +190,11 @@ class ScriptedOperator:
         )
 
     # ------------------------------------------------------------ teleop
+    def _pause(self, sim_s: float) -> None:
+        """Wait ``sim_s`` seconds of the scene's time (a person's pause, a move settling) on
+        the bridge's clock: the same wall time at real time, longer below it."""
+        self.world.clock.sleep(self.world.clock_s(sim_s))
+
     def _wait(self, pred, timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
         while not pred():
@@ -255,10 +260,10 @@ class ScriptedOperator:
         q_now = [self._leader_joints(i) for i in range(n)]
         for i in range(n):
             self._move_leader(i, q_now[i][:6], 0.0, 0.5)  # close: the puppets follow
-        time.sleep(1.0)
+        self._pause(1.0)
         for i in range(n):
             self._move_leader(i, q_now[i][:6], 1.0, 0.5)  # open, as the expert starts
-        time.sleep(0.8)
+        self._pause(0.8)
         self.keys.put("s")
         self._say("recording; playing the expert")
         dt_sim = CONTROL_DT * pace
@@ -295,7 +300,7 @@ class ScriptedOperator:
             self.take.success = bool(self.world.task.success())
         self._say(f"the task looks {'done' if self.take.success else 'failed'}")
         self.keys.put("s" if self.take.success else "f")
-        time.sleep(0.3)
+        self._pause(0.3)
         if after is not None:
             self._say(f"pressing {after!r}")
             self.keys.put(after)
