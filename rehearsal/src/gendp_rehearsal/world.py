@@ -61,8 +61,6 @@ class SimClock:
     it, polling the host's clock at most every 2 ms.
     """
 
-    name = "sim"
-
     def __init__(self, world: SimWorld) -> None:
         self.world = world
         self.epoch_ns = time.time_ns()

@@ -35,8 +35,6 @@ class Clock(Protocol):
 class HostClock:
     """The host's clocks: what the bridge runs on at a real robot."""
 
-    name = "host"
-
     def time_ns(self) -> int:
         return time.time_ns()
 
