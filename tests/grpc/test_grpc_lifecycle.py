@@ -9,7 +9,7 @@ import time
 
 import grpc
 import pytest
-from gendp_client.grpc_client import GrpcPolicyClient
+from gendp_client.grpc_client import GrpcPolicyClient, channel_options
 from gendp_protocols.rpc import gendp_v1_pb2 as pb
 from gendp_protocols.rpc import gendp_v1_pb2_grpc as pb_grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -28,7 +28,10 @@ class HealthWatcher:
     """Polls ``Check("")`` and ``GetInfo`` on a plain channel; records (status, state) pairs."""
 
     def __init__(self, target: str) -> None:
-        self.channel = grpc.insecure_channel(target)
+        # the client's options: reconnect backoff capped at 1 s. With gRPC's default (growing
+        # towards 2 min) the channel was still backing off from the dead server while the
+        # restart warmed up, and every poll of the warming phase failed fast (UNAVAILABLE)
+        self.channel = grpc.insecure_channel(target, options=channel_options())
         self.health = health_pb2_grpc.HealthStub(self.channel)
         self.stub = pb_grpc.PolicyServiceStub(self.channel)
         self.seen: list[tuple[str, str]] = []

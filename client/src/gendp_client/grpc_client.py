@@ -83,11 +83,16 @@ def tls_channel_credentials(
 
 
 def channel_options(max_bytes: int = DEFAULT_MAX_BYTES) -> list[tuple[str, int]]:
-    """Message-size limits that fit four 640x480 RGBD frames (and more)."""
+    """Message-size limits that fit four 640x480 RGBD frames (and more), and a reconnect
+    backoff capped at one second: gRPC's default grows to two minutes, so a robot whose
+    server restarted could wait that long to see it back."""
     return [
         ("grpc.max_send_message_length", max_bytes),
         ("grpc.max_receive_message_length", max_bytes),
         ("grpc.keepalive_time_ms", 10_000),
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.min_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", 1_000),
     ]
 
 
