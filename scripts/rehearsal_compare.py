@@ -97,6 +97,9 @@ def server_args(kind: str, rtf: float = 1.0) -> list[str]:
     return extra + (["--max-obs-age-s", str(WIDE_OBS_AGE_S)] if rtf != 1.0 else [])
 
 
+DEMO_PIXELS = 320 * 240  # scripts/demo.py's renders (--width, --height)
+
+
 def world_args(args: argparse.Namespace) -> list[str]:
     return ["--task", args.task, "--cameras", str(args.cameras),
             "--width", str(args.width), "--height", str(args.height)]  # fmt: skip
@@ -151,11 +154,19 @@ def collect(args: argparse.Namespace, timings: dict, env: dict) -> Path:
 
 def train_config(args: argparse.Namespace) -> Path:
     """The demo's training configuration (preset, backbone, references, scene handling)
-    with every pixel back-projected (the renders here are a quarter of the demo's) and a
-    fixed number of steps."""
+    with a fixed number of steps; renders smaller than the demo's have every pixel
+    back-projected (at 160x120 a quarter of the demo's pixels), at the demo's size its
+    own stride."""
     cfg = json.loads((args.demo / "train_config.yaml").read_text())
     cfg["num_steps"] = args.steps
-    cfg["fields"]["pixel_stride"] = 1
+    # the demo's config names its backbone and references beside itself: from --out
+    # they are the demo's
+    cfg["references"] = str((args.demo / cfg["references"]).resolve())
+    backbone = cfg["fields"]["backbone"]
+    if "model" in backbone:
+        backbone["model"] = str((args.demo / backbone["model"]).resolve())
+    if args.width * args.height < DEMO_PIXELS:
+        cfg["fields"]["pixel_stride"] = 1
     path = args.out / "train_config.yaml"
     path.write_text(json.dumps(cfg, indent=2))
     return path
@@ -397,7 +408,10 @@ def main() -> int:
     ap.add_argument("--height", type=int, default=120)
     ap.add_argument("--fps", type=int, default=30, help="the rig's cameras")
     ap.add_argument(
-        "--rtf", type=float, default=1.0, help="real-time factor of the real-time evaluations"
+        "--rtf",
+        type=float,
+        default=1.0,
+        help="real-time factor of the rig's recording and of the real-time evaluations",
     )
     ap.add_argument(
         "--checkpoint", type=Path, default=None, help="the source `ckpt`: evaluate this checkpoint"

@@ -122,10 +122,13 @@ def observe_now(env: SimEnv):
     """Render an observation and stamp it (and its camera frames) with the wall time
     at which it is ready. The simulation does not move while it renders, so this is
     the time of the state it shows; rendering (slow on CPU) never ages the frame."""
-    obs = env.observe()
-    t = time.time_ns()
-    cams = [c.model_copy(update={"capture_time_ns": t}) for c in obs.cameras]
-    return obs.model_copy(update={"capture_time_ns": t, "cameras": cams})
+    return restamp(env.observe(), time.time_ns())
+
+
+def restamp(obs, t_ns: int):
+    """``obs`` and its camera frames with the capture stamp ``t_ns``."""
+    cams = [c.model_copy(update={"capture_time_ns": t_ns}) for c in obs.cameras]
+    return obs.model_copy(update={"capture_time_ns": t_ns, "cameras": cams})
 
 
 def mosaic(obs) -> np.ndarray:
@@ -429,11 +432,7 @@ def run_async_policy_rollout(
 
     def stamped(obs, step: int):
         """``obs`` with the capture stamp the server sees (see the docstring)."""
-        if not sim_stamps:
-            return obs
-        t = epoch_ns + sim_ns(step)
-        cams = [c.model_copy(update={"capture_time_ns": t}) for c in obs.cameras]
-        return obs.model_copy(update={"capture_time_ns": t, "cameras": cams})
+        return restamp(obs, epoch_ns + sim_ns(step)) if sim_stamps else obs
 
     def on_chunk(chunk) -> None:
         arrived = time.time_ns()
