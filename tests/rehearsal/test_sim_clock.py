@@ -147,3 +147,34 @@ def test_gendp_robot_run_below_real_time(
         assert run["chunks_admitted"] >= 1, run
         assert 130 <= run["timing"]["ticks"] <= 155, run["timing"]  # 3 simulated s at 50 Hz
         assert 0 < run["frame_age_ms"]["p50"] < 3 * 1000 / FPS, run["frame_age_ms"]
+
+
+def test_teleop_recording_below_real_time(world: SimWorld, tmp_path) -> None:
+    """``gendp-robot record`` on the rig at half real time (what `--rtf 0.2 record-episodes`
+    does at the demo's camera scale): the operator's take is recorded at 25 Hz of simulated
+    time, each step's camera frames the ones nearest its instant. Checked
+    against the world's own step count and the stored stamps."""
+    from gendp_protocols.episodes import EpisodeStore
+
+    r = Rehearsal(world, tmp_path / "rig", fps=FPS)
+    s0, w0 = world.clock.monotonic(), time.monotonic()
+    (row,) = r.record_episodes("insert_pencil", [5], pace=1.0)
+    sim, wall = world.clock.monotonic() - s0, time.monotonic() - w0
+    assert clock.current() is clock.HOST
+    assert row["rc"] == 0 and row["operator_error"] is None, row
+    assert row["success"], row  # the expert's take does the task through the bridge
+    assert wall >= sim / RTF - 0.5, (sim, wall)
+    store = EpisodeStore(r.config().episode_store, mode="r")
+    (info,) = store.episodes()
+    assert info.meta["source"] == "teleop" and info.length == row["length"] > 100
+    steps_ms = np.diff(store.capture_times(info.index)) / 1e6
+    # the recorder's grid: every 2nd tick of the 50 Hz loop, 40 ms of simulated time (the
+    # host's clock would put 80 ms of wall time between them at this factor)
+    assert abs(float(np.median(steps_ms)) - 40.0) < 1.0, steps_ms
+    assert float(np.percentile(steps_ms, 95)) < 45.0, steps_ms
+    for name in ("camera_0", "camera_1"):
+        frames = store.read_camera(info.index, name)["capture_time_ns"]
+        # each step's frame is the one nearest its instant: within a frame period of
+        # simulated time (half a period when the cameras keep up)
+        off_ms = np.abs(store.capture_times(info.index) - frames) / 1e6
+        assert float(np.percentile(off_ms, 95)) < 1000 / FPS, off_ms
