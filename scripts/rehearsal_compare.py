@@ -152,6 +152,36 @@ def collect(args: argparse.Namespace, timings: dict, env: dict) -> Path:
     return store
 
 
+def frame_regularity(store: Path) -> dict[str, Any]:
+    """How regular a store's pictures are, from its stamps: the share of steps where a
+    camera repeats the previous step's frame, the spread of the cameras' capture times
+    within a step, and each frame's offset from its step's instant (ms)."""
+    import numpy as np
+    from gendp_protocols.episodes import EpisodeStore
+
+    st = EpisodeStore(store, mode="r")
+    repeats = steps = 0
+    spread: list[np.ndarray] = []
+    offset: list[np.ndarray] = []
+    for info in st.episodes():
+        obs = st.capture_times(info.index)
+        cams = np.stack([st.read_camera(info.index, c)["capture_time_ns"] for c in info.cameras])
+        repeats += int((np.diff(cams, axis=1) == 0).any(axis=0).sum())
+        steps += cams.shape[1] - 1
+        spread.append((cams.max(0) - cams.min(0)) / 1e6)
+        offset.append(np.abs(cams - obs).ravel() / 1e6)
+    sp, off = np.concatenate(spread), np.concatenate(offset)
+    return {
+        "episodes": len(st.episodes()),
+        "steps": int(sp.size),
+        "repeat_frame_steps": repeats / max(steps, 1),
+        "camera_spread_ms_mean": float(sp.mean()),
+        "camera_spread_over_10ms": float((sp > 10).mean()),
+        "frame_offset_ms_p50": float(np.median(off)),
+        "frame_offset_ms_p95": float(np.percentile(off, 95)),
+    }
+
+
 def train_config(args: argparse.Namespace) -> Path:
     """The demo's training configuration (preset, backbone, references, scene handling)
     with a fixed number of steps; renders smaller than the demo's have every pixel
@@ -294,7 +324,9 @@ def rel(path: Path) -> str:
         return str(path)
 
 
-def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
+def write_report(
+    args: argparse.Namespace, rows: dict, timings: dict, frames: dict | None = None
+) -> None:
     lines = [
         f"# Dress rehearsal comparisons: {args.task}",
         "",
@@ -311,8 +343,10 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
             f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
             f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
             f"at 25 Hz; {args.steps} optimizer steps each, the demo's configuration "
-            f"(`{rel(args.demo)}/train_config.yaml`, every pixel back-projected); the operator "
-            f"played the expert {args.pace}x slower than `gendp-sim collect` does."
+            f"(`{rel(args.demo)}/train_config.yaml`"
+            + (", every pixel back-projected" if args.width * args.height < DEMO_PIXELS else "")
+            + f"); the operator played the expert {args.pace}x slower than `gendp-sim "
+            "collect` does."
         )
     if args.checkpoint is not None:
         lines.append(
@@ -360,6 +394,17 @@ def write_report(args: argparse.Namespace, rows: dict, timings: dict) -> None:
             lines.append(
                 f"| {name} | {'/'.join(a)} {pct(rows[a]['strict'])} | "
                 f"{'/'.join(b)} {pct(rows[b]['strict'])} | {ok[0]} | {ok[1]} |"
+            )
+    if frames:
+        lines += ["", "## The recorded pictures (from the stores' stamps)", "",
+                  "| source | episodes / steps | steps where a camera repeats its last frame | "
+                  "cameras' spread within a step: mean, share over 10 ms | frame to step's "
+                  "instant p50 / p95 |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
+        for source, f in frames.items():
+            lines.append(
+                f"| {source} | {f['episodes']} / {f['steps']} | {100 * f['repeat_frame_steps']:.1f}% "
+                f"| {f['camera_spread_ms_mean']:.1f} ms, {100 * f['camera_spread_over_10ms']:.1f}% "
+                f"| {f['frame_offset_ms_p50']:.1f} / {f['frame_offset_ms_p95']:.1f} ms |"
             )
     lines += ["", "## The robot bridge's own figures", ""]
     for (source, kind), r in rows.items():
@@ -469,7 +514,9 @@ def main() -> int:
         json.dumps({f"{s}:{k}": r for (s, k), r in rows.items()}, indent=2)
     )
     plot(rows, args.out / "compare.png", args.task)
-    write_report(args, rows, timings)
+    frames = {source: frame_regularity(store) for source, store in stores.items()}
+    (args.out / "frames.json").write_text(json.dumps(frames, indent=2))
+    write_report(args, rows, timings, frames)
     demo.log(f"report: {args.out / 'REPORT.md'}")
     return 0
 

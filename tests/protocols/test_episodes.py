@@ -97,6 +97,11 @@ def test_windowed_reads(tmp_path: Path) -> None:
         np.testing.assert_array_equal(win["color"][i], cam.color)
         np.testing.assert_array_equal(win["depth"][i], cam.depth)
         assert win["capture_time_ns"][i] == cam.capture_time_ns
+    np.testing.assert_array_equal(
+        store.capture_times(0, "camera_1"), [o.cameras[1].capture_time_ns for o, _ in frames]
+    )
+    with pytest.raises(KeyError, match="camera_9"):
+        store.capture_times(0, "camera_9")
     obs = store.read_observations(0, 5, 7)
     assert [o.seq for o in obs] == [5, 6]
     assert store.read_camera(0, "camera_0")["color"].shape[0] == len(frames)

@@ -173,7 +173,7 @@ def test_teleop_recording_below_real_time(world: SimWorld, tmp_path) -> None:
     assert abs(float(np.median(steps_ms)) - 40.0) < 1.0, steps_ms
     assert float(np.percentile(steps_ms, 95)) < 45.0, steps_ms
     for name in ("camera_0", "camera_1"):
-        frames = store.read_camera(info.index, name)["capture_time_ns"]
+        frames = store.capture_times(info.index, name)
         # each step's frame is the one nearest its instant: within a frame period of
         # simulated time (half a period when the cameras keep up)
         off_ms = np.abs(store.capture_times(info.index) - frames) / 1e6

@@ -653,9 +653,15 @@ class EpisodeStore:
             raise KeyError(f"episode {index} was recorded without proprio.{name}")
         return small[f"proprio/{name}"].copy()
 
-    def capture_times(self, index: int) -> np.ndarray:
-        """(T,) int64 observation capture times in ns."""
-        return self._small_arrays(index)["capture_time_ns"].copy()
+    def capture_times(self, index: int, camera: str | None = None) -> np.ndarray:
+        """(T,) int64 capture times in ns: the observations', or one camera's frames'
+        (without reading its images)."""
+        if camera is None:
+            return self._small_arrays(index)["capture_time_ns"].copy()
+        info = self.info(index)
+        if camera not in info.cameras:
+            raise KeyError(f"camera {camera!r} not in episode {index} (has {info.cameras})")
+        return self._small_arrays(index)[f"cameras/{camera}/capture_time_ns"].copy()
 
     def read_camera(
         self, index: int, camera: str, start: int = 0, stop: int | None = None
