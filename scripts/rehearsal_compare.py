@@ -165,7 +165,7 @@ def frame_regularity(store: Path) -> dict[str, Any]:
     offset: list[np.ndarray] = []
     for info in st.episodes():
         obs = st.capture_times(info.index)
-        cams = np.stack([st.read_camera(info.index, c)["capture_time_ns"] for c in info.cameras])
+        cams = np.stack([st.capture_times(info.index, c) for c in info.cameras])
         repeats += int((np.diff(cams, axis=1) == 0).any(axis=0).sum())
         steps += cams.shape[1] - 1
         spread.append((cams.max(0) - cams.min(0)) / 1e6)
