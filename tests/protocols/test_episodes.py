@@ -97,14 +97,27 @@ def test_windowed_reads(tmp_path: Path) -> None:
         np.testing.assert_array_equal(win["color"][i], cam.color)
         np.testing.assert_array_equal(win["depth"][i], cam.depth)
         assert win["capture_time_ns"][i] == cam.capture_time_ns
-    np.testing.assert_array_equal(
-        store.capture_times(0, "camera_1"), [o.cameras[1].capture_time_ns for o, _ in frames]
-    )
-    with pytest.raises(KeyError, match="camera_9"):
-        store.capture_times(0, "camera_9")
     obs = store.read_observations(0, 5, 7)
     assert [o.seq for o in obs] == [5, 6]
     assert store.read_camera(0, "camera_0")["color"].shape[0] == len(frames)
+    with pytest.raises(KeyError, match="camera_9"):
+        store.capture_times(0, "camera_9")
+
+
+def test_camera_capture_times_are_each_cameras_own(tmp_path: Path) -> None:
+    """``capture_times(i, camera)`` reads that camera's frame stamps, not the step's."""
+    store = EpisodeStore(tmp_path / "s", color_codec="zstd")
+    with store.begin_episode({"source": "teleop"}) as w:
+        for t in range(6):
+            obs = synthetic_observation(2, 8, 8, seq=t, seed=t, capture_time_ns=1000 * t)
+            cams = [c.model_copy(update={"capture_time_ns": 1000 * t - 7 * (i + 1)})
+                    for i, c in enumerate(obs.cameras)]  # fmt: skip
+            w.append(obs.model_copy(update={"cameras": cams}), np.zeros(10, np.float32))
+    np.testing.assert_array_equal(store.capture_times(0), 1000 * np.arange(6))
+    for i, name in enumerate(("camera_0", "camera_1")):
+        np.testing.assert_array_equal(
+            store.capture_times(0, name), 1000 * np.arange(6) - 7 * (i + 1)
+        )
 
 
 def test_long_episode_grows_past_preallocated_capacity(tmp_path: Path) -> None:
