@@ -383,6 +383,7 @@ def plot_latency(latency: dict[str, dict[str, float]], path: Path) -> bool:
 
 
 # ----------------------------------------------------------------------------- main
+IMAGE_SIZE = (320, 240)  # the demo's renders (width, height), the --width/--height default
 WORKSPACE_Z_MIN = {"insert_pencil": 0.003, "hang_mug": 0.015}
 """The demo preset's lowest scene point, m above the table, per task. 3 mm drops the table
 and keeps insert_pencil's 1 cm-thick pencil. 15 mm drops hang_mug's tree base plate (a 7 cm
@@ -443,8 +444,8 @@ def main() -> int:
         + ", ".join(f"{t} {z}" for t, z in WORKSPACE_Z_MIN.items())
         + "; see WORKSPACE_Z_MIN)",
     )
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--width", type=int, default=IMAGE_SIZE[0])
+    ap.add_argument("--height", type=int, default=IMAGE_SIZE[1])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None, help="default reports/demo/TASK")
     ap.add_argument("--fresh", action="store_true", help="recollect and retrain")

@@ -97,7 +97,7 @@ def server_args(kind: str, rtf: float = 1.0) -> list[str]:
     return extra + (["--max-obs-age-s", str(WIDE_OBS_AGE_S)] if rtf != 1.0 else [])
 
 
-DEMO_PIXELS = 320 * 240  # scripts/demo.py's renders (--width, --height)
+DEMO_PIXELS = demo.IMAGE_SIZE[0] * demo.IMAGE_SIZE[1]
 
 
 def world_args(args: argparse.Namespace) -> list[str]:
@@ -160,10 +160,11 @@ def frame_regularity(store: Path) -> dict[str, Any]:
     from gendp_protocols.episodes import EpisodeStore
 
     st = EpisodeStore(store, mode="r")
+    episodes = st.episodes()
     repeats = steps = 0
     spread: list[np.ndarray] = []
     offset: list[np.ndarray] = []
-    for info in st.episodes():
+    for info in episodes:
         obs = st.capture_times(info.index)
         cams = np.stack([st.capture_times(info.index, c) for c in info.cameras])
         repeats += int((np.diff(cams, axis=1) == 0).any(axis=0).sum())
@@ -172,7 +173,7 @@ def frame_regularity(store: Path) -> dict[str, Any]:
         offset.append(np.abs(cams - obs).ravel() / 1e6)
     sp, off = np.concatenate(spread), np.concatenate(offset)
     return {
-        "episodes": len(st.episodes()),
+        "episodes": len(episodes),
         "steps": int(sp.size),
         "repeat_frame_steps": repeats / max(steps, 1),
         "camera_spread_ms_mean": float(sp.mean()),
