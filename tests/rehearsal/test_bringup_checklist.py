@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from gendp_protocols.episodes import EpisodeStore
 from gendp_protocols.robot import vx300s
-from gendp_robot.config import SLEEP_POSE_RAD, RobotConfig
+from gendp_robot.config import SLEEP_POSE_RAD, START_POSE_RAD, RobotConfig
+from gendp_sim.tasks.base import HOME_JITTER_RAD
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -87,6 +88,11 @@ def test_bringup_checklist_on_the_simulated_rig(rehearsal, tmp_path, capsys, cap
     assert actions[:, 6].min() < 0.05 and actions[:, 6].max() > 0.95
     # the puppet's fingers open fully and close (on the pencil, if it grasped it)
     assert proprio[:, 6].min() < 0.5 and proprio[:, 6].max() > 0.9
+    # the operator took the leaders off the start pose, as a person does (within the sim
+    # collector's home jitter, one servo tick of rounding aside), and the puppet went there
+    off = np.abs(actions[0, :6] - np.asarray(START_POSE_RAD))
+    assert 0.002 < off.max() <= HOME_JITTER_RAD + 0.002, off
+    assert np.abs(proprio[0, :6] - actions[0, :6]).max() < 0.01
     # the puppet followed the leader (50 Hz, a tick or two behind on a busy machine)
     lag = np.abs(proprio[:, :6] - actions[:, :6]).max(axis=1)
     assert np.median(lag) < 0.08, np.median(lag)

@@ -8,7 +8,9 @@ the scene.
 
 Teleop session (:meth:`ScriptedOperator.teleop`), ALOHA's ceremony first: wait while the
 bridge moves puppets and leaders to the start pose and lets the leaders go limp, take the
-leaders, close their grippers (the puppets start following), open them, press ``s``, then
+leaders (a little off the start pose, as a person's hands do: each joint within
+``HOME_JITTER_RAD``, the sim collector's spread of starts, drawn from the take's seed), close
+their grippers (the puppets start following), open them, press ``s``, then
 play the task's scripted expert: each ee-pose action (25 Hz, simulated time) is solved
 by IK into joint angles, which the hand moves each leader to (ALOHA's leaders map to the
 puppets joint for joint; gripper openings through the leader's true limits). After the
@@ -37,6 +39,7 @@ from gendp_robot.config import RobotConfig, ServoChain
 from gendp_robot.fake.dynamixel import FakeDynamixelNetwork, SimulatedServo
 from gendp_robot.keys import KeyReader
 from gendp_sim.scene import CONTROL_DT
+from gendp_sim.tasks.base import HOME_JITTER_RAD
 
 from gendp_rehearsal.rig import SimRig
 
@@ -226,15 +229,18 @@ class ScriptedOperator:
         after: str | None = "x",
         settle_s: float = 0.8,
         pace: float = 1.5,
+        start_jitter_rad: float = HOME_JITTER_RAD,
     ) -> threading.Thread:
         """Start the session script on a thread (see the module docstring). ``pace``: the
         expert is played this many times slower than its 25 Hz script (a person moves the
         leaders slower than the sim's expert, and the bridge caps each joint at
-        ``safety.max_joint_step_rad`` per tick: 2.5 rad/s)."""
+        ``safety.max_joint_step_rad`` per tick: 2.5 rad/s). ``start_jitter_rad``: the most each
+        leader joint is taken off the start pose (the sim collector's home jitter; 0: exactly
+        at it)."""
 
         def run() -> None:
             try:
-                self._teleop(ceremony, after, settle_s, pace)
+                self._teleop(ceremony, after, settle_s, pace, start_jitter_rad)
             except BaseException as e:  # noqa: BLE001 - reported in the take
                 self.take.error = e
                 logging.getLogger(__name__).exception("scripted operator failed")
@@ -249,20 +255,33 @@ class ScriptedOperator:
         self.take.log.append(f"{time.strftime('%H:%M:%S')} {msg}")
         logging.getLogger(__name__).info("operator: %s", msg)
 
-    def _teleop(self, ceremony: bool, after: str | None, settle_s: float, pace: float) -> None:
+    def _teleop(
+        self,
+        ceremony: bool,
+        after: str | None,
+        settle_s: float,
+        pace: float,
+        start_jitter_rad: float,
+    ) -> None:
         n = len(self.config.arms)
         leaders = [s for i in range(n) for s in self.leader_servos(i)]
         if ceremony:
             self._wait(lambda: all(s.torque for s in leaders), 30.0, "leaders torque on")
             self._say("leaders moving to the start pose")
             self._wait(lambda: not any(s.torque for s in leaders), 60.0, "leaders going limp")
-        self._say("taking the leaders")
-        q_now = [self._leader_joints(i) for i in range(n)]
+        # a person's hands take the leaders a little off the start pose, never twice alike:
+        # as far off as the sim collector's arms start from home (drawn from the take's seed)
+        rng = np.random.default_rng([self.world.env.seed, 1])
+        q_now = [
+            self._leader_joints(i)[:6] + rng.uniform(-start_jitter_rad, start_jitter_rad, 6)
+            for i in range(n)
+        ]
+        self._say(f"taking the leaders (up to {start_jitter_rad:.3f} rad off the start pose)")
         for i in range(n):
-            self._move_leader(i, q_now[i][:6], 0.0, 0.5)  # close: the puppets follow
+            self._move_leader(i, q_now[i], 0.0, 0.5)  # close: the puppets follow
         self._pause(1.0)
         for i in range(n):
-            self._move_leader(i, q_now[i][:6], 1.0, 0.5)  # open, as the expert starts
+            self._move_leader(i, q_now[i], 1.0, 0.5)  # open, as the expert starts
         self._pause(0.8)
         self.keys.put("s")
         self._say("recording; playing the expert")

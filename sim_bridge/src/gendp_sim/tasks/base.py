@@ -42,6 +42,10 @@ REST_SPEED_M_S = 0.01
 """An object moving slower than this (linear, m/s) is at rest."""
 TEST_SEED_OFFSET = 100_000
 """Instance seeds: train instances use 0..n_train-1, unseen test instances start here."""
+HOME_JITTER_RAD = 0.03
+"""Each episode's arms start within this of the task's home pose, per joint (rad, uniform
+from the episode's seed): no two takes start alike. The rehearsal's scripted operator takes
+the leaders as far off the start pose."""
 
 
 def split_of_instance_seed(instance_seed: int) -> str:
@@ -108,7 +112,7 @@ class Task(ABC):
         """Build the objects of ``instance`` at random poses and put the arms home."""
         self.cell, self.instance = cell, instance
         for arm in cell.arms:
-            arm.set_state(self.home_q + rng.uniform(-0.03, 0.03, 6), 1.0)
+            arm.set_state(self.home_q + rng.uniform(-HOME_JITTER_RAD, HOME_JITTER_RAD, 6), 1.0)
         self.build(cell.scene, instance, rng)
         cell.settle(25)
 
