@@ -183,6 +183,44 @@ def frame_regularity(store: Path) -> dict[str, Any]:
     }
 
 
+STILL_RAD = 2e-3  # an arm step moving the joints less than this in all (rad) is still
+
+
+def motion_stats(episodes: list[tuple[Any, Any]], max_lag: int = 6) -> dict[str, Any]:
+    """How a store's demonstrations move, from ``(actions, joint_pos)`` pairs ((T, 7)
+    each, the arm's 6 joints then the gripper): how far apart the takes start (the
+    largest per-joint standard deviation of the first state, rad), how many steps the
+    state trails the action (the lag that fits them best), and the still steps at a take's
+    end (median)."""
+    import numpy as np
+
+    starts = np.stack([q[0, :6] for _, q in episodes])
+    err = np.zeros(max_lag + 1)
+    still_end, lengths = [], []
+    for a, q in episodes:
+        for lag in range(max_lag + 1):
+            err[lag] += np.abs(a[: len(a) - lag, :6] - q[lag:, :6]).mean()
+        moving = np.abs(np.diff(a[:, :6], axis=0)).sum(axis=1) >= STILL_RAD
+        last = np.flatnonzero(moving)
+        still_end.append(len(moving) - 1 - last[-1] if last.size else len(moving))
+        lengths.append(len(a))
+    return {
+        "episodes": len(episodes),
+        "length_mean": float(np.mean(lengths)),
+        "start_spread_rad": float(starts.std(axis=0).max()),
+        "state_lag_steps": int(np.argmin(err)),
+        "still_end_steps": float(np.median(still_end)),
+    }
+
+
+def demonstration_motion(store: Path) -> dict[str, Any]:
+    """:func:`motion_stats` of every episode in ``store``."""
+    from gendp_protocols.episodes import EpisodeStore
+
+    st = EpisodeStore(store, mode="r")
+    return motion_stats([(st.actions(i.index), st.proprio(i.index)) for i in st.episodes()])
+
+
 def train_config(args: argparse.Namespace) -> Path:
     """The demo's training configuration (preset, backbone, references, scene handling)
     with a fixed number of steps; renders smaller than the demo's have every pixel
@@ -326,7 +364,11 @@ def rel(path: Path) -> str:
 
 
 def write_report(
-    args: argparse.Namespace, rows: dict, timings: dict, frames: dict | None = None
+    args: argparse.Namespace,
+    rows: dict,
+    timings: dict,
+    frames: dict | None = None,
+    motion: dict | None = None,
 ) -> None:
     lines = [
         f"# Dress rehearsal comparisons: {args.task}",
@@ -406,6 +448,17 @@ def write_report(
                 f"| {source} | {f['episodes']} / {f['steps']} | {100 * f['repeat_frame_steps']:.1f}% "
                 f"| {f['camera_spread_ms_mean']:.1f} ms, {100 * f['camera_spread_over_10ms']:.1f}% "
                 f"| {f['frame_offset_ms_p50']:.1f} / {f['frame_offset_ms_p95']:.1f} ms |"
+            )
+    if motion:
+        lines += ["", "## How the demonstrations move (from the stores' actions and states)", "",
+                  "| source | episodes | mean length (steps) | spread of the start poses "
+                  "(largest joint std) | state trails the action by | still steps at the end "
+                  "(median) |", "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+        for source, m in motion.items():
+            lines.append(
+                f"| {source} | {m['episodes']} | {m['length_mean']:.0f} | "
+                f"{m['start_spread_rad']:.4f} rad | {m['state_lag_steps']} steps | "
+                f"{m['still_end_steps']:.0f} |"
             )
     lines += ["", "## The robot bridge's own figures", ""]
     for (source, kind), r in rows.items():
@@ -517,7 +570,9 @@ def main() -> int:
     plot(rows, args.out / "compare.png", args.task)
     frames = {source: frame_regularity(store) for source, store in stores.items()}
     (args.out / "frames.json").write_text(json.dumps(frames, indent=2))
-    write_report(args, rows, timings, frames)
+    motion = {source: demonstration_motion(store) for source, store in stores.items()}
+    (args.out / "motion.json").write_text(json.dumps(motion, indent=2))
+    write_report(args, rows, timings, frames, motion)
     demo.log(f"report: {args.out / 'REPORT.md'}")
     return 0
 

@@ -63,6 +63,34 @@ def test_script_arguments_name_what_is_wrong(tmp_path: Path) -> None:
 
 # About 4 min alone on 2 cores; a box with both cores busy can take three times that.
 @pytest.mark.timeout(1800)
+def test_rehearsal_compare_motion_stats_recover_known_motion() -> None:
+    """rehearsal_compare's demonstration figures on takes built with a known start spread,
+    a state two steps behind its action and five still steps at the end."""
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import rehearsal_compare as rc
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    rng = np.random.default_rng(0)
+    episodes = []
+    for _ in range(40):
+        start = rng.uniform(-0.03, 0.03, 6)
+        t = np.linspace(0.0, 1.0, 95)[:, None]
+        arm = start + np.sin(3 * t * np.arange(1, 7))  # moving every step
+        arm = np.concatenate([arm, np.repeat(arm[-1:], 5, axis=0)])  # then still
+        a = np.concatenate([arm, np.ones((100, 1))], axis=1)
+        q = np.concatenate([np.repeat(a[:1], 2, axis=0), a[:-2]])  # two steps behind
+        episodes.append((a, q))
+    m = rc.motion_stats(episodes)
+    assert m["episodes"] == 40 and m["length_mean"] == 100
+    assert m["state_lag_steps"] == 2 and m["still_end_steps"] == 5
+    assert 0.015 < m["start_spread_rad"] < 0.022  # uniform +-0.03: std 0.0173
+    same_start = [(a - a[0] + episodes[0][0][0], q - q[0] + episodes[0][0][0]) for a, q in episodes]
+    assert rc.motion_stats(same_start)["start_spread_rad"] < 1e-12
+
+
 def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     cmd = [
