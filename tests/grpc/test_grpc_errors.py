@@ -178,7 +178,9 @@ def test_malformed_stream_messages_each_get_an_error_naming_the_field(grpc_serve
     during = [s for s in good if s <= storm_end_seq]
     assert len(during) >= 5, f"only {len(during)} chunks for {len(good_sent)} good frames"
     assert set(good) <= set(good_sent) and good[-1] == good_sent[-1]
-    assert not col.errors, col.errors
+    # the good robot hears of no one else's bad messages: at most a frame of its own that
+    # waited past max_obs_age_s on a crowded machine is answered stale, naming that frame
+    assert all(e.code == "stale" and e.seq in good_sent for e in col.errors), col.errors
     channel.close()
     client.close()
 

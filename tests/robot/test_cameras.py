@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+from gendp_robot import clock
 from gendp_robot.cameras.capture import CameraRig
 from gendp_robot.cameras.clock import ClockOffsetEstimator
 from gendp_robot.config import CameraConfig
@@ -84,12 +85,29 @@ def test_frames_show_one_instant_across_free_running_cameras() -> None:
     cfgs = [CameraConfig(name=f"cam{i}", serial=f"SN{i}", width=64, height=48, fps=15)
             for i in range(2)]  # fmt: skip
     driver = FakeRealSense(["SN0", "SN1"], latency_ms=2.0, latency_tail_ms=0.5)
+    period_ms = 1e3 / 15
     rig = CameraRig(driver, cfgs[:1])
     rig.captures[0].start()
-    time.sleep(1.0 / 15 / 4)  # the second camera starts exposing a quarter period later
-    second = CameraRig(driver, cfgs[1:])
+    # the second camera starts exposing a quarter period later; on a loaded machine the
+    # sleep can overshoot towards half a period (where the two orders look alike), so the
+    # phase the fake devices really have is checked and the second camera started again
+    # until it lies well inside the first half period
+    period_ns = round(period_ms * 1e6)
+    first_ns = rig.captures[0].device._t0_ns
+    for _ in range(20):
+        now = clock.time_ns()
+        k = (now - first_ns) // period_ns + 1
+        time.sleep((first_ns + k * period_ns + period_ns // 4 - now) * 1e-9)
+        second = CameraRig(driver, cfgs[1:])
+        second.captures[0].start()
+        phase_ms = ((second.captures[0].device._t0_ns - first_ns) * 1e-6) % period_ms
+        if 5.0 < phase_ms < period_ms / 2 - 10.0:
+            break
+        second.stop()
+    else:
+        rig.stop()
+        pytest.fail(f"no start a quarter period apart in 20 tries (last {phase_ms:.1f} ms)")
     rig.captures += second.captures
-    rig.captures[1].start()
     try:
         for c in rig.captures:
             c.wait_first(2.0)
@@ -101,7 +119,6 @@ def test_frames_show_one_instant_across_free_running_cameras() -> None:
             n = [f.capture_time_ns for f in rig.frames(align=False)]
             aligned.append(abs(a[0] - a[1]) * 1e-6)
             newest.append(abs(n[0] - n[1]) * 1e-6)
-        period_ms = 1e3 / 15
         # aligned: the nearer phase, at most half a period (plus the stamps' jitter)
         assert max(aligned) <= period_ms / 2, aligned
         # newest-of-each: three quarters of a period whenever the later phase is behind
