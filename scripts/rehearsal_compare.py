@@ -228,6 +228,7 @@ def train_config(args: argparse.Namespace) -> Path:
     own stride."""
     cfg = json.loads((args.demo / "train_config.yaml").read_text())
     cfg["num_steps"] = args.steps
+    cfg["seed"] = args.train_seed
     # the demo's config names its backbone and references beside itself: from --out
     # they are the demo's
     cfg["references"] = str((args.demo / cfg["references"]).resolve())
@@ -385,7 +386,8 @@ def write_report(
         lines.append(
             f"- {args.episodes} demonstrations per source, seeds 0..{args.episodes - 1} (train "
             f"split); {args.cameras} cameras at {args.width}x{args.height}; `joint_pos` actions "
-            f"at 25 Hz; {args.steps} optimizer steps each, the demo's configuration "
+            f"at 25 Hz; {args.steps} optimizer steps each (training seed {args.train_seed}), "
+            "the demo's configuration "
             f"(`{rel(args.demo)}/train_config.yaml`"
             + (", every pixel back-projected" if args.width * args.height < DEMO_PIXELS else "")
             + f"); the operator played the expert {args.pace}x slower than `gendp-sim "
@@ -514,6 +516,9 @@ def main() -> int:
     )
     ap.add_argument(
         "--checkpoint", type=Path, default=None, help="the source `ckpt`: evaluate this checkpoint"
+    )
+    ap.add_argument(
+        "--train-seed", type=int, default=0, help="the trainings' seed (batches, noise, weights)"
     )
     ap.add_argument("--workers", type=int, default=1, help="gendp-sim collect")
     ap.add_argument(

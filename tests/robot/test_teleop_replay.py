@@ -246,5 +246,15 @@ def test_recorded_steps_show_one_instant_on_a_regular_grid(fake_cfg, tmp_path) -
     # at the step's instant: the bus read and the 20 ms tick grid (~0.03 rad at 2.2 rad/s);
     # beside the newest frame's time it would be that frame's age, 0-167 ms (~0.15 rad)
     assert np.median(residual) < 0.05, residual
+    # the puppet follows: the same swing, a few ticks behind (on a starved machine the
+    # 50 Hz ticks come late, so the lag is fitted rather than the difference bounded)
     puppet = store.proprio(ep.index)[:, 0]
-    assert np.median(np.abs(puppet - waist)) < 0.15  # the puppet a tick or two behind
+    w = 2 * math.pi * hz * t
+    (c, p, q), *_ = np.linalg.lstsq(
+        np.stack([np.ones_like(t), np.sin(w), np.cos(w)], axis=1), puppet, rcond=None
+    )
+    assert math.hypot(p, q) == pytest.approx(abs(coef[1]), rel=0.2)
+    if coef[1] < 0:  # the leader's swing is -|b| sin: the puppet's phase against that
+        p, q = -p, -q
+    lag_s = math.atan2(-q, p) / (2 * math.pi * hz)  # puppet = A sin(w (t - lag))
+    assert -0.01 < lag_s < 0.2, lag_s

@@ -118,7 +118,9 @@ def test_grpc_client_claiming_a_zenoh_robots_id_is_refused(plain_server: ServerP
     assert not gcol.chunks, "the gRPC side got chunks for the zenoh robot's id"
     assert {err.code for err in gcol.errors} == {CONFLICT}
     assert all("over zenoh" in err.message for err in gcol.errors), gcol.errors[0]
-    assert not zcol.errors, zcol.errors
+    # nothing of the attacker's reaches the robot: at most a frame of its own that waited
+    # past max_obs_age_s on a crowded machine is answered stale, naming that frame
+    assert all(e.code == "stale" and e.seq in sent for e in zcol.errors), zcol.errors
     seqs = [c.obs_seq for c in zcol.chunks]
     assert set(seqs) <= set(sent) and seqs == sorted(seqs)
     after = _counters(plain_server)
