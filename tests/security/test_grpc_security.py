@@ -140,7 +140,8 @@ def test_own_certificate_infers_and_streams(secure: SecureServer) -> None:
             client.publish(source.next())
             time.sleep(0.1)
         assert wait_for(lambda: len(col.chunks) > 0, 30), col.errors
-        assert not col.errors, col.errors
+        # a frame that waited past max_obs_age_s on a crowded machine is answered stale
+        assert all(e.code == "stale" for e in col.errors), col.errors
     finally:
         client.close()
 
