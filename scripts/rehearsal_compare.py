@@ -364,6 +364,13 @@ def rel(path: Path) -> str:
         return str(path)
 
 
+def section(title: str, columns: list[str], rows: list[list[str]]) -> list[str]:
+    """A report section: its heading and a Markdown table."""
+    return ["", f"## {title}", "", "| " + " | ".join(columns) + " |",
+            "| " + " | ".join("---" for _ in columns) + " |",
+            *("| " + " | ".join(r) + " |" for r in rows)]  # fmt: skip
+
+
 def write_report(
     args: argparse.Namespace,
     rows: dict,
@@ -441,27 +448,27 @@ def write_report(
                 f"{'/'.join(b)} {pct(rows[b]['strict'])} | {ok[0]} | {ok[1]} |"
             )
     if frames:
-        lines += ["", "## The recorded pictures (from the stores' stamps)", "",
-                  "| source | episodes / steps | steps where a camera repeats its last frame | "
-                  "cameras' spread within a step: mean, share over 10 ms | frame to step's "
-                  "instant p50 / p95 |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
-        for source, f in frames.items():
-            lines.append(
-                f"| {source} | {f['episodes']} / {f['steps']} | {100 * f['repeat_frame_steps']:.1f}% "
-                f"| {f['camera_spread_ms_mean']:.1f} ms, {100 * f['camera_spread_over_10ms']:.1f}% "
-                f"| {f['frame_offset_ms_p50']:.1f} / {f['frame_offset_ms_p95']:.1f} ms |"
-            )
+        lines += section(
+            "The recorded pictures (from the stores' stamps)",
+            ["source", "episodes / steps", "steps where a camera repeats its last frame",
+             "cameras' spread within a step: mean, share over 10 ms",
+             "frame to step's instant p50 / p95"],
+            [[source, f"{f['episodes']} / {f['steps']}", f"{100 * f['repeat_frame_steps']:.1f}%",
+              f"{f['camera_spread_ms_mean']:.1f} ms, {100 * f['camera_spread_over_10ms']:.1f}%",
+              f"{f['frame_offset_ms_p50']:.1f} / {f['frame_offset_ms_p95']:.1f} ms"]
+             for source, f in frames.items()],
+        )  # fmt: skip
     if motion:
-        lines += ["", "## How the demonstrations move (from the stores' actions and states)", "",
-                  "| source | episodes | mean length (steps) | spread of the start poses "
-                  "(largest joint std) | state trails the action by | still steps at the end "
-                  "(median) |", "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
-        for source, m in motion.items():
-            lines.append(
-                f"| {source} | {m['episodes']} | {m['length_mean']:.0f} | "
-                f"{m['start_spread_rad']:.4f} rad | {m['state_lag_steps']} steps | "
-                f"{m['still_end_steps']:.0f} |"
-            )
+        lines += section(
+            "How the demonstrations move (from the stores' actions and states)",
+            ["source", "episodes", "mean length (steps)",
+             "spread of the start poses (largest joint std)", "state trails the action by",
+             "still steps at the end (median)"],
+            [[source, str(m["episodes"]), f"{m['length_mean']:.0f}",
+              f"{m['start_spread_rad']:.4f} rad", f"{m['state_lag_steps']} steps",
+              f"{m['still_end_steps']:.0f}"]
+             for source, m in motion.items()],
+        )  # fmt: skip
     lines += ["", "## The robot bridge's own figures", ""]
     for (source, kind), r in rows.items():
         if "executor" not in r:
