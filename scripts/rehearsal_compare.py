@@ -386,7 +386,8 @@ def write_report(
         f"--cameras {args.cameras} --width {args.width} --height {args.height} --fps {args.fps} "
         f"--duration {args.duration} --pace {args.pace} --rtf {args.rtf}"
         + (f" --checkpoint {rel(args.checkpoint)}" if args.checkpoint else "")
-        + f" --evals {' '.join(args.evals)}`",
+        + (f" --train-seed {args.train_seed}" if args.train_seed else "")
+        + f" --evals {' '.join(args.evals)} --out {rel(args.out)}`",
         "",
     ]
     if any(s != "ckpt" for s, _ in rows):
