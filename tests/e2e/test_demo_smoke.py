@@ -61,8 +61,6 @@ def test_script_arguments_name_what_is_wrong(tmp_path: Path) -> None:
     ablation.oracle_channels_match(tmp_path, "insert_pencil")
 
 
-# About 4 min alone on 2 cores; a box with both cores busy can take three times that.
-@pytest.mark.timeout(1800)
 def test_rehearsal_compare_motion_stats_recover_known_motion() -> None:
     """rehearsal_compare's demonstration figures on takes built with a known start spread,
     a state two steps behind its action and five still steps at the end."""
@@ -89,8 +87,13 @@ def test_rehearsal_compare_motion_stats_recover_known_motion() -> None:
     assert 0.015 < m["start_spread_rad"] < 0.022  # uniform +-0.03: std 0.0173
     same_start = [(a - a[0] + episodes[0][0][0], q - q[0] + episodes[0][0][0]) for a, q in episodes]
     assert rc.motion_stats(same_start)["start_spread_rad"] < 1e-12
+    # the report's tables
+    table = rc.section("Motion", ["source", "lag"], [["rig", "1 steps"]])
+    assert table == ["", "## Motion", "", "| source | lag |", "| --- | --- |", "| rig | 1 steps |"]
 
 
+# About 4 min alone on 2 cores; a box with both cores busy can take three times that.
+@pytest.mark.timeout(1800)
 def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     cmd = [
