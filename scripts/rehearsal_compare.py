@@ -97,7 +97,23 @@ def server_args(kind: str, rtf: float = 1.0) -> list[str]:
     return extra + (["--max-obs-age-s", str(WIDE_OBS_AGE_S)] if rtf != 1.0 else [])
 
 
-DEMO_PIXELS = demo.IMAGE_SIZE[0] * demo.IMAGE_SIZE[1]
+def demo_pixels(demo_dir: Path) -> int:
+    """Pixels per render of the demo the configuration comes from: its collected
+    demonstrations' ``image_size`` (the demo script's default size when it has none)."""
+    store = demo_dir / "demos.zarr"
+    if store.exists():
+        from gendp_protocols.episodes import EpisodeStore
+
+        episodes = EpisodeStore(store, mode="r").episodes()
+        if episodes and "image_size" in episodes[0].meta:
+            h, w = episodes[0].meta["image_size"]
+            return int(h) * int(w)
+    return demo.IMAGE_SIZE[0] * demo.IMAGE_SIZE[1]
+
+
+def every_pixel(args: argparse.Namespace) -> bool:
+    """Renders smaller than the demo's get every pixel back-projected."""
+    return args.width * args.height < demo_pixels(args.demo)
 
 
 def world_args(args: argparse.Namespace) -> list[str]:
@@ -235,7 +251,7 @@ def train_config(args: argparse.Namespace) -> Path:
     backbone = cfg["fields"]["backbone"]
     if "model" in backbone:
         backbone["model"] = str((args.demo / backbone["model"]).resolve())
-    if args.width * args.height < DEMO_PIXELS:
+    if every_pixel(args):
         cfg["fields"]["pixel_stride"] = 1
     path = args.out / "train_config.yaml"
     path.write_text(json.dumps(cfg, indent=2))
@@ -397,7 +413,7 @@ def write_report(
             f"at 25 Hz; {args.steps} optimizer steps each (training seed {args.train_seed}), "
             "the demo's configuration "
             f"(`{rel(args.demo)}/train_config.yaml`"
-            + (", every pixel back-projected" if args.width * args.height < DEMO_PIXELS else "")
+            + (", every pixel back-projected" if every_pixel(args) else "")
             + f"); the operator played the expert {args.pace}x slower than `gendp-sim "
             "collect` does."
         )

@@ -155,6 +155,14 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     assert (out / "eval-seen" / "rollouts.gif").stat().st_size > 0
     assert list((out / "fields").glob("*.png"))
     assert (ckpt / "model.safetensors").exists()
+    # rehearsal_compare reads the demo's render size from its demonstrations
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import rehearsal_compare as rc
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    assert rc.demo_pixels(out) == 160 * 120
+    assert rc.demo_pixels(tmp_path / "no-demo") == 320 * 240  # the demo script's default
     # the ablation (scripts/ablation.py) on this demo's demonstrations: xyz-only, rgb and
     # the privileged oracle retrained for the same steps, learned taken from the demo
     abl = tmp_path / "ablation"
