@@ -237,6 +237,63 @@ def demonstration_motion(store: Path) -> dict[str, Any]:
     return motion_stats([(st.actions(i.index), st.proprio(i.index)) for i in st.episodes()])
 
 
+CLOSED = 0.05  # a gripper action below this commands the gripper closed
+
+
+def grasp_and_release(actions: Any) -> tuple[int, int]:
+    """Steps of a take (one arm's ``(T, 7)`` actions) where its gripper is first commanded
+    closed (the grasp) and first commanded open again after that (the release)."""
+    import numpy as np
+
+    closed = np.flatnonzero(np.asarray(actions)[:, 6] < CLOSED)
+    if not closed.size:
+        raise ValueError("the take never closes its gripper")
+    return int(closed[0]), min(int(closed[-1]) + 1, len(actions) - 1)
+
+
+def place_offsets(pairs: list[tuple[Any, Any, Any, Any]]) -> dict[str, Any]:
+    """Where two stores' takes of the same instances hold the gripper at the grasp and at
+    the release, from ``(actions_a, ee_a, actions_b, ee_b)`` per instance (``ee``: (T, 3)
+    gripper positions, m): per axis, the mean and the standard deviation of a minus b
+    (mm) at each event."""
+    import numpy as np
+
+    out: dict[str, Any] = {"pairs": len(pairs)}
+    for k, event in enumerate(("grasp", "release")):
+        d = np.stack(
+            [
+                ea[grasp_and_release(aa)[k]] - eb[grasp_and_release(ab)[k]]
+                for aa, ea, ab, eb in pairs
+            ]
+        )
+        out[event] = {"mean_mm": (1e3 * d.mean(0)).tolist(), "std_mm": (1e3 * d.std(0)).tolist()}
+    return out
+
+
+def paired_places(rig: Path, sim: Path) -> dict[str, Any]:
+    """:func:`place_offsets` of the rig's takes (``rig/episodes.zarr``, the instance of each
+    in ``rig/sim_episodes.jsonl``) against the sim collector's of the same instances."""
+    import numpy as np
+    from gendp_protocols.episodes import EpisodeStore
+
+    seeds = {}
+    for line in (rig.parent / "sim_episodes.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        seeds[row["episode_id"]] = row["seed"]
+    r, s = EpisodeStore(rig, mode="r"), EpisodeStore(sim, mode="r")
+    by_seed = {i.meta.get("seed"): i.index for i in s.episodes()}
+
+    def take(st: EpisodeStore, index: int) -> tuple[Any, Any]:
+        return st.actions(index), np.asarray(st.proprio(index, "ee_pose"))[:, 0, :3, 3]
+
+    pairs = [
+        (*take(r, i.index), *take(s, by_seed[seeds[i.episode_id]]))
+        for i in r.episodes()
+        if seeds.get(i.episode_id) in by_seed
+    ]
+    return place_offsets(pairs)
+
+
 def train_config(args: argparse.Namespace) -> Path:
     """The demo's training configuration (preset, backbone, references, scene handling)
     with a fixed number of steps; renders smaller than the demo's have every pixel
@@ -484,7 +541,20 @@ def write_report(
             [[source, str(m["episodes"]), f"{m['length_mean']:.0f}",
               f"{m['start_spread_rad']:.4f} rad", f"{m['state_lag_steps']} steps",
               f"{m['still_end_steps']:.0f}"]
-             for source, m in motion.items()],
+             for source, m in motion.items() if source != "paired"],
+        )  # fmt: skip
+    if motion and "paired" in motion:
+        pm = motion["paired"]
+
+        def axes(event: str, key: str) -> str:
+            return ", ".join(f"{v:+.2f}" for v in pm[event][key])
+
+        lines += section(
+            "Where the takes grasp and let go (same instances: rig minus sim, gripper "
+            f"position in the world, mm, x/y/z, {pm['pairs']} pairs)",
+            ["event", "mean", "standard deviation"],
+            [[event, axes(event, "mean_mm"), axes(event, "std_mm")]
+             for event in ("grasp", "release")],
         )  # fmt: skip
     lines += ["", "## The robot bridge's own figures", ""]
     for (source, kind), r in rows.items():
@@ -600,6 +670,8 @@ def main() -> int:
     frames = {source: frame_regularity(store) for source, store in stores.items()}
     (args.out / "frames.json").write_text(json.dumps(frames, indent=2))
     motion = {source: demonstration_motion(store) for source, store in stores.items()}
+    if {"rig", "sim"} <= set(stores):
+        motion["paired"] = paired_places(stores["rig"], stores["sim"])
     (args.out / "motion.json").write_text(json.dumps(motion, indent=2))
     write_report(args, rows, timings, frames, motion)
     demo.log(f"report: {args.out / 'REPORT.md'}")

@@ -87,6 +87,27 @@ def test_rehearsal_compare_motion_stats_recover_known_motion() -> None:
     assert 0.015 < m["start_spread_rad"] < 0.022  # uniform +-0.03: std 0.0173
     same_start = [(a - a[0] + episodes[0][0][0], q - q[0] + episodes[0][0][0]) for a, q in episodes]
     assert rc.motion_stats(same_start)["start_spread_rad"] < 1e-12
+    # two stores' takes of the same instances: the grasp at the same place, the release
+    # 2 mm further along x in the first (the second closes its gripper 3 steps later)
+    pairs = []
+    for k in range(10):
+        grip = np.ones(100)
+        grip[30:70] = 0.0
+        ee = rng.normal(0.0, 0.1, (100, 3))
+        a = np.concatenate([np.zeros((100, 6)), grip[:, None]], axis=1)
+        b = np.roll(a, 3, axis=0)
+        ee_b = np.roll(ee, 3, axis=0)
+        ee_a = ee.copy()
+        ee_a[70] += [0.002, 0.0, 0.001 * (k % 2)]
+        pairs.append((a, ee_a, b, ee_b))
+    assert rc.grasp_and_release(pairs[0][0]) == (30, 70)
+    p = rc.place_offsets(pairs)
+    assert p["pairs"] == 10
+    assert np.allclose(p["grasp"]["mean_mm"], 0) and np.allclose(p["grasp"]["std_mm"], 0)
+    assert np.allclose(p["release"]["mean_mm"], [2.0, 0.0, 0.5])
+    assert np.allclose(p["release"]["std_mm"], [0.0, 0.0, 0.5])
+    with pytest.raises(ValueError, match="never closes"):
+        rc.grasp_and_release(np.ones((5, 7)))
     # the report's tables
     table = rc.section("Motion", ["source", "lag"], [["rig", "1 steps"]])
     assert table == ["", "## Motion", "", "| source | lag |", "| --- | --- |", "| rig | 1 steps |"]
