@@ -546,14 +546,14 @@ def write_report(
     if motion and "paired" in motion:
         pm = motion["paired"]
 
-        def axes(event: str, key: str) -> str:
-            return ", ".join(f"{v:+.2f}" for v in pm[event][key])
+        def axes(event: str, key: str, sign: str) -> str:
+            return ", ".join(f"{v:{sign}.2f}" for v in pm[event][key])
 
         lines += section(
             "Where the takes grasp and let go (same instances: rig minus sim, gripper "
             f"position in the world, mm, x/y/z, {pm['pairs']} pairs)",
             ["event", "mean", "standard deviation"],
-            [[event, axes(event, "mean_mm"), axes(event, "std_mm")]
+            [[event, axes(event, "mean_mm", "+"), axes(event, "std_mm", "")]
              for event in ("grasp", "release")],
         )  # fmt: skip
     lines += ["", "## The robot bridge's own figures", ""]
