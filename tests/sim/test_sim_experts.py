@@ -76,3 +76,24 @@ def test_milestones_tell_where_a_failure_stops() -> None:
         ["lifted", "upright", "in_hole", "released"],
     ]
     assert "| in_hole | 2 | 1 | 50% |" in markdown_table(table)
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_pencil_expert_aims_from_where_the_pencil_sits(delay: int) -> None:
+    """The expert aims the pencil at the hole from where the pencil sits against the hand
+    as it is, so an arm that trails the plan more (the rig's servos trail it less than the
+    sim's drives) still lets go over the hole's centre (scripts/expert_aim.py's measure:
+    against the planned hand the miss was 10 mm at a 2-step delay)."""
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+    try:
+        import expert_aim
+    finally:
+        sys.path.pop(0)
+    env = SimEnv("insert_pencil", render=False)
+    misses = [1e3 * np.linalg.norm(expert_aim.sim_miss(env, seed, delay)) for seed in (0, 3)]
+    assert max(misses) < 1.5, misses

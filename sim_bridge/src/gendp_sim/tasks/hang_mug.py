@@ -135,8 +135,9 @@ class HangMug(Task):
         yield from motion.hold(4)
         yield from motion.move_linear(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.12]), 15)
 
-        # where the handle hole sits in the hand (ground truth)
-        T_ee_mug = np.linalg.inv(motion.T) @ entity_pose(self.mug)
+        # where the handle hole sits in the hand (ground truth), against the hand as it is
+        # (not as planned: see InsertPencil.expert)
+        T_ee_mug = np.linalg.inv(arm.ee_pose()) @ entity_pose(self.mug)
         hole_in_mug = np.array([mug.radius + mug.handle_reach / 2 - 0.001, 0, mug.height / 2, 1])
         T_tree = entity_pose(self.tree)
         b3 = T_tree[:3, :3] @ np.array([np.cos(tree.branch_tilt), 0, np.sin(tree.branch_tilt)])

@@ -165,8 +165,10 @@ class InsertPencil(Task):
         yield from motion.hold(10, 0.0)
         yield from motion.hold(4)
         yield from motion.move_linear(pose(R_grasp, grasp[:3, 3] + [0, 0, 0.17]), 18)
-        # from the ground truth: where the pencil sits in the hand
-        T_ee_pencil = np.linalg.inv(motion.T) @ entity_pose(self.pencil)
+        # from the ground truth: where the pencil sits in the hand, against the hand as it
+        # is (the arm trails its plan by however its drives lag: 2 steps in the sim, about
+        # 1 through the rig's servos; against the plan the aim would be off by the lag)
+        T_ee_pencil = np.linalg.inv(arm.ee_pose()) @ entity_pose(self.pencil)
         hole = entity_pose(self.sharpener)[:3, 3]
         h = hole - arm.T_world_base[:3, 3]
         h[2] = 0
