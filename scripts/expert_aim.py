@@ -16,6 +16,7 @@ watches the scene for the release. Prints each seed's miss and their mean.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import tempfile
 import threading
@@ -109,6 +110,7 @@ def main() -> int:
     ap.add_argument("--delay", type=int, default=0, help="sim: actions reach the arm N steps late")
     ap.add_argument("--rtf", type=float, default=0.5, help="rig: the real-time factor")
     args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)  # the bridge's own clamps and prompts
     seeds = list(range(args.seeds))
     if args.source == "sim":
         from gendp_sim.env import SimEnv
