@@ -123,14 +123,15 @@ def serving(
     timeout_s: float = 300.0,
     extra: list[str] | None = None,
 ) -> Iterator[int]:
-    """``gendp-server serve`` of ``ckpt`` alone on a free loopback port (zenoh only, JSON
-    log to ``log_path``, ``extra`` serve arguments), ready; yields the port and stops the
-    server on the way out."""
+    """``gendp-server serve`` of ``ckpt`` alone on a free loopback port (zenoh only, its
+    Prometheus endpoint on any free port, JSON log to ``log_path``, ``extra`` serve
+    arguments), ready; yields the port and stops the server on the way out."""
     port = free_port()
     with log_path.open("w") as fh:
         server = subprocess.Popen(
             [str(BIN / "gendp-server"), "serve", "--checkpoint", str(ckpt),
-             "--listen", f"tcp/127.0.0.1:{port}", "--no-grpc", "--log-format", "json",
+             "--listen", f"tcp/127.0.0.1:{port}", "--metrics-port", "0", "--no-grpc",
+             "--log-format", "json",
              *(extra or [])],
             cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env=env,
         )  # fmt: skip
