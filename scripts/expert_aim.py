@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-CLOSED = 0.05  # a gripper command below this is closed
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rehearsal_compare import CLOSED  # noqa: E402  (a gripper command below it is closed)
 
 
 def lower_end_miss(task: Any) -> np.ndarray:
