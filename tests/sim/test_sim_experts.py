@@ -89,11 +89,12 @@ def test_pencil_expert_aims_from_where_the_pencil_sits(delay: int) -> None:
 
     import numpy as np
 
+    saved = list(sys.path)  # the script puts scripts/ on the path for its own imports
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
     try:
         import expert_aim
     finally:
-        sys.path.pop(0)
+        sys.path[:] = saved
     env = SimEnv("insert_pencil", render=False)
     misses = [1e3 * np.linalg.norm(expert_aim.sim_miss(env, seed, delay)) for seed in (0, 3)]
     assert max(misses) < 1.5, misses
