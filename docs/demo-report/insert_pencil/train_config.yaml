@@ -45,7 +45,7 @@
   "batch_size": 64,
   "val_every": 400,
   "checkpoint_every": 1000,
-  "mixed_precision": "auto",
+  "mixed_precision": "bf16",
   "optim": {
     "lr": 0.001,
     "warmup_steps": 200
