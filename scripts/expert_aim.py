@@ -32,14 +32,12 @@ from rehearsal_compare import CLOSED  # noqa: E402  (a gripper command below it 
 
 
 def lower_end_miss(task: Any) -> np.ndarray:
-    """(2,) m: the pencil's lower end minus the hole's centre, in the table's plane."""
+    """(2,) m: the pencil's lower end minus the hole's centre, in the table's plane (world
+    axes), from the task's own :meth:`InsertPencil.lower_end_in_sharpener`."""
     from gendp_sim.tasks.base import entity_pose
 
-    spec = task.instance.pencil
-    T = entity_pose(task.pencil)
-    ends = [T[:3, 3] + T[:3, :3] @ [s * spec.length / 2, 0, 0] for s in (1, -1)]
-    lower = min(ends, key=lambda p: p[2])
-    return lower[:2] - entity_pose(task.sharpener)[:2, 3]
+    R = entity_pose(task.sharpener)[:3, :3]
+    return (R @ task.lower_end_in_sharpener())[:2]
 
 
 def sim_miss(env: Any, seed: int, delay: int = 0) -> np.ndarray:
