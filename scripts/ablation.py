@@ -114,20 +114,27 @@ def oracle_store(src: Path, dst: Path, task: str) -> None:
 
 
 def oracle_references(demo_dir: Path, out: Path, task: str, timings: dict, env: dict) -> None:
-    """References in the rgb space on oracle images of the demo's reference scene (seed 0,
-    train split) at the demo's reference pixels (they lie on the parts by construction)."""
+    """References in the rgb space on oracle images of the demo's reference scenes (the
+    first frames of train seeds ``gendp_sim.labels.REFERENCE_SEEDS``) at the demo's
+    reference pixels (they lie on the parts by construction)."""
     import cv2
     from gendp_protocols.episodes import EpisodeStore
     from gendp_sim.env import SimEnv
+    from gendp_sim.labels import REFERENCE_SEEDS
 
     store = EpisodeStore(demo_dir / "demos.zarr", mode="r")
     h, w = store.read_observation(store.episodes()[0].index, 0).cameras[0].color.shape[:2]
     sim = SimEnv(task, w, h, oracle_images=True)
-    sim.reset(seed=0, split="train")
     (out / "reference_images").mkdir(parents=True, exist_ok=True)
-    for cam in sim.observe().cameras:
-        img = cv2.cvtColor(cam.color, cv2.COLOR_RGB2BGR)
-        cv2.imwrite(str(out / "reference_images" / f"{cam.name}.png"), img)
+    for seed in REFERENCE_SEEDS:
+        sim.reset(seed=seed, split="train")
+        for cam in sim.observe().cameras:
+            img = cv2.cvtColor(cam.color, cv2.COLOR_RGB2BGR)
+            # the demo's names (demo.reference_picks), and seed 0's as a run from before
+            # the four-seed rule named them
+            names = [f"seed{seed}_{cam.name}.png"] + ([f"{cam.name}.png"] if seed == 0 else [])
+            for name in names:
+                cv2.imwrite(str(out / "reference_images" / name), img)
     shutil.copy(demo_dir / "reference_picks.json", out / "reference_picks.json")
     rgb_references(out, out, "oracle references", timings, env)
 

@@ -197,39 +197,32 @@ def _cpu_has_bf16() -> bool:
 def reference_picks(
     task: str, width: int, height: int, out: Path, channels: dict[str, str]
 ) -> dict[str, Any]:
-    """Render seed 0 of the task (train split), save the camera images and pick each
-    reference channel's pixel from the simulator's part labels (the pixel deepest inside
-    the part in every camera that sees it: right by construction). ``channels``: name ->
-    part or object (``--channels``, by default the task's ``reference_channels``).
+    """Render the first frame of train seeds ``gendp_sim.labels.REFERENCE_SEEDS``, save
+    the camera images and pick each reference channel's pixels from the simulator's part
+    labels (:func:`gendp_sim.labels.reference_views`: the part's interior in every camera
+    that sees it, right by construction). ``channels``: name -> part or object
+    (``--channels``, by default the task's ``reference_channels``).
 
     Returns the picks JSON of ``gendp-fields make-references`` ({name: {image: [[x, y]]}},
     image paths relative to ``out``'s parent, where the demo runs it).
     """
     import cv2
-    from gendp_sim.env import SimEnv
-    from gendp_sim.labels import reference_pixels
+    from gendp_sim.labels import reference_views
 
-    env = SimEnv(task, width, height)
-    env.reset(seed=0, split="train")
-    obs, labels = env.observe_labelled()
     try:
-        pixels = reference_pixels(
-            env.part_table(),
-            labels,
-            [c.depth for c in obs.cameras],
-            channels,
-        )
+        images, names, pixels = reference_views(task, width, height, channels)
     except ValueError as e:
         raise SystemExit(f"[demo] {e}") from None
     out.mkdir(parents=True, exist_ok=True)
-    picks: dict[str, dict[str, list[list[float]]]] = {}
-    for i, cam in enumerate(obs.cameras):
-        img = out / f"{cam.name}.png"
-        cv2.imwrite(str(img), cv2.cvtColor(cam.color, cv2.COLOR_RGB2BGR))
-        for name, cams in pixels.items():
-            if i in cams:
-                picks.setdefault(name, {})[os.path.relpath(img, out.parent)] = [list(cams[i])]
-    return picks
+    paths = []
+    for name, color in zip(names, images):
+        img = out / f"{name.replace('/', '_')}.png"
+        cv2.imwrite(str(img), cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
+        paths.append(os.path.relpath(img, out.parent))
+    return {
+        name: {paths[i]: [list(uv) for uv in uvs] for i, uvs in cams.items()}
+        for name, cams in pixels.items()
+    }
 
 
 def parse_channels(text: str) -> dict[str, str]:

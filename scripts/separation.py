@@ -20,9 +20,11 @@ Per reference channel it reports the ROC AUC of the channel's value on its part'
 labelled point (0.5 = no information, 1 = perfect; the Mann-Whitney rank formula with
 ties counted half), pooled over all frames and per frame (median, min), the channel's
 standard deviation over all points, and its mean on each part. Without ``--references``
-the references are made like the demo's, but picked from the labels: in the first frame
-of train-split episode 0, in every camera that sees the part, the pixel deepest inside the
-part's mask (largest distance to its border). Writes ``separation.json`` and
+the references are made from the labels by the demo's rule
+(:func:`gendp_sim.labels.reference_views`: the mean descriptor of up to 64 pixels spread
+over the part's interior in every camera that sees it, in the first frames of train seeds
+0-3); ``--picks deepest`` is the rule before it (in the first frame of train seed 0, the
+pixel deepest inside the part's mask in every camera). Writes ``separation.json`` and
 ``SEPARATION.md`` to ``--out``.
 
 It needs both the sim bridge and the server (torch), so it lives in ``scripts/``.
@@ -74,26 +76,19 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
 
 def make_label_references(args, backbone, channels: dict[str, str], out: Path):
     from gendp_server.fields.reference_maker import make_references
-    from gendp_sim.env import SimEnv
-    from gendp_sim.labels import reference_pixels
+    from gendp_sim.labels import reference_views
 
-    env = SimEnv(args.task, args.width, args.height)
-    env.reset(seed=0, split="train")
-    obs, labels = env.observe_labelled()
-    images = [c.color for c in obs.cameras]
-    names = [f"train-seed0/{c.name}" for c in obs.cameras]
+    # the demo's rule, or (``--picks deepest``) the one before it: one pixel per camera
+    rule = {} if args.picks == "demo" else {"seeds": (0,), "per_camera": 1}
     try:
-        pixels = reference_pixels(
-            env.part_table(), labels, [c.depth for c in obs.cameras], channels
-        )
+        images, names, picks = reference_views(args.task, args.width, args.height, channels, **rule)
     except ValueError as e:
         raise SystemExit(f"separation: {e}") from None
-    picks = {n: {i: [uv] for i, uv in cams.items()} for n, cams in pixels.items()}
     refs = make_references(
         backbone,
         images,
         picks,
-        image_names=names,
+        image_names=[f"train-{n}" for n in names],
         feature_sampling=args.fields_config.feature_sampling,
         backbone_model=args.model or args.backbone,
     )
@@ -205,6 +200,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", help="fields settings (YAML/JSON, a 'fields' key or the config)")
     ap.add_argument("--references", help="reference directory (default: picked from labels)")
     ap.add_argument(
+        "--picks",
+        choices=["demo", "deepest"],
+        default="demo",
+        help="without --references: the demo's label picks (the part's interior in 4 train "
+        "scenes) or the earlier rule (the deepest pixel per camera of train seed 0)",
+    )
+    ap.add_argument(
         "--channel",
         action="append",
         metavar="NAME=PART",
@@ -252,7 +254,12 @@ def main(argv: list[str] | None = None) -> int:
         ref_note = f"`{args.references}`"
     else:
         refs = make_label_references(args, backbone, channels, args.out)
-        ref_note = "picked from the labels of train seed 0 (one pixel per camera)"
+        ref_note = (
+            "picked from the labels by the demo's rule (the part's interior in the first "
+            "frames of train seeds 0-3)"
+            if args.picks == "demo"
+            else "picked from the labels of train seed 0 (one pixel per camera)"
+        )
     pipe = FieldsPipeline(cfg, refs, backbone=backbone)  # refuses references of another space
     order = [refs.names.index(n) for n in channels]
 

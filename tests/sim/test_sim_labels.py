@@ -126,8 +126,8 @@ def test_labels_sit_on_the_right_object(labelled) -> None:
 
 
 def test_reference_pixels_lie_deep_inside_their_part(labelled) -> None:
-    """The demo's reference picks: in every camera that sees a channel's part, a pixel on
-    that part with depth, away from its border (right by construction)."""
+    """The earlier rule (one pick per camera): in every camera that sees a channel's part,
+    a pixel on that part with depth, away from its border (right by construction)."""
     from gendp_sim.labels import reference_pixels
 
     env, obs, labels = labelled
@@ -138,18 +138,53 @@ def test_reference_pixels_lie_deep_inside_their_part(labelled) -> None:
     assert set(picks) == set(channels)
     for name, cams in picks.items():
         ids = table.ids_of(channels[name])
-        for i, (u, v) in cams.items():
-            lab, depth = labels[i], obs.cameras[i].depth
+        for i, uvs in cams.items():
+            assert len(uvs) == 1
+            (u, v), lab, depth = uvs[0], labels[i], obs.cameras[i].depth
             assert lab[int(v), int(u)] in ids and depth[int(v), int(u)] > 0
         # in the camera that sees the part best, away from its border (a thin handle can
         # be 2 px wide in another view)
         best = max(cams, key=lambda i: np.isin(labels[i], ids).sum())
-        u, v = (int(x) for x in cams[best])
+        u, v = (int(x) for x in cams[best][0])
         patch = labels[best][max(0, v - 1) : v + 2, max(0, u - 1) : u + 2]
         assert np.isin(patch, ids).all(), (name, best, patch)
     with pytest.raises(ValueError, match="seen in no camera"):
         blank = [np.zeros_like(lab) for lab in labels]
         reference_pixels(table, blank, [c.depth for c in obs.cameras], channels)
+
+
+def test_reference_pixels_spread_over_the_part(labelled) -> None:
+    """The demo's rule: up to ``per_camera`` distinct pixels per camera, every one on the
+    channel's part with depth, the deepest first, and spread over the part (not one
+    spot): they span most of the part's extent in the camera that sees it best."""
+    import cv2
+    from gendp_sim.labels import reference_pixels
+
+    env, obs, labels = labelled
+    table = env.part_table()
+    channels = env.task.reference_channels
+    depths = [c.depth for c in obs.cameras]
+    one = reference_pixels(table, labels, depths, channels)
+    many = reference_pixels(table, labels, depths, channels, per_camera=32)
+    assert set(many) == set(channels)
+    for name, cams in many.items():
+        ids = table.ids_of(channels[name])
+        assert set(cams) == set(one[name])
+        for i, uvs in cams.items():
+            assert uvs[0] == one[name][i][0]
+            assert 1 <= len(uvs) <= 32 and len(set(uvs)) == len(uvs)
+            for u, v in uvs:
+                assert labels[i][int(v), int(u)] in ids and depths[i][int(v), int(u)] > 0
+        best = max(cams, key=lambda i: np.isin(labels[i], ids).sum())
+        mask = np.isin(labels[best], ids).astype(np.uint8)
+        core = cv2.erode(mask, np.ones((3, 3), np.uint8))  # the pixels off the border
+        if core.sum() < 64:
+            continue  # a part 2-3 px wide here (the mug handle): few pixels off its border
+        ys, xs = np.nonzero(mask)
+        got = np.array(cams[best])
+        assert len(got) == 32
+        assert np.ptp(got[:, 0]) + np.ptp(got[:, 1]) > 0.5 * (np.ptp(xs) + np.ptp(ys))
+        assert core[got[:, 1].astype(int), got[:, 0].astype(int)].all()
 
 
 def test_oracle_images_make_the_rgb_channels_the_true_part_labels(labelled) -> None:

@@ -78,15 +78,20 @@ def reference_pixels(
     depths: list[np.ndarray],
     channels: dict[str, str],
     min_pixels: int = 4,
-) -> dict[str, dict[int, tuple[float, float]]]:
+    per_camera: int = 1,
+    inset_px: float = 2.0,
+) -> dict[str, dict[int, list[tuple[float, float]]]]:
     """Where to pick each channel's reference descriptor, right by construction: per
-    channel (name -> part or object of ``table``) and camera index, the pixel deepest
-    inside the part's mask (largest distance to its border) among pixels with depth.
-    Cameras that see fewer than ``min_pixels`` of the part are skipped; a channel no
-    camera sees raises ``ValueError``."""
+    channel (name -> part or object of ``table``) and camera index, pixels of the part's
+    mask among pixels with depth. ``per_camera=1``: the pixel deepest inside the mask
+    (largest distance to its border). More: up to that many pixels spread evenly over the
+    mask's interior (at least ``inset_px`` from its border where the part is that wide,
+    else its deepest pixels), the deepest first; their mean descriptor is the part's
+    average look, not one spot's. Cameras that see fewer than ``min_pixels`` of the part
+    are skipped; a channel no camera sees raises ``ValueError``."""
     import cv2
 
-    picks: dict[str, dict[int, tuple[float, float]]] = {}
+    picks: dict[str, dict[int, list[tuple[float, float]]]] = {}
     for name, part in channels.items():
         ids = list(table.ids_of(part))
         for i, (lab, depth) in enumerate(zip(labels, depths)):
@@ -95,10 +100,69 @@ def reference_pixels(
                 continue
             inner = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
             v, u = np.unravel_index(int(np.argmax(inner)), inner.shape)
-            picks.setdefault(name, {})[i] = (float(u), float(v))
+            chosen = [(float(u), float(v))]
+            if per_camera > 1:
+                core = inner >= min(inset_px, float(inner.max()))
+                ys, xs = np.nonzero(core)
+                take = np.unique(np.linspace(0, len(xs) - 1, per_camera - 1).round().astype(int))
+                chosen += [(float(xs[k]), float(ys[k])) for k in take if (xs[k], ys[k]) != (u, v)]
+            picks.setdefault(name, {})[i] = chosen
         if name not in picks:
             raise ValueError(f"{table.task}: the reference part {part!r} is seen in no camera")
     return picks
+
+
+REFERENCE_SEEDS = (0, 1, 2, 3)
+"""Train seeds whose first frames references are picked on (the demo's rule)."""
+REFERENCE_PIXELS_PER_CAMERA = 64
+"""Label-picked pixels per part and camera (the part's interior, spread evenly): the
+reference is the part's mean look over 4 instances x 4 cameras, not one pixel's. Measured
+on hang_mug's committed demo backbone, unseen instances, its 15 mm points
+(docs/separation-report/): the handle channel's AUC 0.938 with one pixel per camera of
+seed 0, 0.969 with the mean over every handle pixel of the train demonstrations."""
+
+
+def reference_views(
+    task: str,
+    width: int,
+    height: int,
+    channels: dict[str, str],
+    seeds: tuple[int, ...] = REFERENCE_SEEDS,
+    per_camera: int = REFERENCE_PIXELS_PER_CAMERA,
+):
+    """Render the first frame of each train-split ``seed`` of ``task`` and pick each
+    channel's reference pixels in it (:func:`reference_pixels`). Returns ``(images, names,
+    picks)``: (H, W, 3) uint8 colour images, their names (``seed{S}/{camera}``), and picks
+    {channel: {image index: [(x, y), ...]}}, the input of ``make_references``. A channel
+    no camera of any seed sees raises ``ValueError``."""
+    from gendp_sim.env import SimEnv
+
+    env = SimEnv(task, width, height)
+    images: list[np.ndarray] = []
+    names: list[str] = []
+    picks: dict[str, dict[int, list[tuple[float, float]]]] = {}
+    for seed in seeds:
+        env.reset(seed=seed, split="train")
+        obs, labels = env.observe_labelled()
+        for name, part in channels.items():
+            try:
+                cams = reference_pixels(
+                    env.part_table(), labels, [c.depth for c in obs.cameras], {name: part},
+                    per_camera=per_camera,
+                )[name]  # fmt: skip
+            except ValueError:
+                continue  # hidden in this scene; another seed may show it
+            for i, uv in cams.items():
+                picks.setdefault(name, {})[len(images) + i] = uv
+        images += [c.color for c in obs.cameras]
+        names += [f"seed{seed}/{c.name}" for c in obs.cameras]
+    missing = [f"{n!r} ({p})" for n, p in channels.items() if n not in picks]
+    if missing:
+        raise ValueError(
+            f"{task}: the reference part(s) {', '.join(missing)} are seen in no camera of "
+            f"train seeds {list(seeds)}"
+        )
+    return images, names, picks
 
 
 Refine = Callable[[np.ndarray, np.ndarray, np.ndarray], None]
