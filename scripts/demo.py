@@ -273,14 +273,21 @@ def train_backbone(
     return bdir
 
 
-def checkpoint_matches(ckpt: Path, refs: Path) -> bool:
-    """Whether a checkpoint from an earlier run can be reused: it exists and its
-    references are in the descriptor space of this run's (same backbone weights)."""
+def checkpoint_matches(ckpt: Path, refs: Path, translate_m: tuple[float, float, float]) -> bool:
+    """Whether a checkpoint from an earlier run can be reused: it exists, its references
+    are in the descriptor space of this run's (same backbone weights) and it was trained
+    with this run's translation augmentation."""
     if not (ckpt / "model.safetensors").exists():
         return False
     from gendp_server.fields.references import ReferenceDescriptors
 
-    got = json.loads((ckpt / "config.json").read_text()).get("references") or {}
+    config = json.loads((ckpt / "config.json").read_text())
+    trained = ((config.get("training") or {}).get("config") or {}).get("augment") or {}
+    if tuple(trained.get("translate_m", (0.0, 0.0, 0.0))) != tuple(translate_m):
+        log(f"train: {ckpt} was trained with translate_m {trained.get('translate_m')}, "
+            f"this run's is {list(translate_m)}: retraining")  # fmt: skip
+        return False
+    got = config.get("references") or {}
     ref = ReferenceDescriptors.load(refs)
     have, want = (got.get("descriptor_space"), got.get("names")), (ref.descriptor_space, ref.names)
     if have != want:
@@ -385,6 +392,10 @@ disc 12 mm thick that took a third of the K points): over three trainings on the
 demonstrations, unseen strict success 19/60 (32%) against 0/20 with the plate, seen 31/60
 (52%) against 13/20 (docs/longer-run-report/, "the tree's base plate")."""
 
+TRANSLATE_M = {"insert_pencil": (0.0, 0.0, 0.0), "hang_mug": (0.0, 0.0, 0.0)}
+"""Per task, the training's translation augmentation (``augment.translate_m``: each window's
+scene and action positions shifted together, uniform per axis in +-this, m)."""
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
@@ -438,6 +449,16 @@ def main() -> int:
         + ", ".join(f"{t} {z}" for t, z in WORKSPACE_Z_MIN.items())
         + "; see WORKSPACE_Z_MIN)",
     )
+    ap.add_argument(
+        "--translate-m",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        default=None,
+        help="training's translation augmentation, m per world axis (default per task: "
+        + ", ".join(f"{t} {v}" for t, v in TRANSLATE_M.items())
+        + "; see TRANSLATE_M)",
+    )
     ap.add_argument("--width", type=int, default=IMAGE_SIZE[0])
     ap.add_argument("--height", type=int, default=IMAGE_SIZE[1])
     ap.add_argument("--workers", type=int, default=2)
@@ -454,6 +475,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.workspace_z_min is None:
         args.workspace_z_min = WORKSPACE_Z_MIN[args.task]
+    if args.translate_m is None:
+        args.translate_m = TRANSLATE_M[args.task]
     if args.channels is None:
         from gendp_sim.tasks import TASKS
 
@@ -539,6 +562,8 @@ def main() -> int:
             noise={"prediction_type": "sample", "num_inference_steps": 8},
         )
         # bf16 autocast: about 1.5x faster steps on AVX512-BF16 CPUs (weights stay fp32)
+        if any(args.translate_m):
+            cfg["augment"] = {"translate_m": list(args.translate_m)}
         cfg.update(batch_size=64, val_every=400, checkpoint_every=1000,
                    mixed_precision="bf16" if _cpu_has_bf16() else "auto",
                    optim={"lr": 1.0e-3, "warmup_steps": 200})  # fmt: skip
@@ -563,7 +588,9 @@ def main() -> int:
         [str(BIN / "gendp-train"), "--help"], capture_output=True, text=True, check=False
     ).stdout
     budget = ["--max-minutes", str(args.train_minutes)] if "--max-minutes" in help_text else []
-    if args.fresh or not checkpoint_matches(train_dir / "checkpoint", refs):
+    if args.fresh or not checkpoint_matches(
+        train_dir / "checkpoint", refs, tuple(args.translate_m)
+    ):
         if train_dir.exists():
             # a run in another descriptor space (or --fresh): kept aside, never trained on
             stale = train_dir.with_name(f"{train_dir.name}.previous")

@@ -30,6 +30,27 @@ class OptimConfig(_Strict):
     max_grad_norm: float | None = Field(None, gt=0)
 
 
+class AugmentConfig(_Strict):
+    """Training-time augmentation of whole windows (validation sees the data as it is).
+
+    ``translate_m``: each window's scene (every point's xyz, the gripper points included)
+    and its action positions move by one shift drawn uniformly from
+    ``[-translate_m, translate_m]`` per world axis. A rigid translation of everything the
+    policy sees and does, so what it learns is where to go *relative to* the objects: the
+    mug tree's branch hangs 0.5-6 cm lower on unseen trees than on any training tree, and a
+    policy trained on absolute positions hangs unseen mugs at the training heights. Needs
+    ``ee_pose`` actions in the points' frame (positions are 3 of each arm's 10 numbers); the
+    action normalizer's position limits widen by the same range, so the served policy can
+    reach the shifted targets. Off (zeros) by default.
+    """
+
+    translate_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def enabled(self) -> bool:
+        return any(v > 0 for v in self.translate_m)
+
+
 class EmaConfig(_Strict):
     """EMA decay ``1 - (1 + step / inv_gamma) ** -power`` clamped to [min_value, max_value]."""
 
@@ -76,6 +97,7 @@ class TrainConfig(_Strict):
     normal end; ``--resume`` continues it."""
     optim: OptimConfig = Field(default_factory=OptimConfig)
     ema: EmaConfig = Field(default_factory=EmaConfig)
+    augment: AugmentConfig = Field(default_factory=AugmentConfig)
 
     # settings that may change between an interrupted run and its resumption
     RESUMABLE_CHANGES: ClassVar[frozenset[str]] = frozenset(

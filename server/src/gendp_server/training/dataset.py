@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from gendp_protocols.messages import ACTION_SPACES
 
 from gendp_server.training.windows import padded_indices, window_starts
 
@@ -71,6 +72,39 @@ class WindowDataset:
         pts = torch.from_numpy(np.stack([p for p, _ in items]))
         act = torch.from_numpy(np.stack([a for _, a in items]))
         return pts.to(device, non_blocking=True), act.to(device, non_blocking=True)
+
+
+def position_dims(action_space: str, action_dim: int) -> np.ndarray:
+    """The action dims that are positions (x, y, z of each arm's ``ee_pose``), (A, 3)."""
+    if action_space != "ee_pose":
+        raise ValueError(
+            f"augment.translate_m: needs ee_pose actions (positions in the points' frame), "
+            f"not {action_space!r}"
+        )
+    per_arm = ACTION_SPACES["ee_pose"]
+    return np.arange(action_dim // per_arm)[:, None] * per_arm + np.arange(3)[None, :]
+
+
+def translation_shifts(n: int, translate_m: tuple[float, float, float], seed: int) -> torch.Tensor:
+    """(n, 3) float32 shifts, uniform in ``[-translate_m, translate_m]`` per axis, from
+    ``seed`` alone (a resumed run draws the same ones)."""
+    g = torch.Generator().manual_seed(int(seed))
+    r = torch.tensor(translate_m, dtype=torch.float32)
+    return (torch.rand(n, 3, generator=g) * 2 - 1) * r
+
+
+def translate_windows(
+    points: torch.Tensor, actions: torch.Tensor, shift: torch.Tensor, dims: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``points (B, To, K, C)`` with xyz first and ``actions (B, H, D)`` moved by ``shift
+    (B, 3)``: every point and every arm's position (``dims`` (A, 3), from
+    :func:`position_dims`). New tensors; the inputs are left as they are."""
+    s = shift.to(points.device, points.dtype)
+    points = torch.cat([points[..., :3] + s[:, None, None, :], points[..., 3:]], dim=-1)
+    actions = actions.clone()
+    for arm in dims:
+        actions[..., arm] += s[:, None, :].to(actions.dtype)
+    return points, actions
 
 
 def batch_indices(num_items: int, batch_size: int, step: int, seed: int) -> np.ndarray:

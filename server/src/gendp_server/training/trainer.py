@@ -35,7 +35,10 @@ from gendp_server.training.dataset import (
     EpisodeArrays,
     WindowDataset,
     batch_indices,
+    position_dims,
     split_episodes,
+    translate_windows,
+    translation_shifts,
 )
 from gendp_server.training.distributed import (
     SINGLE,
@@ -182,6 +185,15 @@ def train(
         else None
     )
     normalizer = LinearNormalizer.fit(np.concatenate([data.episodes[i].actions for i in train_eps]))
+    shift_dims = None
+    if cfg.augment.enabled:
+        # the positions the shifted windows reach are inside the normalizer's limits
+        shift_dims = position_dims(pcfg.action_space, pcfg.action_dim)
+        lo, hi = normalizer.input_min.copy(), normalizer.input_max.copy()
+        for arm in shift_dims:
+            lo[arm] -= cfg.augment.translate_m
+            hi[arm] += cfg.augment.translate_m
+        normalizer = LinearNormalizer(lo, hi)
 
     torch.manual_seed(cfg.seed)
     model = DiffusionPolicy(pcfg, normalizer).to(device)
@@ -290,8 +302,13 @@ def train(
         indices = batch_indices(len(train_ds), cfg.batch_size, step, cfg.seed)
         model.train()
         opt.zero_grad(set_to_none=True)
+        shift = None
+        if shift_dims is not None:
+            shift = translation_shifts(len(indices), cfg.augment.translate_m, seed)
         if loss_module is None:
             pts, act = train_ds.batch(indices, device)
+            if shift is not None:
+                pts, act = translate_windows(pts, act, shift, shift_dims)
             with _autocast(cfg, device):
                 loss = model.compute_loss(pts, act, generator=gen)
             loss.backward()
@@ -304,6 +321,7 @@ def train(
                 draw_noise(model, len(indices), gen, device),
                 cfg,
                 device,
+                None if shift is None else (shift, shift_dims),
             )
         over_time = (
             main
@@ -363,14 +381,18 @@ def _split_batch_backward(
     noise_t: tuple[torch.Tensor, torch.Tensor],
     cfg: TrainConfig,
     device: torch.device,
+    shift: tuple[torch.Tensor, np.ndarray] | None = None,
 ) -> torch.Tensor:
     """Backward of this rank's micro-batches of the global batch ``indices (B,)``; returns
-    this rank's mean loss. Gradients are summed locally (``no_sync``) and all-reduced
+    this rank's mean loss. ``shift``: the global batch's translation shifts (B, 3) and
+    position dims (:func:`translate_windows`), sliced like the noise. Gradients are summed locally (``no_sync``) and all-reduced
     (averaged over ranks by DDP) on the last micro-batch only."""
     noise, t = noise_t
     total = torch.zeros((), device=device)
     for m, sl in enumerate(rows):
         pts, act = ds.batch(indices[sl], device)
+        if shift is not None:
+            pts, act = translate_windows(pts, act, shift[0][sl], shift[1])
         last = m == len(rows) - 1
         no_sync = getattr(loss_module, "no_sync", None)
         sync = contextlib.nullcontext() if last or no_sync is None else no_sync()
