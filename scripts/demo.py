@@ -300,6 +300,23 @@ def checkpoint_matches(ckpt: Path, refs: Path, translate_m: tuple[float, float, 
     return True
 
 
+def training_line(ckpt: Path, args: argparse.Namespace) -> str:
+    """The report's line on how the served policy was trained (from its checkpoint)."""
+    training = json.loads((ckpt / "config.json").read_text()).get("training") or {}
+    cfg = training.get("config") or {}
+    shift = (cfg.get("augment") or {}).get("translate_m") or [0.0, 0.0, 0.0]
+    aug = (
+        "translation augmentation +-(" + ", ".join(f"{v:g}" for v in shift) + ") m in (x, y, z)"
+        if any(shift)
+        else "no translation augmentation"
+    )
+    return (
+        f"- policy: {training.get('step')} of {cfg.get('num_steps')} training steps "
+        f"(budget {args.train_minutes:g} min); scene points from z >= "
+        f"{args.workspace_z_min:g} m; {aug}"
+    )
+
+
 # ----------------------------------------------------------------------------- server
 def wait_ready(proc: subprocess.Popen, log_path: Path, timeout_s: float) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
@@ -392,9 +409,16 @@ disc 12 mm thick that took a third of the K points): over three trainings on the
 demonstrations, unseen strict success 19/60 (32%) against 0/20 with the plate, seen 31/60
 (52%) against 13/20 (docs/longer-run-report/, "the tree's base plate")."""
 
-TRANSLATE_M = {"insert_pencil": (0.0, 0.0, 0.0), "hang_mug": (0.0, 0.0, 0.0)}
+TRANSLATE_M = {"insert_pencil": (0.0, 0.0, 0.0), "hang_mug": (0.0, 0.0, 0.04)}
 """Per task, the training's translation augmentation (``augment.translate_m``: each window's
-scene and action positions shifted together, uniform per axis in +-this, m)."""
+scene and action positions shifted together, uniform per axis in +-this, m).
+
+hang_mug: +-4 cm in z. Unseen trees hang their branch 0.5-6 cm lower than any training tree
+(``TREE_RANGES``), and without it the policy carried unseen mugs to the training heights.
+On the same 50 demonstrations, backbone and references, one training each: strict 70% seen /
+40% unseen (on the branch 9 of 20 unseen) with it, 70% / 20% (4 of 20) without
+(docs/demo-report/README.md, 2026-12-25). insert_pencil: off (not measured at the demo's
+defaults)."""
 
 
 def main() -> int:
@@ -713,6 +737,7 @@ def write_report(
         ),
         f"- demonstrations: {args.episodes} (train instances), images {args.width}x{args.height}, "
         f"K = {args.num_points} points, preset `{args.preset}`",
+        training_line(out / "train" / "checkpoint", args),
         f"- total wall time: {total / 60:.1f} min on {os.cpu_count()} CPU cores",
         "",
         "## Success",

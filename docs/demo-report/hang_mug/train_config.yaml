@@ -42,6 +42,13 @@
       "num_inference_steps": 8
     }
   },
+  "augment": {
+    "translate_m": [
+      0.0,
+      0.0,
+      0.04
+    ]
+  },
   "batch_size": 64,
   "val_every": 400,
   "checkpoint_every": 1000,
