@@ -118,8 +118,9 @@ REFERENCE_PIXELS_PER_CAMERA = 64
 """Label-picked pixels per part and camera (the part's interior, spread evenly): the
 reference is the part's mean look over 4 instances x 4 cameras, not one pixel's. Measured
 on hang_mug's committed demo backbone, unseen instances, its 15 mm points
-(docs/separation-report/): the handle channel's AUC 0.938 with one pixel per camera of
-seed 0, 0.969 with the mean over every handle pixel of the train demonstrations."""
+(docs/separation-report/): the handle channel's AUC 0.945 with one pixel per camera of
+seed 0, 0.972 with this rule (both uncalibrated; 0.971 with the mean over every handle
+pixel of the train demonstrations)."""
 
 
 def reference_views(
