@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -123,6 +124,7 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
         "--train-minutes", "2", "--width", "160", "--height", "120",
         "--num-points", "128", "--gripper-points", "16", "--workers", "1",
         "--async-episodes", "1", "--backbone-steps", "30", "--calibrate", "--out", str(out),
+        "--translate-m", "0", "0", "0.02",
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1700)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -176,6 +178,18 @@ def test_demo_runs_end_to_end_and_writes_its_report(tmp_path: Path) -> None:
     assert (out / "eval-seen" / "rollouts.gif").stat().st_size > 0
     assert list((out / "fields").glob("*.png"))
     assert (ckpt / "model.safetensors").exists()
+    # the translation augmentation reached the training, its normalizer and the report
+    ckpt_cfg = json.loads((ckpt / "config.json").read_text())
+    assert ckpt_cfg["training"]["config"]["augment"]["translate_m"] == [0.0, 0.0, 0.02]
+    assert "translation augmentation +-(0, 0, 0.02) m" in report
+    from gendp_protocols.episodes import EpisodeStore
+
+    store = EpisodeStore(out / "demos.zarr", mode="r")
+    eps = store.episodes()
+    split = json.loads((out / "train" / "train_state" / "state.json").read_text())["split"]
+    z = np.concatenate([store.actions(eps[i].index)[:, 2] for i in split["train"]])
+    assert ckpt_cfg["normalizer"]["input_max"][2] == pytest.approx(z.max() + 0.02, abs=1e-5)
+    assert ckpt_cfg["normalizer"]["input_min"][2] == pytest.approx(z.min() - 0.02, abs=1e-5)
     # rehearsal_compare reads the demo's render size from its demonstrations
     sys.path.insert(0, str(ROOT / "scripts"))
     try:
