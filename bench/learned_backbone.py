@@ -11,6 +11,12 @@ student of ``--model``, or random weights of the default architecture: latency d
 on the architecture), ``dinov2-small`` (random weights of the real ViT-S/14, GenDP's input:
 prescale 0.5 then 336x448). Targets (issue 24): learned <= 15 ms at 320x240 and <= 40 ms at
 640x480. Writes JSON (the load average is in it: on a loaded machine the figures are high).
+
+``--allocator``: ``kept`` (the default) measures the process as the server runs it, with
+:func:`gendp_server.memory.keep_freed_memory` in effect; ``default`` with glibc's own
+settings; ``both`` runs the two as child processes taking turns (``--rounds`` each, the
+runs split between the rounds) and reports both, so a change in the machine's speed falls
+on the two alike.
 """
 
 from __future__ import annotations
@@ -19,6 +25,9 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -58,7 +67,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=30)
     ap.add_argument("--dinov2-runs", type=int, default=30)
     ap.add_argument("--out", type=Path, default=Path("reports/bench/learned_backbone.json"))
+    ap.add_argument("--allocator", choices=["kept", "default", "both"], default="kept")
+    ap.add_argument("--rounds", type=int, default=3, help="with --allocator both")
     args = ap.parse_args(argv)
+    if args.allocator == "both":
+        return _both(args)
+    from gendp_server.memory import ENV, keep_freed_memory
+
+    if args.allocator == "default":
+        os.environ[ENV] = "0"
+    kept = keep_freed_memory()
     from gendp_server.fields.backbones import RgbBackbone
 
     torch.set_num_threads(1)
@@ -92,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
                 "p90_ms": float(np.percentile(ts, 90)),
                 "feature_map": list(bb.extract(images[:1]).shape[1:]),
                 "target_ms": TARGET_MS[size] if name == "learned" else None,
+                "allocator": "kept" if kept else "default",
+                "times_ms": [float(t) for t in ts],
             }
             rows.append(row)
             print(
@@ -108,11 +128,69 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(),
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,
+        "allocator": "kept" if kept else "default",
         "rows": rows,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out} (load average {result['load_average_1_5_15']})")
+    _write(args.out, result)
+    return 0
+
+
+def _write(out: Path, result: dict) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {out} (load average {result['load_average_1_5_15']})")
+
+
+def _both(args: argparse.Namespace) -> int:
+    """The two allocator settings in child processes taking turns; rows pooled per setting."""
+    runs = max(1, -(-args.runs // args.rounds))
+    dinov2_runs = max(0, -(-args.dinov2_runs // args.rounds))
+    pooled: dict[tuple[str, str, str], dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            for mode in ("default", "kept"):
+                out = Path(tmp) / f"{mode}_{r}.json"
+                cmd = [sys.executable, __file__, "--allocator", mode, "--runs", str(runs),
+                       "--dinov2-runs", str(dinov2_runs), "--out", str(out)]  # fmt: skip
+                if args.model:
+                    cmd += ["--model", args.model]
+                print(f"round {r + 1}/{args.rounds}: allocator {mode}", flush=True)
+                subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+                child = json.loads(out.read_text())
+                if child["allocator"] != mode:
+                    raise SystemExit(f"allocator {mode}: the child ran with {child['allocator']}")
+                for row in child["rows"]:
+                    key = (row["size"], row["backbone"], mode)
+                    if key in pooled:
+                        pooled[key]["times_ms"] += row["times_ms"]
+                    else:
+                        pooled[key] = dict(row)
+    rows = []
+    for (size, name, mode), row in pooled.items():
+        ts = row["times_ms"]
+        row.update(
+            runs=len(ts), median_ms=float(np.median(ts)), p90_ms=float(np.percentile(ts, 90))
+        )
+        rows.append(row)
+        print(
+            f"{size:>8} {name:>13} {mode:>8}: median {row['median_ms']:8.2f} ms  p90 "
+            f"{row['p90_ms']:8.2f} ms  ({row['runs']} runs)"
+            + (f"  target <= {row['target_ms']:.0f} ms" if row["target_ms"] else "")
+        )
+    result = {
+        "bench": "learned_backbone",
+        "views": 4,
+        "threads": 1,
+        "learned_model": args.model or "random weights, default architecture",
+        "allocator": "both, child processes taking turns",
+        "rounds": args.rounds,
+        "load_average_1_5_15": list(os.getloadavg()),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "rows": sorted(rows, key=lambda r: (r["size"], r["backbone"], r["allocator"])),
+    }
+    _write(args.out, result)
     return 0
 
 

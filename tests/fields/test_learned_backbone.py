@@ -44,6 +44,30 @@ def test_output_stride_4_at_both_sizes(net_dir: Path) -> None:
         assert f.shape == (2, 8, -(-H // 4), -(-W // 4)) and f.dtype == torch.float32
 
 
+def test_large_views_run_a_bounded_number_of_pixels_per_pass(net_dir: Path) -> None:
+    """At 640x480 the views go through one by one (LEARNED_PIXELS_PER_PASS), with the same
+    descriptors as one pass over all of them; at 320x240 in one pass."""
+    from gendp_server.fields.backbones import LEARNED_PIXELS_PER_PASS
+
+    bb = LearnedBackbone.from_dir(net_dir)
+    calls: list[int] = []
+    hook = bb.net.register_forward_hook(lambda m, i, o: calls.append(int(i[0].shape[0])))
+    try:
+        for H, W, passes in ((240, 320, [4]), (480, 640, [1, 1, 1, 1])):
+            assert LEARNED_PIXELS_PER_PASS // (H * W) == passes[0]
+            images = torch.from_numpy(
+                np.random.default_rng(H).integers(0, 256, (4, H, W, 3), dtype=np.uint8)
+            )
+            calls.clear()
+            f = bb.extract(images)
+            assert calls == passes
+            with torch.inference_mode():
+                whole = bb.net.forward_uint8(images).float()
+            torch.testing.assert_close(f, whole, rtol=1e-5, atol=1e-5)
+    finally:
+        hook.remove()
+
+
 def test_descriptor_space_is_the_weights_sha(net_dir: Path, tmp_path: Path) -> None:
     bb = LearnedBackbone.from_dir(net_dir / WEIGHTS_FILE)  # the file works as well as the dir
     assert bb.descriptor_space == "learned@" + bb.weights_sha256[:16]

@@ -303,6 +303,9 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "serve":
+            from gendp_server.memory import keep_freed_memory
+
+            keep_freed_memory()  # every frame allocates the same large buffers
             return _serve(args)
         return _health(args)
     except (ValidationError, ValueError, FileNotFoundError) as e:

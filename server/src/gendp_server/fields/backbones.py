@@ -312,6 +312,14 @@ def learned_weights_dir(model: str | Path) -> Path:
     return p
 
 
+LEARNED_PIXELS_PER_PASS = 4 * 240 * 320
+"""On CPU, the learned backbone runs at most this many pixels per pass (four 320x240 views
+at once, 640x480 views one by one): the activations of a pass stay small enough to be
+reused from the heap and cache. Measured on the 2-core box, one thread: 4 x 640x480 36 ms
+median / 39 ms p90 one view at a time against 39 / 51 ms in one pass; at 320x240 one pass
+is the faster (11 against 13 ms)."""
+
+
 class LearnedBackbone(Backbone):
     """A :class:`~gendp_server.fields.descriptor_net.DenseDescriptorNet` on CPU torch.
 
@@ -378,7 +386,13 @@ class LearnedBackbone(Backbone):
 
     @torch.inference_mode()
     def extract(self, images: torch.Tensor) -> torch.Tensor:
-        return self.net.forward_uint8(images.to(self.device, non_blocking=True)).float()
+        images = images.to(self.device, non_blocking=True)
+        n, h, w = images.shape[:3]
+        per_pass = max(1, LEARNED_PIXELS_PER_PASS // (h * w))
+        if self.device.type != "cpu" or per_pass >= n:
+            return self.net.forward_uint8(images).float()
+        parts = [self.net.forward_uint8(images[i : i + per_pass]) for i in range(0, n, per_pass)]
+        return torch.cat(parts).float()
 
 
 def load_backbone(cfg: BackboneConfig, device: str | torch.device = "cpu") -> Backbone:

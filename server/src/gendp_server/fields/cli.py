@@ -511,6 +511,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from gendp_server.memory import keep_freed_memory
+
+    keep_freed_memory()  # fields and backbone training allocate the same buffers per frame
     return int(args.func(args))
 
 

@@ -62,6 +62,10 @@ def _train(argv: list[str]) -> int:
 
     from gendp_protocols.episodes import EpisodeStore
 
+    from gendp_server.memory import keep_freed_memory
+
+    keep_freed_memory()  # every step allocates the same large activations
+
     from gendp_server.training.config import load_train_config
     from gendp_server.training.distributed import init_from_env, shutdown
     from gendp_server.training.from_store import default_cache_dir, load_store_data
