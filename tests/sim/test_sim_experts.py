@@ -22,6 +22,8 @@ def test_expert_succeeds(task: str, split: str, seed: int) -> None:
     assert 0 < result.steps_to_success <= result.steps
     # a successful expert passes every milestone on the way, in the task's order
     assert result.milestones == list(env.task.milestones)
+    # every part of the strict check holds on the settled end state
+    assert len(result.end_checks) > 1 and all(result.end_checks.values()), result.end_checks
 
 
 def test_train_and_test_instances_differ() -> None:
@@ -76,6 +78,13 @@ def test_milestones_tell_where_a_failure_stops() -> None:
         ["lifted", "upright", "in_hole", "released"],
     ]
     assert "| in_hole | 2 | 1 | 50% |" in markdown_table(table)
+    # its end state: the hand let go, but the lower end is outside the hole's footprint
+    checks = missed.end_checks
+    assert set(checks) == {"tip_down", "in_footprint", "below_funnel", "released"}
+    assert checks["in_footprint"] is False and checks["released"] is True
+    assert table["end_checks_failed"] == {k: int(not v) for k, v in checks.items()}
+    assert "(1 failed), parts of the strict check missed: " in markdown_table(table)
+    assert "in_footprint 1" in markdown_table(table)
 
 
 @pytest.mark.parametrize("delay", [0, 2])

@@ -80,6 +80,7 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
             for i, v in sorted(per.items())
         },
         "seeds_failed": [r.seed for r in results if not r.success],
+        "end_checks_failed": end_checks_failed(results),
         "infer_retries": int(sum(r.infer_retries for r in results)),
         "per_episode": [
             {
@@ -94,10 +95,23 @@ def success_table(task: str, split: str, results: list[RolloutResult]) -> dict[s
                 "holds": r.holds,
                 "infer_retries": r.infer_retries,
                 "milestones": list(r.milestones),
+                "end_checks": dict(r.end_checks),
             }
             for r in results
         ],
     }
+
+
+def end_checks_failed(results: list[RolloutResult]) -> dict[str, int]:
+    """Over the failed episodes: how many missed each part of the strict check on their
+    settled end state (an episode may miss several)."""
+    out: dict[str, int] = {}
+    for r in results:
+        if r.success:
+            continue
+        for name, ok in r.end_checks.items():
+            out[name] = out.get(name, 0) + (not ok)
+    return out
 
 
 def async_summary(stats: list) -> dict[str, Any]:
@@ -175,6 +189,12 @@ def markdown_table(table: dict[str, Any]) -> str:
                 f"steps in {a['chunks_with_prefix']} chunks (server prefix mode "
                 f"{a['server_prefix_mode']})."
             )
+    missed = table.get("end_checks_failed")
+    failed = table["success"]["n"] - table["success"]["successes"]
+    if missed and failed:
+        lines += ["", f"Failed episodes' settled end state ({failed} failed), parts of the "
+                  "strict check missed: " + ", ".join(f"{k} {v}" for k, v in missed.items())
+                  + "."]  # fmt: skip
     st = table["steps_to_success"]
     if st["n"]:
         lines += ["", f"Steps to success (strict, control steps of 40 ms): median "

@@ -64,6 +64,8 @@ class RolloutResult:
     """The episode ended before its step limit because the strict check held at rest."""
     infer_retries: int = 0
     """Requests answered ``stale`` or timed out and asked again (see :data:`INFER_RETRIES`)."""
+    end_checks: dict[str, bool] = field(default_factory=dict)
+    """The parts of the strict check on the settled end state (``Task.end_checks``)."""
 
 
 INFER_RETRIES = 3
@@ -107,6 +109,7 @@ class _EpisodeChecks:
     def finish(self, result: RolloutResult) -> RolloutResult:
         """Judge the settled end state and fill the result's checks."""
         result.success = self.task.judge_end_state()
+        result.end_checks = self.task.end_checks()
         self.seen |= self.task.reached()
         result.milestones = self.ordered()
         result.gendp_criterion = self.gendp or self.task.gendp_criterion()

@@ -127,6 +127,12 @@ class Task(ABC):
         Meant for a settled scene; :meth:`judge_end_state` settles and calls it twice.
         """
 
+    def end_checks(self) -> dict[str, bool]:
+        """The parts of :meth:`success` on the current state, by name (all True exactly
+        when it holds), so an evaluation can say which part of the end state a failed
+        episode missed."""
+        return {"success": self.success()}
+
     @abstractmethod
     def gendp_criterion(self) -> bool:
         """GenDP's sim check (its ``get_reward``) on the current state; an episode

@@ -92,6 +92,13 @@ class HangMug(Task):
             self.handle_around_branch() and self.off_table() and not self.gripper_touches(self.mug)
         )
 
+    def end_checks(self) -> dict[str, bool]:
+        return {
+            "handle_around_branch": self.handle_around_branch(),
+            "off_table": self.off_table(),
+            "released": not self.gripper_touches(self.mug),
+        }
+
     def gendp_criterion(self) -> bool:
         """GenDP's ``get_reward``: the mug's centre within 0.1 m of the tree's pole in xy
         and 0.1 m < z < 0.3 m (held in the hand counts)."""

@@ -110,15 +110,25 @@ class InsertPencil(Task):
         lower_end = T[:3, 3] - np.sign(axis[2]) * axis * self.instance.pencil.length / 2
         return (np.linalg.inv(entity_pose(self.sharpener)) @ np.append(lower_end, 1.0))[:3]
 
+    def hole_checks(self) -> dict[str, bool]:
+        """The parts of :meth:`in_hole`: ``tip_down`` (upright, tip first: the axis within
+        ~37 degrees of vertical), ``in_footprint`` (the lower end inside the hole's walls
+        in xy), ``below_funnel`` (the lower end between the hole's floor and the funnel)."""
+        local = self.lower_end_in_sharpener()
+        spec = self.instance.sharpener
+        return {
+            "tip_down": bool(self.pencil_axis()[2] < -UPRIGHT_COS),
+            "in_footprint": bool(np.all(np.abs(local[:2]) < spec.hole_half)),
+            "below_funnel": bool(-0.005 < local[2] < spec.height - FUNNEL_M),
+        }
+
     def in_hole(self) -> bool:
         """Tip down and upright (axis within ~37 degrees of vertical), the lower end
         inside the hole's walls: within its footprint and below the funnel."""
-        tip_down = self.pencil_axis()[2] < -UPRIGHT_COS
-        local = self.lower_end_in_sharpener()
-        spec = self.instance.sharpener
-        inside = bool(np.all(np.abs(local[:2]) < spec.hole_half))
-        below_rim = bool(-0.005 < local[2] < spec.height - FUNNEL_M)
-        return bool(tip_down and inside and below_rim)
+        return all(self.hole_checks().values())
+
+    def end_checks(self) -> dict[str, bool]:
+        return {**self.hole_checks(), "released": not self.gripper_touches(self.pencil)}
 
     def success(self) -> bool:
         """Strict: in the hole (:meth:`in_hole`) and no finger or palm touches the pencil."""
