@@ -16,7 +16,8 @@ prescale 0.5 then 336x448). Targets (issue 24): learned <= 15 ms at 320x240 and 
 :func:`gendp_server.memory.keep_freed_memory` in effect; ``default`` with glibc's own
 settings; ``both`` runs the two as child processes taking turns (``--rounds`` each, the
 runs split between the rounds) and reports both, so a change in the machine's speed falls
-on the two alike.
+on the two alike. Each row also counts the minor page faults of a call (median): a count
+the machine's load does not change.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -90,15 +92,18 @@ def main(argv: list[str] | None = None) -> int:
     for H, W in ((240, 320), (480, 640)):
         images = torch.from_numpy(rng.integers(0, 256, (4, H, W, 3), dtype=np.uint8))
         times: dict[str, list[float]] = {k: [] for k in backbones}
+        faults: dict[str, list[int]] = {k: [] for k in backbones}
         for bb in backbones.values():  # warm-up
             bb.extract(images)
         for i in range(args.runs):
             for name, bb in backbones.items():
                 if name == "dinov2-small" and i >= args.dinov2_runs:
                     continue
+                f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
                 t = time.perf_counter()
                 bb.extract(images)
                 times[name].append((time.perf_counter() - t) * 1e3)
+                faults[name].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
         size = f"{W}x{H}"
         for name, ts in times.items():
             bb = backbones[name]
@@ -112,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
                 "target_ms": TARGET_MS[size] if name == "learned" else None,
                 "allocator": "kept" if kept else "default",
                 "times_ms": [float(t) for t in ts],
+                "minor_faults": [int(f) for f in faults[name]],
+                "minor_faults_median": float(np.median(faults[name])),
             }
             rows.append(row)
             print(
@@ -163,6 +170,7 @@ def _both(args: argparse.Namespace) -> int:
                     key = (row["size"], row["backbone"], mode)
                     if key in pooled:
                         pooled[key]["times_ms"] += row["times_ms"]
+                        pooled[key]["minor_faults"] += row["minor_faults"]
                     else:
                         pooled[key] = dict(row)
     rows = []
@@ -171,10 +179,12 @@ def _both(args: argparse.Namespace) -> int:
         row.update(
             runs=len(ts), median_ms=float(np.median(ts)), p90_ms=float(np.percentile(ts, 90))
         )
+        row["minor_faults_median"] = float(np.median(row["minor_faults"]))
         rows.append(row)
         print(
             f"{size:>8} {name:>13} {mode:>8}: median {row['median_ms']:8.2f} ms  p90 "
-            f"{row['p90_ms']:8.2f} ms  ({row['runs']} runs)"
+            f"{row['p90_ms']:8.2f} ms  ({row['runs']} runs, "
+            f"{row['minor_faults_median']:.0f} page faults a call)"
             + (f"  target <= {row['target_ms']:.0f} ms" if row["target_ms"] else "")
         )
     result = {

@@ -792,6 +792,18 @@ def write_report(
                 if m in t["milestones"]:
                     lines.append(f"| {split} | {m} " + format_rate(t["milestones"][m]))
         lines.append("")
+    missed = {
+        split: t["end_checks_failed"] for split, t in tables.items() if t.get("end_checks_failed")
+    }
+    if missed:
+        lines += ["Failed episodes' settled end state: how many missed each part of the strict "
+                  "check (an episode may miss several).", "",
+                  "| split | failed | " + " | ".join(next(iter(missed.values()))) + " |",
+                  "| --- | ---: |" + " ---: |" * len(next(iter(missed.values())))]  # fmt: skip
+        for split, m in missed.items():
+            failed = tables[split]["success"]["n"] - tables[split]["success"]["successes"]
+            lines.append(f"| {split} | {failed} | " + " | ".join(str(v) for v in m.values()) + " |")
+        lines.append("")
     for split in tables:
         gif = out / f"eval-{split}" / "rollouts.gif"
         if gif.exists():
