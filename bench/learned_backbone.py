@@ -121,31 +121,36 @@ def main(argv: list[str] | None = None) -> int:
                 "minor_faults_median": float(np.median(faults[name])),
             }
             rows.append(row)
-            print(
-                f"{size:>8} {name:>13}: median {row['median_ms']:8.2f} ms  p90 "
-                f"{row['p90_ms']:8.2f} ms  ({row['runs']} runs, features {row['feature_map']})"
-                + (f"  target <= {row['target_ms']:.0f} ms" if row["target_ms"] else "")
-            )
+            _print_row(row, "")
+    _write(args, rows, allocator="kept" if kept else "default")
+    return 0
+
+
+def _print_row(row: dict, label: str) -> None:
+    print(
+        f"{row['size']:>8} {row['backbone']:>13}{label}: median {row['median_ms']:8.2f} ms  p90 "
+        f"{row['p90_ms']:8.2f} ms  ({row['runs']} runs, features {row['feature_map']}, "
+        f"{row['minor_faults_median']:.0f} page faults a call)"
+        + (f"  target <= {row['target_ms']:.0f} ms" if row["target_ms"] else "")
+    )
+
+
+def _write(args: argparse.Namespace, rows: list[dict], **extra: object) -> None:
     result = {
         "bench": "learned_backbone",
         "views": 4,
         "threads": 1,
         "learned_model": args.model or "random weights, default architecture",
+        **extra,
         "load_average_1_5_15": list(os.getloadavg()),
         "cpu_count": os.cpu_count(),
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,
-        "allocator": "kept" if kept else "default",
         "rows": rows,
     }
-    _write(args.out, result)
-    return 0
-
-
-def _write(out: Path, result: dict) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {out} (load average {result['load_average_1_5_15']})")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out} (load average {result['load_average_1_5_15']})")
 
 
 def _both(args: argparse.Namespace) -> int:
@@ -174,33 +179,16 @@ def _both(args: argparse.Namespace) -> int:
                     else:
                         pooled[key] = dict(row)
     rows = []
-    for (size, name, mode), row in pooled.items():
+    for (_size, _name, mode), row in pooled.items():
         ts = row["times_ms"]
         row.update(
             runs=len(ts), median_ms=float(np.median(ts)), p90_ms=float(np.percentile(ts, 90))
         )
         row["minor_faults_median"] = float(np.median(row["minor_faults"]))
         rows.append(row)
-        print(
-            f"{size:>8} {name:>13} {mode:>8}: median {row['median_ms']:8.2f} ms  p90 "
-            f"{row['p90_ms']:8.2f} ms  ({row['runs']} runs, "
-            f"{row['minor_faults_median']:.0f} page faults a call)"
-            + (f"  target <= {row['target_ms']:.0f} ms" if row["target_ms"] else "")
-        )
-    result = {
-        "bench": "learned_backbone",
-        "views": 4,
-        "threads": 1,
-        "learned_model": args.model or "random weights, default architecture",
-        "allocator": "both, child processes taking turns",
-        "rounds": args.rounds,
-        "load_average_1_5_15": list(os.getloadavg()),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.processor() or platform.machine(),
-        "torch": torch.__version__,
-        "rows": sorted(rows, key=lambda r: (r["size"], r["backbone"], r["allocator"])),
-    }
-    _write(args.out, result)
+        _print_row(row, f" {mode:>8}")
+    rows.sort(key=lambda r: (r["size"], r["backbone"], r["allocator"]))
+    _write(args, rows, allocator="both, child processes taking turns", rounds=args.rounds)
     return 0
 
 
