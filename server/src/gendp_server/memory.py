@@ -5,10 +5,10 @@ glibc hands a buffer above its mmap threshold (at most 32 MiB, 128 KiB to start)
 from the kernel and gives it back on free, and it trims freed memory at the top of its heap.
 A frame at 4 x 640x480 or a training batch of 64 x 2 x 512 points makes buffers of 10-35 MB
 per layer, so every call faults in and zeroes them afresh: a training step of the demo's
-policy took about 41,000 minor page faults (160 MB zeroed) before this, none after. On the
-2-core VM this halves the learned backbone's time per frame (`bench/learned_backbone.py`)
-and the point encoder's step. A virtual machine whose host reclaims freed pages makes the
-faults dearer still.
+policy took about 41,000 minor page faults (160 MB zeroed) before this, none after, and
+200 steps spent 8.8 s of system CPU time instead of 31 (2-core VM; wall time gained 0-19%
+in three alternating pairs, `docs/bench-report/learned_backbone.md`). A virtual machine
+whose host reclaims freed pages makes the faults dearer still.
 
 :func:`keep_freed_memory` raises the mmap and trim thresholds so that freed buffers stay in
 the heap and are reused. The cost is resident memory: the process keeps its peak (a server
