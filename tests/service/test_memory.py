@@ -30,9 +30,9 @@ def work():
 for _ in range(3):
     work()
 f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(10):
+for _ in range(30):
     work()
-faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 10
+faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 30
 print(json.dumps({"kept": kept, "faults_per_call": faults}))
 """
 
@@ -53,8 +53,8 @@ def test_kept_memory_is_reused_without_page_faults() -> None:
     assert kept["kept"] is True and default["kept"] is False
     # glibc gives the 48 MB buffer (11,700 pages of 4 KiB) back on free and faults it in again
     assert default["faults_per_call"] > 8_000
-    # kept: none in most runs; in about one run in five the buffers move and 2 of the 10
-    # calls fault one in afresh (2,344 a call on average), still under a third
+    # kept: none in most runs; in about one run in five the buffers move and 2 calls fault
+    # one in afresh (over 10 calls: 2,344 a call on average); over 30, under a third
     assert kept["faults_per_call"] < default["faults_per_call"] / 3
 
 
