@@ -8,8 +8,10 @@ the content), ``torch.set_num_threads(1)``, each row timed in one interleaved lo
 run times every backbone once, so a busy machine slows all rows alike): median and p90
 (ms) of ``backbone.extract``. Rows: ``rgb`` (the weight-free stand-in), ``learned`` (the
 student of ``--model``, or random weights of the default architecture: latency depends only
-on the architecture), ``dinov2-small`` (random weights of the real ViT-S/14, GenDP's input:
-prescale 0.5 then 336x448). Targets (issue 24): learned <= 15 ms at 320x240 and <= 40 ms at
+on the architecture), ``learned-ort`` (the same student exported and run with ONNX Runtime,
+one intra-op thread: what the server serves on the CPU, ``fields_backend: auto``; its
+descriptors are checked against torch's first), ``dinov2-small`` (random weights of the real ViT-S/14, GenDP's input:
+prescale 0.5 then 336x448). Targets (issue 24, both learned rows): <= 15 ms at 320x240 and <= 40 ms at
 640x480. Writes JSON (the load average is in it: on a loaded machine the figures are high).
 
 ``--allocator``: ``kept`` (the default) measures the process as the server runs it, with
@@ -63,6 +65,25 @@ def learned(model: str | None):
     return LearnedBackbone(DenseDescriptorNet(spec), meta, "0" * 64, Path("random"))
 
 
+def learned_ort(student, directory: Path):
+    """``student`` exported to ONNX Runtime (one thread), refused unless it matches torch."""
+    from gendp_server.fields.learned_onnx import (
+        MAX_ABS_RELATIVE,
+        MIN_COSINE,
+        LearnedOnnxBackbone,
+        check_agreement,
+        export_learned_onnx,
+    )
+
+    path = export_learned_onnx(student, directory / "descriptor.onnx")
+    bb = LearnedOnnxBackbone(path, student.weights_sha256, threads=1)
+    max_abs, min_cos = check_agreement(student, bb)
+    print(f"learned-ort: max |diff| {max_abs:.1e} of the largest value, min cosine {min_cos:.6f}")
+    if max_abs > MAX_ABS_RELATIVE or min_cos < MIN_COSINE:
+        raise SystemExit("learned-ort: ONNX Runtime's descriptors differ from torch's")
+    return bb
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", help="a trained learned backbone directory")
@@ -82,9 +103,12 @@ def main(argv: list[str] | None = None) -> int:
     from gendp_server.fields.backbones import RgbBackbone
 
     torch.set_num_threads(1)
+    student = learned(args.model)
+    export_dir = tempfile.TemporaryDirectory()
     backbones = {
         "rgb": RgbBackbone(),
-        "learned": learned(args.model),
+        "learned": student,
+        "learned-ort": learned_ort(student, Path(export_dir.name)),
         "dinov2-small": dinov2_small(),
     }
     rng = np.random.default_rng(0)
@@ -114,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
                 "median_ms": float(np.median(ts)),
                 "p90_ms": float(np.percentile(ts, 90)),
                 "feature_map": list(bb.extract(images[:1]).shape[1:]),
-                "target_ms": TARGET_MS[size] if name == "learned" else None,
+                "target_ms": TARGET_MS[size] if name.startswith("learned") else None,
                 "allocator": "kept" if kept else "default",
                 "times_ms": [float(t) for t in ts],
                 "minor_faults": [int(f) for f in faults[name]],

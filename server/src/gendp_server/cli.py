@@ -49,6 +49,11 @@ def _parser() -> argparse.ArgumentParser:
         "--policy-backend", choices=["auto", "torch", "onnx"],
         help="auto (default): ONNX Runtime on the CPU when it matches torch at load, else torch",
     )  # fmt: skip
+    s.add_argument(
+        "--fields-backend", choices=["auto", "torch", "onnx"],
+        help="runtime of a learned backbone (default auto: ONNX Runtime on the CPU when its "
+        "descriptors match torch's at load)",
+    )  # fmt: skip
     s.add_argument("--cache-dir", type=Path, help="ONNX export cache (default ~/.cache/gendp)")
     s.add_argument(
         "--prefix-mode", choices=["none", "inpaint", "rtc"],
@@ -131,6 +136,7 @@ def _settings(args: argparse.Namespace, need_checkpoint: bool) -> Any:
             "device",
             "num_inference_steps",
             "policy_backend",
+            "fields_backend",
             "cache_dir",
             "inject_delay_ms",
             "sampler_noise",

@@ -63,17 +63,9 @@ class _OrtModule(nn.Module):
 
     def __init__(self, path: Path, input_names: list[str], threads: int | None) -> None:
         super().__init__()
-        import onnxruntime as ort
+        from gendp_server.onnx_session import cpu_session
 
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = threads
-        # The server interleaves torch (fields) and this session (policy) on the same cores:
-        # ONNX Runtime's worker threads spin after each run by default and take the cores
-        # torch's next stage needs. Measured on 2 cores, 2 threads, demo checkpoint: fields
-        # 46 ms / policy 55 ms spinning, 20 / 25 ms not (bench/demo_serving.py).
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.session = cpu_session(path, threads)
         self.input_names = input_names
 
     def forward(self, *args: torch.Tensor | int) -> torch.Tensor:

@@ -7,7 +7,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from gendp_protocols.messages import Observation
-from gendp_server.fields import FieldsPipeline
+from gendp_server.fields import FieldsPipeline, load_backbone
+from gendp_server.fields.learned_onnx import (
+    FieldsBackend,
+    FieldsBackendChoice,
+    choose_learned_runtime,
+)
 from gendp_server.policy import LoadedPolicy, load_checkpoint
 from gendp_server.policy.backend import BackendChoice, PolicyBackend
 from gendp_server.policy.loaded import NoiseMode
@@ -19,9 +24,16 @@ class CheckpointPipeline:
     """:class:`FieldsPipeline` with the checkpoint's fields config and reference
     descriptors, feeding the checkpoint's :class:`LoadedPolicy`."""
 
-    def __init__(self, policy: LoadedPolicy, fields: FieldsPipeline) -> None:
+    def __init__(
+        self,
+        policy: LoadedPolicy,
+        fields: FieldsPipeline,
+        fields_backend: FieldsBackendChoice | None = None,
+    ) -> None:
         self.policy = policy
         self.fields = fields
+        self.fields_backend = fields_backend
+        """The learned backbone's runtime (torch or onnx) and why; None: not chosen here."""
         self.prefix: PrefixConditioning = policy.prefix
         """How committed prefixes are honoured (the policy's setting)."""
         self.seeded_noise: bool = policy.noise == "per_request"
@@ -69,7 +81,11 @@ class CheckpointPipeline:
         cache_dir: str | Path | None = None,
         seed: int = 0,
         noise: NoiseMode = "per_request",
+        fields_backend: FieldsBackend = "torch",
     ) -> CheckpointPipeline:
+        """``fields_backend``: the learned backbone's runtime
+        (`gendp_server.fields.learned_onnx.choose_learned_runtime`; exports go to the
+        ``onnx-fields`` folder of the same cache as the policy's)."""
         policy = load_checkpoint(
             checkpoint,
             device,
@@ -85,8 +101,18 @@ class CheckpointPipeline:
             raise ValueError(
                 f"{checkpoint}: config.json has no fields settings; the server needs them"
             )
-        fields = FieldsPipeline(fields_cfg, policy.reference_descriptors(), device=device)
-        return cls(policy, fields)
+        from gendp_server.policy.onnx_runtime import writable_cache_dir
+
+        backbone = load_backbone(fields_cfg.backbone, device)
+        try:
+            cache_root = writable_cache_dir(cache_dir) if fields_backend != "torch" else None
+        except OSError:
+            cache_root = None
+        backbone, choice = choose_learned_runtime(backbone, fields_backend, cache_root)
+        fields = FieldsPipeline(
+            fields_cfg, policy.reference_descriptors(), device=device, backbone=backbone
+        )
+        return cls(policy, fields, choice)
 
     def compute_frames(self, observations: list[Observation]) -> list[FrameFeatures]:
         outs = self.fields.compute(observations)

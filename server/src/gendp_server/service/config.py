@@ -79,8 +79,16 @@ class ServerSettings(BaseSettings):
     (``policy_backend`` event) and shown (info ``policy_backend`` /
     ``policy_backend_reason``, gauge ``gendp_policy_backend``); torch on CUDA. ``onnx``
     forces ONNX Runtime (CPU only, not checked); ``torch`` forces torch."""
+    fields_backend: Literal["auto", "torch", "onnx"] = "auto"
+    """Runtime of a ``learned`` backbone (``--fields-backend``, env
+    ``GENDP_SERVER_FIELDS_BACKEND``). ``auto`` (default): ONNX Runtime on the CPU when, at
+    load, its descriptors match torch's on fixed seeded images
+    (`gendp_server.fields.learned_onnx`), else torch with the reason (``fields_backend``
+    event); ``onnx`` forces it (unchecked); ``torch`` forces torch. The export is cached
+    in ``cache_dir``. Other backbones keep their own runtime."""
     cache_dir: Path | None = None
-    """Where ONNX exports are cached (``<cache_dir>/onnx/...``, keyed by the weights' sha256,
+    """Where ONNX exports are cached (``<cache_dir>/onnx/...``, the learned backbone's in
+    ``<cache_dir>/onnx-fields/...``, keyed by the weights' sha256,
     the policy config and the exporter/runtime versions); None: ``$XDG_CACHE_HOME/gendp`` or
     ``~/.cache/gendp``. When it cannot be written, a per-user directory in the system's
     temporary directory is used; nothing is ever written beside the checkpoint."""

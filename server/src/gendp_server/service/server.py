@@ -229,6 +229,7 @@ class PolicyServer:
             cache_dir=st.cache_dir,
             seed=st.sampler_seed,
             noise=st.sampler_noise,
+            fields_backend=st.fields_backend,
         )
         choice = pipeline.backend
         log_event(
@@ -236,6 +237,7 @@ class PolicyServer:
             "checkpoint_loaded",
             checkpoint=str(st.checkpoint),
             policy_backend=choice.backend,
+            fields_backend=pipeline.fields_backend.backend,
             num_inference_steps=pipeline.policy.num_inference_steps,
             sampler_noise=st.sampler_noise,
             sampler_seed=st.sampler_seed,
@@ -246,7 +248,17 @@ class PolicyServer:
 
     def _report_backend(self) -> None:
         """One ``policy_backend`` event (a warning when ``auto`` fell back to torch on the
-        CPU) and the ``gendp_policy_backend`` gauge, for a pipeline that says its backend."""
+        CPU) and the ``gendp_policy_backend`` gauge, for a pipeline that says its backend;
+        one ``fields_backend`` event likewise for its learned backbone's runtime."""
+        fields = getattr(self.pipeline, "fields_backend", None)
+        if fields is not None:
+            fell_back = fields.requested == "auto" and fields.code in ("export_failed", "mismatch")
+            log_event(
+                log,
+                "fields_backend",
+                logging.WARNING if fell_back else logging.INFO,
+                **{k: v for k, v in fields.as_dict().items() if v is not None},
+            )
         choice = getattr(self.pipeline, "backend", None)
         if choice is None:
             return
