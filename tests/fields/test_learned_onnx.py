@@ -143,3 +143,41 @@ def test_the_server_pipeline_serves_the_learned_backbone_on_onnx_runtime(
     assert isinstance(pipes["torch"].fields.backbone, LearnedBackbone)
     frames = {b: p.compute_frames([small_obs])[0] for b, p in pipes.items()}
     np.testing.assert_allclose(frames["auto"].policy_input, frames["torch"].policy_input, atol=1e-5)
+
+
+def test_a_server_serves_its_learned_backbone_on_onnx_runtime_by_default(
+    student, tmp_path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A real server (zenoh on a loopback port), settings at their defaults: one
+    ``fields_backend`` event says ONNX Runtime matched torch, and an ``infer`` answers the
+    chunk the torch pipeline computes for the frame."""
+    import logging
+
+    from gendp_server.fields import FieldsConfig as FC
+    from gendp_server.service.server import build_service
+
+    from tests.conftest import free_port
+    from tests.e2e.server_fixture import FrameSource, make_checkpoint
+    from tests.service.test_frame_path import _settings
+    from tests.service.test_policy_backend import _infer, _want
+
+    refs = ReferenceDescriptors(["a", "b"], np.eye(2, 8), student.descriptor_space)
+    fields = FC(num_points=64, backbone=BackboneConfig(kind="learned", model=str(student.path)))
+    checkpoint = make_checkpoint(tmp_path / "ck", fields=fields, references=refs)
+    port = free_port()
+    settings = _settings(checkpoint, port).model_copy(update={"cache_dir": tmp_path / "cache"})
+    assert settings.fields_backend == "auto"  # the default
+    caplog.set_level(logging.INFO, logger="gendp_server.service")
+    server = build_service(settings)
+    server.start()
+    try:
+        assert isinstance(server.pipeline.fields.backbone, LearnedOnnxBackbone)
+        events = [r for r in caplog.records if r.getMessage() == "fields_backend"]
+        assert len(events) == 1 and events[0].levelno == logging.INFO
+        assert (events[0].backend, events[0].code) == ("onnx", "matched")
+        obs = FrameSource("robot-a").next()
+        want = _want(checkpoint, obs, fields_backend="torch", backend="onnx",
+                     cache_dir=tmp_path / "cache")  # fmt: skip
+        np.testing.assert_allclose(_infer(port, obs).actions, want, atol=1e-4)
+    finally:
+        server.stop()
