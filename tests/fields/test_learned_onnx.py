@@ -181,3 +181,13 @@ def test_a_server_serves_its_learned_backbone_on_onnx_runtime_by_default(
         np.testing.assert_allclose(_infer(port, obs).actions, want, atol=1e-4)
     finally:
         server.stop()
+
+
+def test_a_session_that_fails_the_check_leaves_torch_serving(student, tmp_path, monkeypatch):
+    def broken(self, images):
+        raise RuntimeError("onnxruntime: kernel failed")
+
+    monkeypatch.setattr(LearnedOnnxBackbone, "extract", broken)
+    bb, choice = choose_learned_runtime(student, "auto", tmp_path)
+    assert bb is student and (choice.backend, choice.code) == ("torch", "export_failed")
+    assert "kernel failed" in choice.reason

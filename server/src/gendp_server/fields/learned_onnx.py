@@ -287,7 +287,11 @@ def choose_learned_runtime(
         choice = FieldsBackendChoice(requested, "onnx", "requested", "onnx requested",
                                      seconds=s, **done)  # fmt: skip
         return onnx_bb, choice
-    max_abs, min_cos = check_agreement(backbone, onnx_bb)
+    try:
+        max_abs, min_cos = check_agreement(backbone, onnx_bb)
+    except Exception as e:  # noqa: BLE001 - a session that cannot run leaves torch serving
+        return keep("export_failed", f"ONNX Runtime failed the check: {type(e).__name__}: {e}"[:300],
+                    **done)  # fmt: skip
     measured = {"max_abs_relative": max_abs, "min_cosine": min_cos, **done}
     if max_abs > MAX_ABS_RELATIVE or min_cos < MIN_COSINE:
         return keep(
