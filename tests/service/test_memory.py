@@ -51,8 +51,11 @@ def test_kept_memory_is_reused_without_page_faults() -> None:
     kept = _child()
     default = _child(GENDP_KEEP_FREED_MEMORY="0")
     assert kept["kept"] is True and default["kept"] is False
-    # glibc gives the 48 MB buffer (11,700 pages of 4 KiB) back on free and faults it in again
-    assert default["faults_per_call"] > 8_000
+    # glibc gives the 48 MB buffer (11,700 pages of 4 KiB) back on free and faults it in
+    # again. How many faults that takes is the kernel's: on this VM's kernel 6,800-12,500 a
+    # call between runs (some of it mapped in larger pieces), loaded or quiet. So the floor
+    # is "thousands", and the claim is the ratio below.
+    assert default["faults_per_call"] > 2_000
     # kept: none in most runs; in about one run in five the buffers move and 2 calls fault
     # one in afresh (over 10 calls: 2,344 a call on average); over 30, under a third
     assert kept["faults_per_call"] < default["faults_per_call"] / 3
