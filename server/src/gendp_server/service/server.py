@@ -252,7 +252,7 @@ class PolicyServer:
         one ``fields_backend`` event likewise for its learned backbone's runtime."""
         fields = getattr(self.pipeline, "fields_backend", None)
         if fields is not None:
-            fell_back = fields.requested == "auto" and fields.code in ("export_failed", "mismatch")
+            fell_back = fields.code in ("export_failed", "mismatch")  # asked for, not served
             log_event(
                 log,
                 "fields_backend",
