@@ -8,11 +8,11 @@ the content), ``torch.set_num_threads(1)``, each row timed in one interleaved lo
 run times every backbone once, so a busy machine slows all rows alike): median and p90
 (ms) of ``backbone.extract``. Rows: ``rgb`` (the weight-free stand-in), ``learned`` (the
 student of ``--model``, or random weights of the default architecture: latency depends only
-on the architecture), ``learned-ort`` (the same student exported and run with ONNX Runtime,
-one intra-op thread: what the server serves on the CPU, ``fields_backend: auto``; its
-descriptors are checked against torch's first), ``dinov2-small`` (random weights of the real ViT-S/14, GenDP's input:
-prescale 0.5 then 336x448). Targets (issue 24, both learned rows): <= 15 ms at 320x240 and <= 40 ms at
-640x480. Writes JSON (the load average is in it: on a loaded machine the figures are high).
+on the architecture), ``learned-ort`` (the same student exported and run with ONNX
+Runtime, one intra-op thread: what the server serves on the CPU, ``fields_backend: auto``;
+its descriptors are checked against torch's first), ``dinov2-small`` (random weights of the
+real ViT-S/14, GenDP's input: prescale 0.5 then 336x448). Targets (issue 24, both learned
+rows): <= 15 ms at 320x240 and <= 40 ms at 640x480. Writes JSON (the load average is in it: on a loaded machine the figures are high).
 
 ``--allocator``: ``kept`` (the default) measures the process as the server runs it, with
 :func:`gendp_server.memory.keep_freed_memory` in effect; ``default`` with glibc's own
@@ -68,9 +68,8 @@ def learned(model: str | None):
 def learned_ort(student, directory: Path):
     """``student`` exported to ONNX Runtime (one thread), refused unless it matches torch."""
     from gendp_server.fields.learned_onnx import (
-        MAX_ABS_RELATIVE,
-        MIN_COSINE,
         LearnedOnnxBackbone,
+        agrees,
         check_agreement,
         export_learned_onnx,
     )
@@ -79,7 +78,7 @@ def learned_ort(student, directory: Path):
     bb = LearnedOnnxBackbone(path, student.weights_sha256, threads=1)
     max_abs, min_cos = check_agreement(student, bb)
     print(f"learned-ort: max |diff| {max_abs:.1e} of the largest value, min cosine {min_cos:.6f}")
-    if max_abs > MAX_ABS_RELATIVE or min_cos < MIN_COSINE:
+    if not agrees(max_abs, min_cos):
         raise SystemExit("learned-ort: ONNX Runtime's descriptors differ from torch's")
     return bb
 

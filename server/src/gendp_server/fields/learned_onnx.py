@@ -210,6 +210,11 @@ def check_agreement(reference: Backbone, candidate: Backbone) -> tuple[float, fl
     return worst_abs, worst_cos
 
 
+def agrees(max_abs_relative: float, min_cosine: float) -> bool:
+    """`check_agreement`'s figures are within `MAX_ABS_RELATIVE` and `MIN_COSINE`."""
+    return max_abs_relative <= MAX_ABS_RELATIVE and min_cosine >= MIN_COSINE
+
+
 @dataclass(frozen=True)
 class FieldsBackendChoice:
     """The runtime the learned backbone runs on and why (logged at load)."""
@@ -293,7 +298,7 @@ def choose_learned_runtime(
         return keep("export_failed", f"ONNX Runtime failed the check: {type(e).__name__}: {e}"[:300],
                     **done)  # fmt: skip
     measured = {"max_abs_relative": max_abs, "min_cosine": min_cos, **done}
-    if max_abs > MAX_ABS_RELATIVE or min_cos < MIN_COSINE:
+    if not agrees(max_abs, min_cos):
         return keep(
             "mismatch",
             f"ONNX Runtime's descriptors differ from torch's (max |diff| {max_abs:.1e} of "
